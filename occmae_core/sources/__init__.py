@@ -1,0 +1,87 @@
+"""Frame sources: one iterator over frames from any mix of bags, point files, folders and globs."""
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from occmae_core.sources.bags import Bag, BagReadError, TopicInfo, is_bag
+from occmae_core.sources.files import PointFileError, is_point_file, iter_point_files
+from occmae_core.sources.frame import Frame, FrameOrigin
+
+__all__ = ["Bag", "BagReadError", "Frame", "FrameOrigin", "PointFileError", "SourceError", "TopicInfo",
+           "expand_sources", "iter_frames", "normalize_intensity"]
+
+
+class SourceError(ValueError):
+    """A path that names nothing readable."""
+
+
+def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
+    """Bags and point files named by ``paths``: files, bag folders, plain folders (their bags and point files,
+    sorted) and glob patterns. Raises :class:`SourceError` for a path that names none."""
+    out: list[Path] = []
+    for raw in paths:
+        s = str(raw)
+        matches = [Path(m) for m in sorted(glob.glob(s))] if glob.has_magic(s) else [Path(s)]
+        if not matches:
+            raise SourceError(f"{s}: the pattern matches no file")
+        for p in matches:
+            if not p.exists():
+                raise SourceError(f"{p}: no such file or folder")
+            if is_bag(p) or (p.is_file() and is_point_file(p)):
+                out.append(p)
+            elif p.is_dir():
+                inner = sorted(q for q in p.iterdir() if is_bag(q) or (q.is_file() and is_point_file(q)))
+                if not inner:
+                    raise SourceError(f"{p}: the folder holds no bag or point cloud file")
+                out.extend(inner)
+            else:
+                raise SourceError(f"{p}: not a bag (.mcap, .db3, .bag, rosbag2 folder) or point file (.bin, .pcd)")
+    return out
+
+
+def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, drop_zeros: bool = False,
+                with_poses: bool = False) -> Iterator[Frame]:
+    """Frames from every source in order. Consecutive point files form one sequence (indexed 0, 1, ...).
+
+    Args:
+        topic: the PointCloud2 topic for bags (None: each bag's only PointCloud2 topic).
+        drop_zeros: drop exact (0, 0, 0) points.
+        with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages.
+    """
+    files: list[Path] = []
+    for p in expand_sources(paths):
+        if is_bag(p):
+            yield from iter_point_files(files)
+            files = []
+            with Bag(p) as bag:
+                poses = None
+                if with_poses:
+                    from occmae_core.sources.poses import read_poses
+
+                    poses = read_poses(bag)
+                yield from bag.frames(topic, drop_zeros=drop_zeros, poses=poses)
+        else:
+            files.append(p)
+    yield from iter_point_files(files)
+
+
+def normalize_intensity(frame: Frame, scale: float | str = "auto") -> float:
+    """Scale the frame's intensity channel in place to 0..1 and return the factor used.
+
+    ``scale`` is a factor, or ``"auto"``: 1 when the observed maximum is at most 1 (KITTI), 1/255 otherwise
+    (Velodyne, Ouster-style 8-bit scales). A frame without intensity is left as it is (factor 1).
+    """
+    if "intensity" not in frame.channels:
+        return 1.0
+    col = frame.channel("intensity")
+    if scale == "auto":
+        factor = 1.0 if col.size == 0 or float(col.max()) <= 1.0 else 1.0 / 255.0
+    else:
+        factor = float(scale)
+    if factor != 1.0:
+        col *= np.float32(factor)
+    return factor

@@ -1,0 +1,25 @@
+"""One ament_python package, ``occmae_ros``, that installs both ``occmae_core`` and ``occmae_ros``."""
+from setuptools import find_packages, setup
+
+PACKAGE = "occmae_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    description="Occupancy-MAE for ROS 2: LiDAR pretraining from bags and an online occupancy node",
+    license="Apache-2.0",
+    python_requires=">=3.10",
+    packages=find_packages(include=["occmae_core", "occmae_core.*", "occmae_ros", "occmae_ros.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+    ],
+    install_requires=["numpy", "rosbags>=0.11", "mcap>=1.2", "mcap-ros1-support", "pyyaml", "tqdm", "pillow"],
+    extras_require={"test": ["pytest", "hypothesis"]},
+    zip_safe=True,
+    entry_points={
+        "console_scripts": [
+            "occmae = occmae_core.cli:main",
+        ],
+    },
+)
