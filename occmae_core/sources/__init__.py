@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import glob
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -43,12 +43,13 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
     return out
 
 
-def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, drop_zeros: bool = False,
-                with_poses: bool = False) -> Iterator[Frame]:
+def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields: Sequence[str] | None = None,
+                drop_zeros: bool = False, with_poses: bool = False) -> Iterator[Frame]:
     """Frames from every source in order. Consecutive point files form one sequence (indexed 0, 1, ...).
 
     Args:
         topic: the PointCloud2 topic for bags (None: each bag's only PointCloud2 topic).
+        fields: bag channels to decode after x, y, z (None: all); point files always give all of theirs.
         drop_zeros: drop exact (0, 0, 0) points.
         with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages.
     """
@@ -63,7 +64,7 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, drop_z
                     from occmae_core.sources.poses import read_poses
 
                     poses = read_poses(bag)
-                yield from bag.frames(topic, drop_zeros=drop_zeros, poses=poses)
+                yield from bag.frames(topic, fields=fields, drop_zeros=drop_zeros, poses=poses)
         else:
             files.append(p)
     yield from iter_point_files(files)

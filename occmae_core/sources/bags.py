@@ -11,10 +11,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Any, Iterator, Protocol, Sequence
 
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
 from occmae_core.sources.frame import Frame, FrameOrigin
+from occmae_core.sources.prefetch import prefetch
+from occmae_core.sources.wire import WireFormatError, parse_cdr_pointcloud2, parse_ros1_pointcloud2
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +62,11 @@ def stamp_ns(header: Any) -> int:
 
 
 class _RosbagsBackend:
-    """rosbags' AnyReader over one rosbag2 folder, one storage file, or one ROS 1 bag."""
+    """rosbags' AnyReader over one rosbag2 folder, one storage file, or one ROS 1 bag.
+
+    PointCloud2 messages are parsed zero-copy (:mod:`occmae_core.sources.wire`); every other type is
+    deserialized by rosbags.
+    """
 
     def __init__(self, paths: list[Path]):
         from rosbags.highlevel import AnyReader
@@ -81,47 +87,100 @@ class _RosbagsBackend:
         conns = [c for c in self._reader.connections if c.topic in topics]
         if not conns:
             return
+        cloud_parser = parse_cdr_pointcloud2 if self._reader.is2 else parse_ros1_pointcloud2
         for conn, log_time, raw in self._reader.messages(connections=conns):
-            yield conn.topic, int(log_time), self._reader.deserialize(raw, conn.msgtype)
+            if conn.msgtype in POINTCLOUD2_TYPES:
+                yield conn.topic, int(log_time), cloud_parser(raw)
+            else:
+                yield conn.topic, int(log_time), self._reader.deserialize(raw, conn.msgtype)
 
     def close(self) -> None:
         self._reader.close()
 
 
 class _McapBackend:
-    """The ``mcap`` library on one MCAP file: ros1 profile (mcap_ros1) or ros2 (mcap_ros2), decoded lazily per
-    topic so that one unparsable schema (service events, say) does not make the other topics unreadable."""
+    """The ``mcap`` library on one MCAP file, ros1 or ros2 profile.
+
+    It reads raw messages faster than rosbags does, parses PointCloud2 zero-copy, and decodes other types lazily
+    per topic (mcap_ros1 / mcap_ros2), so that one unparsable schema (service events, say) does not make the
+    other topics unreadable.
+    """
 
     def __init__(self, path: Path, profile: str):
         from mcap.reader import make_reader
 
         if profile == "ros1":
             from mcap_ros1.decoder import DecoderFactory
+            self._cloud_parser = parse_ros1_pointcloud2
         else:
             from mcap_ros2.decoder import DecoderFactory
+            self._cloud_parser = parse_cdr_pointcloud2
+        self.path = path
+        self._factory = DecoderFactory()
         self._file = open(path, "rb")
-        self._reader = make_reader(self._file, decoder_factories=[DecoderFactory()])
-        self._summary = self._reader.get_summary()
+        try:
+            self._reader = make_reader(self._file)
+            self._summary = self._reader.get_summary()
+        except Exception as exc:  # the mcap library raises its own types for bad magic, records and truncation
+            self._file.close()
+            raise BagReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
         if self._summary is None:
+            self._file.close()
             raise BagReadError(f"{path}: MCAP file has no summary section (unfinished recording?)")
+
+    def _msgtype(self, schema_id: int) -> str:
+        schema = self._summary.schemas.get(schema_id)
+        return _ros2_type_name(schema.name if schema else "")
 
     def topics(self) -> list[TopicInfo]:
         s = self._summary
         counts = s.statistics.channel_message_counts if s.statistics else {}
         merged: dict[str, TopicInfo] = {}
         for cid, ch in s.channels.items():
-            schema = s.schemas.get(ch.schema_id)
-            msgtype = _ros2_type_name(schema.name if schema else "")
             old = merged.get(ch.topic)
-            merged[ch.topic] = TopicInfo(ch.topic, msgtype, counts.get(cid, 0) + (old.count if old else 0))
+            merged[ch.topic] = TopicInfo(ch.topic, self._msgtype(ch.schema_id),
+                                         counts.get(cid, 0) + (old.count if old else 0))
         return list(merged.values())
 
     def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
-        for _, channel, message, decoded in self._reader.iter_decoded_messages(topics=topics, log_time_order=True):
-            yield channel.topic, int(message.log_time), decoded
+        decoders: dict[int, Any] = {}
+        try:
+            for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+                if self._msgtype(channel.schema_id) in POINTCLOUD2_TYPES:
+                    yield channel.topic, int(message.log_time), self._cloud_parser(message.data)
+                    continue
+                if channel.id not in decoders:
+                    decoders[channel.id] = self._factory.decoder_for(channel.message_encoding, schema)
+                yield channel.topic, int(message.log_time), decoders[channel.id](message.data)
+        except (WireFormatError, BagReadError):
+            raise
+        except Exception as exc:  # truncated chunks and bad records surface as assorted mcap exceptions
+            raise BagReadError(f"{self.path}: cannot read messages ({type(exc).__name__}: {exc})") from exc
 
     def close(self) -> None:
         self._file.close()
+
+
+class _FolderBackend:
+    """A rosbag2 folder: topics and declared counts from its metadata (rosbags), messages from its MCAP files
+    through the faster mcap path when every storage file is plain MCAP, else from rosbags."""
+
+    def __init__(self, folder: Path):
+        self._meta = _RosbagsBackend([folder])
+        files = _storage_files(folder)
+        plain = not _compression_mode(folder) and files and all(f.suffix == ".mcap" for f in files)
+        self._fast = _MultiFileBackend(files) if plain else None
+
+    def topics(self) -> list[TopicInfo]:
+        return self._meta.topics()
+
+    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
+        return (self._fast or self._meta).messages(topics)
+
+    def close(self) -> None:
+        self._meta.close()
+        if self._fast:
+            self._fast.close()
 
 
 def _ros2_type_name(name: str) -> str:
@@ -146,21 +205,26 @@ def is_bag(path: Path) -> bool:
     return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix in (".mcap", ".db3", ".bag")
 
 
+def _compression_mode(folder: Path) -> str:
+    """The folder's rosbag2 compression mode ('' for none, 'FILE' or 'MESSAGE')."""
+    import yaml
+
+    meta = yaml.safe_load((folder / "metadata.yaml").read_text()) or {}
+    return str((meta.get("rosbag2_bagfile_information") or {}).get("compression_mode") or "")
+
+
 def _storage_files(folder: Path) -> list[Path]:
-    return sorted(p for p in folder.iterdir() if p.suffix in STORAGE_SUFFIXES)
+    """Storage files of a bag folder in split order (bag_2 before bag_10)."""
+    def key(p: Path) -> tuple:
+        stem, _, num = p.stem.rpartition("_")
+        return (stem, int(num)) if num.isdigit() else (p.stem, -1)
+    return sorted((p for p in folder.iterdir() if p.suffix in STORAGE_SUFFIXES), key=key)
 
 
 def _open_file(path: Path) -> _Backend:
     """A backend for one bag file (not a folder)."""
     if path.suffix == ".mcap":
-        profile = mcap_profile(path)
-        if profile == "ros1":
-            return _McapBackend(path, "ros1")
-        try:
-            return _RosbagsBackend([path])
-        except Exception as exc:
-            log.info("rosbags cannot open %s (%s); reading it with the mcap library", path, exc)
-            return _McapBackend(path, "ros2")
+        return _McapBackend(path, "ros1" if mcap_profile(path) == "ros1" else "ros2")
     try:
         return _RosbagsBackend([path])
     except Exception as exc:
@@ -188,7 +252,7 @@ class Bag:
     def _open_folder(self) -> _Backend:
         files = _storage_files(self.path)
         try:
-            return _RosbagsBackend([self.path])
+            return _FolderBackend(self.path)
         except Exception as exc:
             if not files:
                 raise BagReadError(f"{self.path}: cannot open bag folder ({type(exc).__name__}: {exc}) "
@@ -236,7 +300,7 @@ class Bag:
         declared = {t.topic: t.count for t in self._topics if t.topic in topics}
         read = dict.fromkeys(declared, 0)
         source = self._backend.messages(topics)
-        first = next(source, None)
+        first = _next_or_error(source, self.path)
         if first is None and sum(declared.values()) > 0 and self.path.is_dir() and not self._fallback_files:
             files = _storage_files(self.path)
             log.warning("%s: the bag folder yields no messages for %s although metadata.yaml declares %d; "
@@ -247,39 +311,52 @@ class Bag:
                                    f"{topics} but the folder yields none and holds no storage files")
             fallback = _MultiFileBackend(files)
             source = fallback.messages(topics)
-            first = next(source, None)
-        if first is not None:
-            read[first[0]] += 1
-            yield first
-        for item in source:
-            read[item[0]] += 1
-            yield item
+            first = _next_or_error(source, self.path)
+        try:
+            if first is not None:
+                read[first[0]] += 1
+                yield first
+            for item in source:
+                read[item[0]] += 1
+                yield item
+        except WireFormatError as exc:
+            where = ", ".join(f"{t} after {n} messages" for t, n in read.items())
+            raise BagReadError(f"{self.path}: malformed PointCloud2 ({where}): {exc}") from exc
         short = {t: (read[t], n) for t, n in declared.items() if read[t] < n}
         if short:
             what = "; ".join(f"{t}: read {r} of {n} declared" for t, (r, n) in short.items())
             raise BagReadError(f"{self.path}: the bag ended early ({what}); the file may be truncated or its "
                                "index out of date")
 
-    def frames(self, topic: str | None = None, *, drop_zeros: bool = False, poses: Any = None) -> Iterator[Frame]:
+    def frames(self, topic: str | None = None, *, fields: Sequence[str] | None = None, drop_zeros: bool = False,
+               poses: Any = None) -> Iterator[Frame]:
         """Decoded frames of the PointCloud2 topic (see :meth:`pointcloud_topic`).
 
         Args:
             topic: topic name, or None to pick the only PointCloud2 topic.
+            fields: channels to decode after x, y, z (default: every field of the message).
             drop_zeros: drop exact (0, 0, 0) points (no-return marker of older Ouster recordings).
             poses: a :class:`~occmae_core.sources.poses.PoseBuffer` to attach poses from, or None.
 
         Raises :class:`BagReadError` naming file, topic and index for a message that does not decode.
         """
         info = self.pointcloud_topic(topic)
-        for index, (_, log_time, msg) in enumerate(self.messages([info.topic])):
+        for index, (_, log_time, msg) in enumerate(prefetch(self.messages([info.topic]))):
             try:
                 frame = frame_from_message(msg, log_time, FrameOrigin(str(self.path), info.topic, index),
-                                           drop_zeros=drop_zeros)
+                                           fields=fields, drop_zeros=drop_zeros)
             except PointCloudLayoutError as exc:
                 raise BagReadError(f"{self.path}: {info.topic} message {index}: {exc}") from exc
             if poses is not None:
                 frame.pose = poses.lookup(frame.frame_id, frame.stamp_ns)
             yield frame
+
+
+def _next_or_error(source: Iterator[tuple[str, int, Any]], path: Path) -> tuple[str, int, Any] | None:
+    try:
+        return next(source, None)
+    except WireFormatError as exc:
+        raise BagReadError(f"{path}: malformed PointCloud2 in the first message: {exc}") from exc
 
 
 class _MultiFileBackend:
@@ -306,14 +383,15 @@ class _MultiFileBackend:
             b.close()
 
 
-def frame_from_message(msg: Any, log_time_ns: int, origin: FrameOrigin, *, drop_zeros: bool = False) -> Frame:
-    """A Frame from a PointCloud2-like message: channels reordered so that x, y, z come first."""
+def frame_from_message(msg: Any, log_time_ns: int, origin: FrameOrigin, *, fields: Sequence[str] | None = None,
+                       drop_zeros: bool = False) -> Frame:
+    """A Frame from a PointCloud2-like message: x, y, z first, then ``fields`` (default: all other fields)."""
     names = [str(f.name) for f in msg.fields]
     missing = [a for a in ("x", "y", "z") if a not in names]
     if missing:
         raise PointCloudLayoutError(f"cloud has no field {missing[0]!r}; fields are {names}")
-    order = ["x", "y", "z"] + [n for n in names if n not in ("x", "y", "z")]
-    cloud = decode(msg, order, drop_zeros=drop_zeros)
+    rest = [n for n in (names if fields is None else fields) if n not in ("x", "y", "z")]
+    cloud = decode(msg, ["x", "y", "z", *rest], drop_zeros=drop_zeros)
     shape = (cloud.height, cloud.width) if cloud.height > 1 else None
     return Frame(cloud.points, cloud.channels, stamp_ns(msg.header), log_time_ns, str(msg.header.frame_id),
                  origin, shape)

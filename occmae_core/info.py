@@ -1,0 +1,176 @@
+"""``occmae info``: what ``ros2 bag info`` is for bags, for LiDAR.
+
+Per source, per topic: type and declared count; per PointCloud2 topic: fields, point_step, organized or not,
+valid points per frame (min/median/max), rate from header stamps, x/y/z ranges and intensity range.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from occmae_core.pointcloud2 import DATATYPE_NAMES, PointField, decode
+from occmae_core.sources import expand_sources
+from occmae_core.sources.bags import Bag, is_bag, stamp_ns
+from occmae_core.sources.files import read_point_file
+
+
+@dataclass
+class TopicReport:
+    """One topic of one source; the cloud statistics stay None for topics that are not PointCloud2."""
+
+    topic: str
+    type: str
+    count: int
+    fields: list[dict[str, Any]] | None = None
+    point_step: int | None = None
+    organized: bool | None = None
+    height: int | None = None
+    width: int | None = None
+    points_min: int | None = None
+    points_median: float | None = None
+    points_max: int | None = None
+    rate_hz: float | None = None
+    xyz_min: list[float] | None = None
+    xyz_max: list[float] | None = None
+    intensity_min: float | None = None
+    intensity_max: float | None = None
+
+
+@dataclass
+class SourceReport:
+    path: str
+    topics: list[TopicReport] = field(default_factory=list)
+
+
+class _CloudStats:
+    """Running statistics over the frames of one topic."""
+
+    def __init__(self) -> None:
+        self.counts: list[int] = []
+        self.stamps: list[int] = []
+        self.lo = np.full(3, np.inf)
+        self.hi = np.full(3, -np.inf)
+        self.ilo, self.ihi = np.inf, -np.inf
+
+    def add(self, points: np.ndarray, channels: tuple[str, ...], stamp: int) -> None:
+        self.counts.append(len(points))
+        self.stamps.append(stamp)
+        if len(points):
+            xyz = points[:, [channels.index(a) for a in ("x", "y", "z")]]
+            self.lo = np.minimum(self.lo, xyz.min(axis=0))
+            self.hi = np.maximum(self.hi, xyz.max(axis=0))
+            if "intensity" in channels:
+                col = points[:, channels.index("intensity")]
+                self.ilo, self.ihi = min(self.ilo, float(col.min())), max(self.ihi, float(col.max()))
+
+    def fill(self, rep: TopicReport) -> None:
+        if not self.counts:
+            return
+        rep.points_min, rep.points_max = int(min(self.counts)), int(max(self.counts))
+        rep.points_median = float(np.median(self.counts))
+        dts = np.diff(np.sort(np.asarray(self.stamps, dtype=np.int64)))
+        dts = dts[dts > 0]
+        rep.rate_hz = round(1e9 / float(np.median(dts)), 3) if dts.size else None
+        if np.isfinite(self.lo).all():
+            rep.xyz_min = [round(float(v), 3) for v in self.lo]
+            rep.xyz_max = [round(float(v), 3) for v in self.hi]
+        if np.isfinite(self.ilo):
+            rep.intensity_min, rep.intensity_max = round(self.ilo, 4), round(self.ihi, 4)
+
+
+def _field_dicts(fields: Iterable[Any]) -> list[dict[str, Any]]:
+    return [{"name": str(f.name), "offset": int(f.offset), "datatype": DATATYPE_NAMES.get(int(f.datatype),
+             str(int(f.datatype))), "count": int(f.count)} for f in fields]
+
+
+def bag_report(path: Path, topic: str | None = None) -> SourceReport:
+    """Report for one bag; only ``topic`` gets cloud statistics when given, otherwise every PointCloud2 topic."""
+    rep = SourceReport(str(path))
+    with Bag(path) as bag:
+        topics = bag.topics()
+        if topic is not None:
+            bag.pointcloud_topic(topic)  # raises with the list of topics when it is not there
+        clouds = [t.topic for t in topics if t.is_pointcloud2 and (topic is None or t.topic == topic)]
+        reports = {t.topic: TopicReport(t.topic, t.msgtype, t.count) for t in topics}
+        stats = {name: _CloudStats() for name in clouds}
+        for name, _, msg in bag.messages(clouds):
+            r = reports[name]
+            if r.fields is None:
+                r.fields = _field_dicts(msg.fields)
+                r.point_step, r.height, r.width = int(msg.point_step), int(msg.height), int(msg.width)
+                r.organized = int(msg.height) > 1
+            cloud = decode(msg)
+            stats[name].add(cloud.points, cloud.channels, stamp_ns(msg.header))
+        for name, s in stats.items():
+            s.fill(reports[name])
+        rep.topics = list(reports.values())
+    return rep
+
+
+def files_report(paths: list[Path]) -> SourceReport:
+    """Report for a run of point files, as one pseudo-topic named after the file kind."""
+    kinds = sorted({"pcd" if p.suffix == ".pcd" else ("nuscenes_bin" if p.name.endswith(".pcd.bin") else "kitti_bin")
+                    for p in paths})
+    where = str(paths[0].parent) if len({p.parent for p in paths}) == 1 else str(paths[0])
+    r = TopicReport("", "+".join(kinds), len(paths))
+    stats = _CloudStats()
+    for i, p in enumerate(paths):
+        frame = read_point_file(p, i)
+        if r.fields is None:
+            r.fields = _field_dicts(PointField(c, 4 * k, 7, 1) for k, c in enumerate(frame.channels))
+            r.point_step = 4 * len(frame.channels)
+            r.organized = frame.organized_shape is not None
+        stats.add(frame.points, frame.channels, frame.stamp_ns)
+    stats.fill(r)
+    return SourceReport(where, [r])
+
+
+def info(paths: Iterable[str | Path], topic: str | None = None) -> list[SourceReport]:
+    """Reports for every bag and every run of point files named by ``paths``."""
+    out: list[SourceReport] = []
+    run: list[Path] = []
+    for p in expand_sources(paths):
+        if is_bag(p):
+            if run:
+                out.append(files_report(run))
+                run = []
+            out.append(bag_report(p, topic))
+        else:
+            run.append(p)
+    if run:
+        out.append(files_report(run))
+    return out
+
+
+def to_json(reports: list[SourceReport]) -> dict[str, Any]:
+    """``{"sources": [{"path", "topics": [{"topic", "type", "count", "fields", "point_step", ...}]}]}``."""
+    return {"sources": [{"path": r.path, "topics": [{k: v for k, v in asdict(t).items() if v is not None}
+                                                   for t in r.topics]} for r in reports]}
+
+
+def format_text(reports: list[SourceReport]) -> str:
+    """Human-readable report."""
+    lines: list[str] = []
+    for src in reports:
+        lines.append(f"{src.path}")
+        for t in src.topics:
+            lines.append(f"  {t.topic or '(files)':40s} {t.type:36s} {t.count:8d}")
+            if t.fields is None:
+                continue
+            shape = f"organized {t.height} x {t.width}" if t.organized else "unorganized"
+            lines.append(f"    point_step {t.point_step}, {shape}")
+            lines.append("    fields: " + ", ".join(
+                f"{f['name']}@{f['offset']}:{f['datatype']}{'' if f['count'] == 1 else 'x' + str(f['count'])}"
+                for f in t.fields))
+            if t.points_min is not None:
+                lines.append(f"    points/frame min {t.points_min}, median {t.points_median:g}, max {t.points_max}"
+                             + (f"; rate {t.rate_hz:g} Hz" if t.rate_hz else ""))
+            if t.xyz_min is not None:
+                rng = ", ".join(f"{a} [{lo:g}, {hi:g}]" for a, lo, hi in zip("xyz", t.xyz_min, t.xyz_max))
+                lines.append(f"    range m: {rng}")
+            if t.intensity_min is not None:
+                lines.append(f"    intensity [{t.intensity_min:g}, {t.intensity_max:g}]")
+    return "\n".join(lines)
