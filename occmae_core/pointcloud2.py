@@ -124,6 +124,11 @@ def structured_view(msg: Any) -> np.ndarray:
     ``row_step`` padding is honoured by striding rows by ``row_step``. Raises :class:`PointCloudLayoutError`
     when the sizes are inconsistent, saying how many bytes were expected.
     """
+    return _views(msg)[0]
+
+
+def _views(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(structured (height, width) view, the flat uint8 buffer under it), after checking every size."""
     height, width, point_step, row_step = int(msg.height), int(msg.width), int(msg.point_step), int(msg.row_step)
     dtype = cloud_dtype(_fields_of(msg), point_step, bool(msg.is_bigendian))
     if height < 0 or width < 0:
@@ -135,13 +140,14 @@ def structured_view(msg: Any) -> np.ndarray:
             f"row_step {row_step} is less than width {width} x point_step {point_step} = {width * point_step}")
     buf = np.frombuffer(msg.data, dtype=np.uint8) if not isinstance(msg.data, np.ndarray) else msg.data.view(np.uint8)
     if height == 0 or width == 0:
-        return np.zeros((height, width), dtype=dtype)
+        return np.zeros((height, width), dtype=dtype), buf
     needed = row_step * (height - 1) + width * point_step
     if buf.size < needed:
         raise PointCloudLayoutError(
             f"data holds {buf.size} bytes; height {height}, width {width}, point_step {point_step} and "
             f"row_step {row_step} need at least {needed}")
-    return np.ndarray((height, width), dtype=dtype, buffer=buf, offset=0, strides=(row_step, point_step))
+    view = np.ndarray((height, width), dtype=dtype, buffer=buf, offset=0, strides=(row_step, point_step))
+    return view, buf
 
 
 def _columns(dtype: np.dtype, wanted: Sequence[str] | None) -> list[tuple[str, str, int | None]]:
@@ -174,11 +180,11 @@ def decode(msg: Any, fields: Sequence[str] | None = None, *, organized: bool = F
 
     Returns: :class:`DecodedCloud`; for unorganized output, points whose x, y or z is not finite are dropped.
     """
-    view = structured_view(msg)
+    view, buf = _views(msg)
     cols = _columns(view.dtype, fields)
     height, width = view.shape
     out = np.empty((height, width, len(cols)), dtype=np.float32)
-    for start, stop, block in _column_blocks(view, cols):
+    for start, stop, block in (_column_blocks(view, buf, cols) if out.size else ()):
         out[..., start:stop] = block  # numpy converts byte order and type while copying into native float32
     channels = tuple(c for c, _, _ in cols)
     if organized:
@@ -190,7 +196,7 @@ def decode(msg: Any, fields: Sequence[str] | None = None, *, organized: bool = F
     return DecodedCloud(out, channels, height, width)
 
 
-def _column_blocks(view: np.ndarray, cols: list[tuple[str, str, int | None]]):
+def _column_blocks(view: np.ndarray, buf: np.ndarray, cols: list[tuple[str, str, int | None]]):
     """Yield (first column, end column, (H, W, k) strided view) for runs of adjacent same-typed elements.
 
     Copying a run of k adjacent float32 fields (x, y, z, intensity) as one 2D block is about twice as fast as
@@ -208,7 +214,7 @@ def _column_blocks(view: np.ndarray, cols: list[tuple[str, str, int | None]]):
         k = 1
         while j + k < len(elems) and elems[j + k] == (base, offset + k * base.itemsize):
             k += 1
-        block = np.ndarray((view.shape[0], view.shape[1], k), dtype=base, buffer=view, offset=offset,
+        block = np.ndarray((view.shape[0], view.shape[1], k), dtype=base, buffer=buf, offset=offset,
                            strides=(view.strides[0], view.strides[1], base.itemsize))
         yield j, j + k, block
         j += k

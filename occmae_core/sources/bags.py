@@ -45,7 +45,7 @@ class TopicInfo:
 
 class _Backend(Protocol):
     def topics(self) -> list[TopicInfo]: ...
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]: ...
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]: ...
     def close(self) -> None: ...
 
 
@@ -73,6 +73,7 @@ class _RosbagsBackend:
         from rosbags.typesys import Stores, get_typestore
 
         # Storage files (.db3 in particular) often carry no message definitions; the Jazzy store fills in.
+        self.path = paths[0]
         self._reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_JAZZY))
         self._reader.open()
 
@@ -83,16 +84,29 @@ class _RosbagsBackend:
             merged[c.topic] = TopicInfo(c.topic, c.msgtype, c.msgcount + (old.count if old else 0))
         return list(merged.values())
 
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
         conns = [c for c in self._reader.connections if c.topic in topics]
         if not conns:
             return
         cloud_parser = parse_cdr_pointcloud2 if self._reader.is2 else parse_ros1_pointcloud2
-        for conn, log_time, raw in self._reader.messages(connections=conns):
-            if conn.msgtype in POINTCLOUD2_TYPES:
-                yield conn.topic, int(log_time), cloud_parser(raw)
-            else:
-                yield conn.topic, int(log_time), self._reader.deserialize(raw, conn.msgtype)
+        try:
+            for conn, log_time, data in self._reader.messages(connections=conns):
+                if raw:
+                    yield conn.topic, int(log_time), data
+                elif conn.msgtype in POINTCLOUD2_TYPES:
+                    yield conn.topic, int(log_time), cloud_parser(data)
+                else:
+                    try:
+                        msg = self._reader.deserialize(data, conn.msgtype)
+                    except Exception as exc:  # rosbags: KeyError for unknown types, its own errors for bad CDR
+                        raise BagReadError(f"{self.path}: cannot deserialize {conn.msgtype} on {conn.topic} "
+                                           f"({type(exc).__name__}: {exc}); the bag carries no usable "
+                                           "definition for it") from exc
+                    yield conn.topic, int(log_time), msg
+        except (BagReadError, WireFormatError):
+            raise
+        except Exception as exc:  # rosbags raises its own types for damaged storage
+            raise BagReadError(f"{self.path}: cannot read messages ({type(exc).__name__}: {exc})") from exc
 
     def close(self) -> None:
         self._reader.close()
@@ -142,15 +156,21 @@ class _McapBackend:
                                          counts.get(cid, 0) + (old.count if old else 0))
         return list(merged.values())
 
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
         decoders: dict[int, Any] = {}
         try:
             for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+                if raw:
+                    yield channel.topic, int(message.log_time), message.data
+                    continue
                 if self._msgtype(channel.schema_id) in POINTCLOUD2_TYPES:
                     yield channel.topic, int(message.log_time), self._cloud_parser(message.data)
                     continue
                 if channel.id not in decoders:
                     decoders[channel.id] = self._factory.decoder_for(channel.message_encoding, schema)
+                    if decoders[channel.id] is None:
+                        raise BagReadError(f"{self.path}: topic {channel.topic} has message encoding "
+                                           f"{channel.message_encoding!r}; readable encodings are cdr and ros1")
                 yield channel.topic, int(message.log_time), decoders[channel.id](message.data)
         except (WireFormatError, BagReadError):
             raise
@@ -174,8 +194,8 @@ class _FolderBackend:
     def topics(self) -> list[TopicInfo]:
         return self._meta.topics()
 
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
-        return (self._fast or self._meta).messages(topics)
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
+        return (self._fast or self._meta).messages(topics, raw)
 
     def close(self) -> None:
         self._meta.close()
@@ -205,16 +225,26 @@ def is_bag(path: Path) -> bool:
     return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix in (".mcap", ".db3", ".bag")
 
 
-def _compression_mode(folder: Path) -> str:
-    """The folder's rosbag2 compression mode ('' for none, 'FILE' or 'MESSAGE')."""
+def _metadata(folder: Path) -> dict:
     import yaml
 
     meta = yaml.safe_load((folder / "metadata.yaml").read_text()) or {}
-    return str((meta.get("rosbag2_bagfile_information") or {}).get("compression_mode") or "")
+    return meta.get("rosbag2_bagfile_information") or {}
+
+
+def _compression_mode(folder: Path) -> str:
+    """The folder's rosbag2 compression mode ('' for none, 'FILE' or 'MESSAGE')."""
+    return str(_metadata(folder).get("compression_mode") or "")
 
 
 def _storage_files(folder: Path) -> list[Path]:
-    """Storage files of a bag folder in split order (bag_2 before bag_10)."""
+    """Storage files of a bag folder in split order: those metadata.yaml lists that exist, else every .mcap and
+    .db3 file in the folder (bag_2 before bag_10)."""
+    listed = [folder / f for f in _metadata(folder).get("relative_file_paths") or []]
+    listed = [p for p in listed if p.suffix in STORAGE_SUFFIXES and p.exists()]
+    if listed:
+        return listed
+
     def key(p: Path) -> tuple:
         stem, _, num = p.stem.rpartition("_")
         return (stem, int(num)) if num.isdigit() else (p.stem, -1)
@@ -291,15 +321,17 @@ class Bag:
         what = "no" if not clouds else f"{len(clouds)}"
         raise BagReadError(f"{self.path}: {what} PointCloud2 topics; choose one with --topic. Topics: {listing}")
 
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
         """(topic, log time ns, message) in log-time order, checked against the declared counts.
+
+        ``raw=True`` yields the serialized bytes instead (for counting, or for types without definitions).
 
         A bag folder that yields nothing for topics it declares messages for is read again through its storage
         files; a read that ends with fewer messages than declared raises :class:`BagReadError`.
         """
         declared = {t.topic: t.count for t in self._topics if t.topic in topics}
         read = dict.fromkeys(declared, 0)
-        source = self._backend.messages(topics)
+        source = self._backend.messages(topics, raw)
         first = _next_or_error(source, self.path)
         if first is None and sum(declared.values()) > 0 and self.path.is_dir() and not self._fallback_files:
             files = _storage_files(self.path)
@@ -310,7 +342,7 @@ class Bag:
                 raise BagReadError(f"{self.path}: metadata.yaml declares {sum(declared.values())} messages on "
                                    f"{topics} but the folder yields none and holds no storage files")
             fallback = _MultiFileBackend(files)
-            source = fallback.messages(topics)
+            source = fallback.messages(topics, raw)
             first = _next_or_error(source, self.path)
         try:
             if first is not None:
@@ -374,9 +406,9 @@ class _MultiFileBackend:
                 merged[t.topic] = TopicInfo(t.topic, t.msgtype, t.count + (old.count if old else 0))
         return list(merged.values())
 
-    def messages(self, topics: list[str]) -> Iterator[tuple[str, int, Any]]:
+    def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
         for b in self._backends:
-            yield from b.messages(topics)
+            yield from b.messages(topics, raw)
 
     def close(self) -> None:
         for b in self._backends:

@@ -24,12 +24,12 @@ def is_point_file(path: Path) -> bool:
 
 def read_bin(path: Path, channels: tuple[str, ...]) -> np.ndarray:
     """(N, len(channels)) float32 from a flat little-endian float32 file."""
-    raw = np.fromfile(path, dtype="<f4")
     c = len(channels)
-    if raw.size % c:
-        raise PointFileError(f"{path}: {raw.size * 4} bytes is not a whole number of {c}-float32 points "
+    size = path.stat().st_size
+    if size % (4 * c):
+        raise PointFileError(f"{path}: {size} bytes is not a whole number of {c}-float32 points "
                              f"({', '.join(channels)})")
-    return np.ascontiguousarray(raw.reshape(-1, c), dtype=np.float32)
+    return np.fromfile(path, dtype="<f4").reshape(-1, c).astype(np.float32, copy=False)
 
 
 def read_pcd(path: Path) -> tuple[np.ndarray, tuple[str, ...], tuple[int, int] | None]:
