@@ -30,6 +30,9 @@ DATATYPES: dict[int, np.dtype] = {
 DATATYPE_NAMES = {1: "int8", 2: "uint8", 3: "int16", 4: "uint16", 5: "int32", 6: "uint32", 7: "float32", 8: "float64"}
 _DATATYPE_OF_KIND = {(np.dtype(t).kind, np.dtype(t).itemsize): code for code, t in DATATYPES.items()}
 
+#: Points per tile of the decode loop (8192 x a 24-byte point stays in a 2nd-level cache).
+TILE_POINTS = 8192
+
 #: Upper bound on points in one message; beyond it a cloud is treated as corrupt, not as data.
 MAX_POINTS = 50_000_000
 
@@ -182,18 +185,38 @@ def decode(msg: Any, fields: Sequence[str] | None = None, *, organized: bool = F
     """
     view, buf = _views(msg)
     cols = _columns(view.dtype, fields)
+    channels = tuple(c for c, _, _ in cols)
     height, width = view.shape
     out = np.empty((height, width, len(cols)), dtype=np.float32)
-    for start, stop, block in (_column_blocks(view, buf, cols) if out.size else ()):
-        out[..., start:stop] = block  # numpy converts byte order and type while copying into native float32
-    channels = tuple(c for c, _, _ in cols)
+    blocks = list(_column_blocks(view, buf, cols)) if out.size else []
+    xyz = [channels.index(a) for a in ("x", "y", "z")] if all(a in channels for a in "xyz") else None
+    keep = np.empty((height, width), dtype=bool) if xyz and not organized else None
+    # Work through cache-sized tiles of points, every block and the validity test per tile: each block reads
+    # the whole record, so one pass per block over a multi-MB buffer would fetch it from memory each time.
+    tile_w = min(width, TILE_POINTS) or 1
+    tile_h = max(1, TILE_POINTS // tile_w)
+    for h0 in range(0, height, tile_h):
+        for w0 in range(0, width, tile_w):
+            tile = (slice(h0, h0 + tile_h), slice(w0, w0 + tile_w))
+            for start, stop, block in blocks:
+                out[tile + (slice(start, stop),)] = block[tile]  # converts type and byte order while copying
+            if keep is not None:
+                keep[tile] = _valid_xyz(out[tile], xyz, drop_zeros)
     if organized:
         return DecodedCloud(out, channels, height, width)
     out = out.reshape(height * width, len(cols))
-    keep = _valid_xyz(out, channels, drop_zeros)
-    if keep is not None:
-        out = np.compress(keep, out, axis=0)  # several times faster than boolean indexing here
+    if keep is not None and not keep.all():
+        out = np.compress(keep.reshape(-1), out, axis=0)  # several times faster than boolean indexing here
     return DecodedCloud(out, channels, height, width)
+
+
+def _valid_xyz(points: np.ndarray, xyz: list[int], drop_zeros: bool) -> np.ndarray:
+    """Boolean mask over (..., C) float32 ``points``: x, y, z finite (and, optionally, not all zero)."""
+    x, y, z = (points[..., i] for i in xyz)
+    keep = np.isfinite(x + y + z)  # non-finite iff any of x, y, z is (inf - inf is nan)
+    if drop_zeros:
+        keep &= (x != 0) | (y != 0) | (z != 0)
+    return keep
 
 
 def _column_blocks(view: np.ndarray, buf: np.ndarray, cols: list[tuple[str, str, int | None]]):
@@ -218,25 +241,6 @@ def _column_blocks(view: np.ndarray, buf: np.ndarray, cols: list[tuple[str, str,
                            strides=(view.strides[0], view.strides[1], base.itemsize))
         yield j, j + k, block
         j += k
-
-
-def _valid_xyz(points: np.ndarray, channels: tuple[str, ...], drop_zeros: bool) -> np.ndarray | None:
-    """Boolean mask over (N, C) float32 ``points`` of finite (optionally non-zero) x, y, z; ``None`` if all kept."""
-    if not all(a in channels for a in ("x", "y", "z")):
-        return None
-    x, y, z = (points[:, channels.index(a)] for a in ("x", "y", "z"))
-    keep = np.isfinite(x + y + z)  # non-finite iff any of x, y, z is (inf - inf is nan)
-    if drop_zeros:
-        keep &= (x != 0) | (y != 0) | (z != 0)
-    return None if keep.all() else keep
-
-
-def xyz_channels(channels: Sequence[str]) -> tuple[int, int, int]:
-    """Column indices of x, y and z, or a clear error."""
-    try:
-        return channels.index("x"), channels.index("y"), channels.index("z")
-    except ValueError:
-        raise PointCloudLayoutError(f"cloud has no x, y, z fields; fields are {list(channels)}") from None
 
 
 def fields_from_dtype(dtype: np.dtype) -> list[PointField]:

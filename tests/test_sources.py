@@ -256,3 +256,38 @@ def test_nuscenes_pcd_bin_has_five_channels(tmp_path):
     (f,) = iter_frames([tmp_path / "n.pcd.bin"])
     assert f.channels == ("x", "y", "z", "intensity", "ring")
     np.testing.assert_array_equal(f.points, pts)
+
+
+def test_compressed_mcap_chunks_read_like_the_zero_copy_path(tmp_path, sim_bag):
+    """The zero-copy reader serves uncompressed chunks; lz4 and zstd chunks go through the mcap library."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from occmae_core.sources.mcap_index import IndexedMcap
+
+    src = next(sim_bag.glob("*.mcap"))
+    with open(src, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert IndexedMcap(src, summary).usable
+    ref = list(iter_frames([src], with_poses=True))
+    for comp in (CompressionType.LZ4, CompressionType.ZSTD):
+        dst = tmp_path / f"{comp.name.lower()}.mcap"
+        with open(src, "rb") as f, open(dst, "wb") as g:
+            reader = make_reader(f)
+            writer = Writer(g, compression=comp)
+            writer.start(profile="ros2", library="occmae-test")
+            ids = {}
+            for schema, channel, message in reader.iter_messages():
+                if channel.id not in ids:
+                    sid = writer.register_schema(schema.name, schema.encoding, schema.data)
+                    ids[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, sid)
+                writer.add_message(ids[channel.id], message.log_time, message.data, message.publish_time)
+            writer.finish()
+        with open(dst, "rb") as g:
+            assert not IndexedMcap(dst, make_reader(g).get_summary()).usable
+        got = list(iter_frames([dst], with_poses=True))
+        assert len(got) == len(ref) == 5
+        for a, b in zip(ref, got):
+            np.testing.assert_array_equal(a.points, b.points)
+            np.testing.assert_allclose(a.pose, b.pose)
+            assert (a.stamp_ns, a.log_time_ns, a.frame_id) == (b.stamp_ns, b.log_time_ns, b.frame_id)

@@ -15,7 +15,7 @@ from typing import Any, Iterator, Protocol, Sequence
 
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
 from occmae_core.sources.frame import Frame, FrameOrigin
-from occmae_core.sources.prefetch import prefetch
+from occmae_core.sources.mcap_index import IndexedMcap
 from occmae_core.sources.wire import WireFormatError, parse_cdr_pointcloud2, parse_ros1_pointcloud2
 
 log = logging.getLogger(__name__)
@@ -156,22 +156,38 @@ class _McapBackend:
                                          counts.get(cid, 0) + (old.count if old else 0))
         return list(merged.values())
 
+    def _raw_messages(self, topics: list[str]) -> Iterator[tuple[Any, int, Any]]:
+        """(channel, log time, payload): zero-copy views for indexed uncompressed files, else the library's."""
+        channels = self._summary.channels
+        indexed = IndexedMcap(self.path, self._summary)
+        try:
+            if indexed.usable:
+                ids = {cid for cid, ch in channels.items() if ch.topic in topics}
+                for cid, log_time, data in indexed.messages(ids):
+                    yield channels[cid], log_time, data
+                return
+        finally:
+            indexed.close()
+        for _, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+            yield channel, message.log_time, message.data
+
     def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
         decoders: dict[int, Any] = {}
         try:
-            for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
+            for channel, log_time, data in self._raw_messages(topics):
                 if raw:
-                    yield channel.topic, int(message.log_time), message.data
+                    yield channel.topic, int(log_time), data
                     continue
                 if self._msgtype(channel.schema_id) in POINTCLOUD2_TYPES:
-                    yield channel.topic, int(message.log_time), self._cloud_parser(message.data)
+                    yield channel.topic, int(log_time), self._cloud_parser(data)
                     continue
                 if channel.id not in decoders:
+                    schema = self._summary.schemas.get(channel.schema_id)
                     decoders[channel.id] = self._factory.decoder_for(channel.message_encoding, schema)
                     if decoders[channel.id] is None:
                         raise BagReadError(f"{self.path}: topic {channel.topic} has message encoding "
                                            f"{channel.message_encoding!r}; readable encodings are cdr and ros1")
-                yield channel.topic, int(message.log_time), decoders[channel.id](message.data)
+                yield channel.topic, int(log_time), decoders[channel.id](bytes(data))
         except (WireFormatError, BagReadError):
             raise
         except Exception as exc:  # truncated chunks and bad records surface as assorted mcap exceptions
@@ -182,25 +198,32 @@ class _McapBackend:
 
 
 class _FolderBackend:
-    """A rosbag2 folder: topics and declared counts from its metadata (rosbags), messages from its MCAP files
-    through the faster mcap path when every storage file is plain MCAP, else from rosbags."""
+    """A rosbag2 folder. When every storage file is plain MCAP, topics and declared counts come from
+    metadata.yaml and messages from the files through :class:`_McapBackend`; otherwise rosbags reads it all."""
 
     def __init__(self, folder: Path):
-        self._meta = _RosbagsBackend([folder])
-        files = _storage_files(folder)
-        plain = not _compression_mode(folder) and files and all(f.suffix == ".mcap" for f in files)
-        self._fast = _MultiFileBackend(files) if plain else None
+        meta = _metadata(folder)
+        files = _storage_files(folder, meta)
+        self._fast = None
+        self._rosbags = None
+        if not meta.get("compression_mode") and files and all(f.suffix == ".mcap" for f in files):
+            self._fast = _MultiFileBackend(files)
+            self._topics = [TopicInfo(t["topic_metadata"]["name"], t["topic_metadata"]["type"], int(t["message_count"]))
+                            for t in meta.get("topics_with_message_count") or []]
+        else:
+            self._rosbags = _RosbagsBackend([folder])
+            self._topics = self._rosbags.topics()
 
     def topics(self) -> list[TopicInfo]:
-        return self._meta.topics()
+        return list(self._topics)
 
     def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
-        return (self._fast or self._meta).messages(topics, raw)
+        return (self._fast or self._rosbags).messages(topics, raw)
 
     def close(self) -> None:
-        self._meta.close()
-        if self._fast:
-            self._fast.close()
+        for b in (self._fast, self._rosbags):
+            if b is not None:
+                b.close()
 
 
 def _ros2_type_name(name: str) -> str:
@@ -226,21 +249,23 @@ def is_bag(path: Path) -> bool:
 
 
 def _metadata(folder: Path) -> dict:
+    """The ``rosbag2_bagfile_information`` mapping of a folder's metadata.yaml."""
     import yaml
 
-    meta = yaml.safe_load((folder / "metadata.yaml").read_text()) or {}
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # the C loader is five times faster
+    path = folder / "metadata.yaml"
+    try:
+        meta = yaml.load(path.read_text(), Loader=loader) or {}
+    except yaml.YAMLError as exc:
+        raise BagReadError(f"{path}: not valid YAML ({exc})") from exc
     return meta.get("rosbag2_bagfile_information") or {}
 
 
-def _compression_mode(folder: Path) -> str:
-    """The folder's rosbag2 compression mode ('' for none, 'FILE' or 'MESSAGE')."""
-    return str(_metadata(folder).get("compression_mode") or "")
-
-
-def _storage_files(folder: Path) -> list[Path]:
+def _storage_files(folder: Path, meta: dict | None = None) -> list[Path]:
     """Storage files of a bag folder in split order: those metadata.yaml lists that exist, else every .mcap and
     .db3 file in the folder (bag_2 before bag_10)."""
-    listed = [folder / f for f in _metadata(folder).get("relative_file_paths") or []]
+    meta = _metadata(folder) if meta is None else meta
+    listed = [folder / f for f in meta.get("relative_file_paths") or []]
     listed = [p for p in listed if p.suffix in STORAGE_SUFFIXES and p.exists()]
     if listed:
         return listed
@@ -373,7 +398,7 @@ class Bag:
         Raises :class:`BagReadError` naming file, topic and index for a message that does not decode.
         """
         info = self.pointcloud_topic(topic)
-        for index, (_, log_time, msg) in enumerate(prefetch(self.messages([info.topic]))):
+        for index, (_, log_time, msg) in enumerate(self.messages([info.topic])):
             try:
                 frame = frame_from_message(msg, log_time, FrameOrigin(str(self.path), info.topic, index),
                                            fields=fields, drop_zeros=drop_zeros)
