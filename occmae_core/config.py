@@ -1,0 +1,251 @@
+"""One typed configuration tree (dataclasses) with named presets, YAML in and out.
+
+Every checkpoint stores ``OccMAEConfig.to_dict()``, so a checkpoint fully describes how to run it. Distances are
+metres, angles radians, times seconds unless a name says otherwise.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message names the field and what would fit."""
+
+
+@dataclass
+class VoxelConfig:
+    """Voxel grid in the sensor frame (OpenPCDet semantics).
+
+    point_cloud_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres.
+    voxel_size: (vx, vy, vz) metres.
+    """
+
+    point_cloud_range: tuple[float, float, float, float, float, float] = (0.0, -40.0, -3.0, 70.4, 40.0, 1.0)
+    voxel_size: tuple[float, float, float] = (0.05, 0.05, 0.1)
+    max_points_per_voxel: int = 5
+    max_voxels_train: int = 16000
+    max_voxels_test: int = 40000
+
+    @property
+    def grid_size(self) -> tuple[int, int, int]:
+        """(nx, ny, nz) = round((max - min) / voxel), x, y, z order."""
+        r, v = self.point_cloud_range, self.voxel_size
+        return tuple(int(round((r[i + 3] - r[i]) / v[i])) for i in range(3))  # type: ignore[return-value]
+
+    @property
+    def sparse_shape(self) -> tuple[int, int, int]:
+        """Encoder input shape (nz + 1, ny, nx), as OpenPCDet's VoxelBackBone8x builds it."""
+        nx, ny, nz = self.grid_size
+        return nz + 1, ny, nx
+
+
+@dataclass
+class PointFeatureConfig:
+    """Per-point input features: x, y, z, then ``extra`` channels of the source (e.g. intensity).
+
+    intensity_scale: a factor, or "auto" (1 if the observed maximum is at most 1, else 1/255).
+    """
+
+    extra: tuple[str, ...] = ("intensity",)
+    intensity_scale: float | str = "auto"
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return ("x", "y", "z") + tuple(self.extra)
+
+    @property
+    def num_features(self) -> int:
+        return len(self.channels)
+
+
+@dataclass
+class MaskingConfig:
+    """Range-aware masking: band edges in metres of horizontal distance from the sensor, a ratio per band."""
+
+    band_edges: tuple[float, ...] = (30.0, 50.0)
+    ratios: tuple[float, ...] = (0.9, 0.7, 0.5)
+
+
+@dataclass
+class DecoderConfig:
+    """kind: "dense" (the paper's three transposed 3D convolutions)."""
+
+    kind: str = "dense"
+
+
+@dataclass
+class LossConfig:
+    """Binary focal loss on occupancy logits.
+
+    supervise: which voxels enter the loss:
+        "all": every voxel of the grid (the paper);
+        "masked_and_free": every voxel except the visible (input) ones;
+        "masked": masked voxels and the free voxels within one voxel of them.
+    """
+
+    alpha: float = 0.25
+    gamma: float = 2.0
+    supervise: str = "all"
+
+
+@dataclass
+class TrainConfig:
+    """Reference optimiser settings (Adam one-cycle) and loop defaults."""
+
+    lr: float = 0.003
+    weight_decay: float = 0.01
+    grad_clip: float = 10.0
+    epochs: int = 3
+    batch_size: int = 4
+    threshold: float = 0.5
+
+
+@dataclass
+class OccMAEConfig:
+    """The whole configuration. ``name`` is the preset it came from."""
+
+    name: str = "kitti"
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    features: PointFeatureConfig = field(default_factory=PointFeatureConfig)
+    masking: MaskingConfig = field(default_factory=MaskingConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    # ------------------------------------------------------------ validation
+    def validate(self) -> "OccMAEConfig":
+        """Raise :class:`ConfigError` for values that cannot work; return self."""
+        r, v = self.voxel.point_cloud_range, self.voxel.voxel_size
+        if len(r) != 6 or len(v) != 3:
+            raise ConfigError(f"voxel.point_cloud_range needs 6 numbers and voxel.voxel_size 3; got {r} and {v}")
+        for i, axis in enumerate("xyz"):
+            if not r[i + 3] > r[i]:
+                raise ConfigError(f"voxel.point_cloud_range: {axis}_max {r[i + 3]} must exceed {axis}_min {r[i]}")
+            if v[i] <= 0:
+                raise ConfigError(f"voxel.voxel_size {axis} is {v[i]}; it must be positive")
+        m = self.masking
+        if len(m.ratios) != len(m.band_edges) + 1:
+            raise ConfigError(f"masking.ratios has {len(m.ratios)} values for {len(m.band_edges) + 1} bands "
+                              f"(edges {list(m.band_edges)})")
+        if any(b <= a for a, b in zip(m.band_edges, m.band_edges[1:])):
+            raise ConfigError(f"masking.band_edges {list(m.band_edges)} must increase")
+        if any(not 0.0 <= x < 1.0 for x in m.ratios):
+            raise ConfigError(f"masking.ratios {list(m.ratios)} must lie in [0, 1)")
+        if not 0.0 <= self.loss.alpha <= 1.0:
+            raise ConfigError(f"loss.alpha {self.loss.alpha} must lie in [0, 1] (the paper's printed alpha = 2 "
+                              "is alpha and gamma swapped: use alpha 0.25, gamma 2)")
+        if self.loss.supervise not in ("all", "masked_and_free", "masked"):
+            raise ConfigError(f"loss.supervise {self.loss.supervise!r}; choose all, masked_and_free or masked")
+        if self.decoder.kind != "dense":
+            raise ConfigError(f"decoder.kind {self.decoder.kind!r}; the available decoder is 'dense'")
+        self._check_dense_decoder()
+        return self
+
+    def _check_dense_decoder(self) -> None:
+        nx, ny, nz = self.voxel.grid_size
+        vz = self.voxel.voxel_size[2]
+        zr = self.voxel.point_cloud_range[5] - self.voxel.point_cloud_range[2]
+        if nz != 40:
+            raise ConfigError(f"the dense decoder needs a grid 40 voxels high (41 with the encoder's extra layer); "
+                              f"z range {zr:g} m / voxel z {vz:g} m gives {nz}: use voxel z {zr / 40:g} m or a z "
+                              f"range of {40 * vz:g} m")
+        for axis, n, i in (("x", nx, 0), ("y", ny, 1)):
+            if n % 8:
+                lo, hi = 8 * (n // 8), 8 * (n // 8 + 1)
+                vs = self.voxel.voxel_size[i]
+                raise ConfigError(f"the dense decoder needs the {axis} grid divisible by 8; {n} voxels is not: "
+                                  f"use a {axis} range of {lo * vs:g} m or {hi * vs:g} m at {vs:g} m voxels")
+
+    # ------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of lists, numbers and strings (YAML- and torch.load(weights_only)-safe)."""
+        def plain(x: Any) -> Any:
+            if isinstance(x, tuple):
+                return [plain(v) for v in x]
+            if isinstance(x, dict):
+                return {k: plain(v) for k, v in x.items()}
+            return x
+        return plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "OccMAEConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are errors that name them."""
+        return _build(cls, data, "").validate()
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "OccMAEConfig":
+        """Read a YAML file written by :meth:`to_yaml` (or a partial one: missing keys take defaults)."""
+        try:
+            data = yaml.safe_load(Path(path).read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
+        return cls.from_dict(data)
+
+    def merged(self, overrides: dict[str, Any]) -> "OccMAEConfig":
+        """A copy with ``overrides`` (a nested dict, as in a --config YAML) applied on top."""
+        base = self.to_dict()
+        _deep_update(base, overrides, "")
+        return OccMAEConfig.from_dict(base)
+
+
+def _deep_update(base: dict, new: dict, where: str) -> None:
+    for k, v in new.items():
+        if k not in base:
+            raise ConfigError(f"unknown configuration key {where + k!r}; known: {sorted(base)}")
+        if isinstance(v, dict) and isinstance(base[k], dict):
+            _deep_update(base[k], v, f"{where}{k}.")
+        else:
+            base[k] = v
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(fields)
+    if unknown:
+        raise ConfigError(f"unknown configuration key {where + sorted(unknown)[0]!r}; known: {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        f = fields[name]
+        sub = f.default_factory if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
+        if dataclasses.is_dataclass(sub):
+            kwargs[name] = _build(sub, value or {}, f"{where}{name}.")
+        elif isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+# ---------------------------------------------------------------------- presets
+def _preset(name: str, pcr, vs, mppv, max_train, max_test, extra) -> OccMAEConfig:
+    return OccMAEConfig(name=name, voxel=VoxelConfig(tuple(pcr), tuple(vs), mppv, max_train, max_test),
+                        features=PointFeatureConfig(tuple(extra)))
+
+
+PRESETS: dict[str, OccMAEConfig] = {
+    # the reference configs of OpenPCDet / Occupancy-MAE
+    "kitti": _preset("kitti", (0, -40, -3, 70.4, 40, 1), (0.05, 0.05, 0.1), 5, 16000, 40000, ["intensity"]),
+    "waymo": _preset("waymo", (-75.2, -75.2, -2, 75.2, 75.2, 4), (0.1, 0.1, 0.15), 5, 150000, 150000,
+                     ["intensity", "elongation"]),
+    "nuscenes": _preset("nuscenes", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.1, 0.1, 0.2), 10, 60000, 60000,
+                        ["intensity", "time_lag"]),
+    "once": _preset("once", (-75.2, -75.2, -5, 75.2, 75.2, 3), (0.1, 0.1, 0.2), 5, 60000, 60000, ["intensity"]),
+    # 360 degrees for online use: 0.4 m cells over +-51.2 m, 0.2 m high (see README for the measured trade-off)
+    "realtime": _preset("realtime", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.4, 0.4, 0.2), 5, 30000, 30000,
+                        ["intensity"]),
+}
+
+
+def preset(name: str) -> OccMAEConfig:
+    """A fresh copy of preset ``name``."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; presets are {sorted(PRESETS)}")
+    return OccMAEConfig.from_dict(PRESETS[name].to_dict())

@@ -1,0 +1,1 @@
+"""The Occupancy-MAE model: encoder, decoders, losses, and the whole model."""

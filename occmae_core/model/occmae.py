@@ -1,0 +1,153 @@
+"""Occupancy-MAE: mask occupied voxels by range, encode the visible ones with SECOND's sparse backbone, decode
+the occupancy of the whole grid, and score it with a focal loss.
+
+    voxels  = voxelize(points)                  # OpenPCDet semantics, capped for the encoder
+    masked  = range_aware_mask(voxels)          # 90 / 70 / 50 % of the voxels within 30 / 50 / beyond 50 m
+    encoded = encoder(voxels[~masked])          # VoxelBackBone8x, stride 8
+    logits  = decoder(encoded)                  # [B, 41, ny, nx]
+    target  = occupancy(points)                 # every occupied voxel, no cap
+    loss    = focal_loss(logits, target)
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import spconv.pytorch as spconv
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from occmae_core.config import OccMAEConfig
+from occmae_core.masking import range_aware_mask
+from occmae_core.model.decoders import DECODERS
+from occmae_core.model.encoder import VoxelBackBone8x
+from occmae_core.model.losses import focal_loss
+from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
+
+
+@dataclass
+class TrainOutput:
+    """loss: scalar; logits: [B, 41, ny, nx]; target, visible, masked: bool grids of the same shape (masked =
+    occupied voxels the encoder did not see); metrics: floats for logging."""
+
+    loss: torch.Tensor
+    logits: torch.Tensor
+    target: torch.Tensor
+    visible: torch.Tensor
+    masked: torch.Tensor
+    metrics: dict[str, float]
+
+
+@dataclass
+class Prediction:
+    """probabilities: [B, 41, ny, nx] occupancy; encoded: the stride-8 sparse tensor (128 channels);
+    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input."""
+
+    probabilities: torch.Tensor
+    encoded: spconv.SparseConvTensor
+    multi_scale: dict[str, spconv.SparseConvTensor]
+    voxels: Voxels
+
+
+class OccupancyMAE(nn.Module):
+    """The whole model for one configuration (see :class:`~occmae_core.config.OccMAEConfig`)."""
+
+    def __init__(self, config: OccMAEConfig):
+        super().__init__()
+        self.config = config.validate()
+        self.encoder = VoxelBackBone8x(config.features.num_features, config.voxel.sparse_shape)
+        self.decoder = DECODERS[config.decoder.kind](self.encoder.num_point_features)
+        self._voxelizers: dict[torch.device, Voxelizer] = {}
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def voxelizer(self) -> Voxelizer:
+        dev = self.device
+        if dev not in self._voxelizers:
+            self._voxelizers[dev] = Voxelizer(self.config.voxel, self.config.features.num_features, dev)
+        return self._voxelizers[dev]
+
+    # ------------------------------------------------------------------ the steps
+    def grid_shape(self, batch_size: int) -> tuple[int, int, int, int]:
+        """[B, nz + 1, ny, nx], the decoder's output shape."""
+        return (batch_size, *self.config.voxel.sparse_shape)
+
+    def dense(self, coords: torch.Tensor, batch_size: int) -> torch.Tensor:
+        """Bool grid [B, 41, ny, nx] with True at (M, 4) (b, z, y, x) ``coords``."""
+        grid = torch.zeros(self.grid_shape(batch_size), dtype=torch.bool, device=self.device)
+        c = coords.long().to(self.device)
+        grid[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] = True
+        return grid
+
+    def occupancy(self, points: list[torch.Tensor]) -> torch.Tensor:
+        """Target: every voxel with at least one point, uncapped, as a bool grid [B, 41, ny, nx]."""
+        coords = [F.pad(occupied_coords(p.to(self.device), self.config.voxel), (1, 0), value=b)
+                  for b, p in enumerate(points)]
+        return self.dense(torch.cat(coords), len(points))
+
+    def encode(self, voxels: Voxels) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
+        return self.encoder(voxels.features, voxels.coords, voxels.batch_size)
+
+    def supervision(self, visible: torch.Tensor, masked: torch.Tensor) -> torch.Tensor | None:
+        """Weight grid of the voxels that enter the loss (None: all), by ``config.loss.supervise``."""
+        mode = self.config.loss.supervise
+        if mode == "all":
+            return None
+        if mode == "masked_and_free":
+            return (~visible).float()
+        near = F.max_pool3d(masked.float().unsqueeze(1), 3, stride=1, padding=1).squeeze(1) > 0
+        return (near & ~visible).float()
+
+    # ------------------------------------------------------------------ training and inference
+    def forward(self, points: list[torch.Tensor], generator: torch.Generator | None = None) -> TrainOutput:
+        """Training step on a batch of (N_i, C) clouds: voxelize, mask, encode, decode, loss, metrics."""
+        points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
+        self._check_features(points)
+        voxels = self.voxelizer()(points, training=True, generator=generator)
+        hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator)
+        seen = voxels.select(~hidden)
+        encoded, _ = self.encode(seen)
+        logits = self.decoder(encoded)
+        target = self.occupancy(points)
+        visible = self.dense(seen.coords, len(points))
+        masked = target & ~visible
+        weight = self.supervision(visible, masked)
+        lc = self.config.loss
+        loss = focal_loss(logits, target, lc.alpha, lc.gamma, weight)
+        return TrainOutput(loss, logits, target, visible, masked, self._metrics(loss, logits, masked, visible))
+
+    def _metrics(self, loss: torch.Tensor, logits: torch.Tensor, masked: torch.Tensor, visible: torch.Tensor
+                 ) -> dict[str, float]:
+        with torch.no_grad():
+            thr = float(torch.logit(torch.tensor(self.config.train.threshold)))
+            pred = (logits > thr) & ~visible
+            tp = (pred & masked).sum().item()
+            return {"loss": float(loss.detach()), "masked_voxels": float(masked.sum().item()),
+                    "masked_recall": tp / max(masked.sum().item(), 1),
+                    "masked_precision": tp / max(pred.sum().item(), 1)}
+
+    @torch.no_grad()
+    def predict(self, points: list[torch.Tensor], mask_ratios: tuple[float, ...] | None = None,
+                generator: torch.Generator | None = None) -> Prediction:
+        """Inference: occupancy probabilities and backbone features.
+
+        ``mask_ratios`` None or all zeros encodes every voxel (online use); the paper's ratios reproduce the
+        pretraining task for evaluation.
+        """
+        points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
+        self._check_features(points)
+        voxels = self.voxelizer()(points, training=False)
+        if mask_ratios is not None and any(mask_ratios):
+            hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator, mask_ratios)
+            voxels = voxels.select(~hidden)
+        encoded, multi = self.encode(voxels)
+        return Prediction(torch.sigmoid(self.decoder(encoded)), encoded, multi, voxels)
+
+    def _check_features(self, points: list[torch.Tensor]) -> None:
+        want = self.config.features.channels
+        for b, p in enumerate(points):
+            if p.ndim != 2 or p.shape[1] != len(want):
+                raise ValueError(f"the model expects {len(want)} point features ({', '.join(want)}); sample {b} "
+                                 f"has shape {tuple(p.shape)}")

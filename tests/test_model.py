@@ -1,0 +1,217 @@
+"""The Occupancy-MAE model: configuration, voxelizer, masking, encoder, decoder, focal loss, gradients."""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from occmae_core.config import PRESETS, ConfigError, OccMAEConfig, preset
+from occmae_core.masking import band_index, horizontal_range, range_aware_mask
+from occmae_core.model.encoder import VoxelBackBone8x
+from occmae_core.model.losses import focal_loss
+from occmae_core.voxelize import Voxelizer, occupied_coords, voxel_centers
+
+
+def kitti_scans(realdata, n=None):
+    files = sorted((realdata / "kitti_object").glob("*.bin")) + sorted((realdata / "kitti_sequence").glob("*.bin"))
+    return [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in files[:n]]
+
+
+# ------------------------------------------------------------------ configuration
+def test_presets_validate_and_round_trip_through_yaml(tmp_path):
+    for name in PRESETS:
+        cfg = preset(name)
+        assert cfg.voxel.grid_size[2] == 40 and cfg.voxel.sparse_shape[0] == 41
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(cfg.to_yaml())
+        assert OccMAEConfig.from_yaml(path) == cfg
+    assert preset("kitti").voxel.grid_size == (1408, 1600, 40)
+    assert preset("waymo").features.channels == ("x", "y", "z", "intensity", "elongation")
+    assert preset("kitti").loss.alpha == 0.25 and preset("kitti").loss.gamma == 2.0
+    assert preset("kitti").masking.ratios == (0.9, 0.7, 0.5)
+
+
+def test_config_errors_name_the_dimension_and_a_fit():
+    cfg = preset("kitti")
+    with pytest.raises(ConfigError, match=r"40 voxels high .* gives 20: use voxel z 0.1 m or a z range of 8 m"):
+        cfg.merged({"voxel": {"voxel_size": [0.05, 0.05, 0.2]}})
+    with pytest.raises(ConfigError, match=r"x grid divisible by 8; 1410 voxels is not: use a x range of 70.4 m or 70.8 m"):
+        cfg.merged({"voxel": {"point_cloud_range": [0, -40, -3, 70.5, 40, 1]}})
+    with pytest.raises(ConfigError, match="unknown configuration key 'voxel.size'"):
+        cfg.merged({"voxel": {"size": 1}})
+    with pytest.raises(ConfigError, match="alpha and gamma swapped"):
+        cfg.merged({"loss": {"alpha": 2.0, "gamma": 0.25}})
+    with pytest.raises(ConfigError, match="unknown preset 'kity'"):
+        preset("kity")
+
+
+# ------------------------------------------------------------------ voxelizer
+def reference_voxels(points: np.ndarray, vc, cap: int):
+    """Obviously correct OpenPCDet voxelization: float32 index, first-come voxels and points, mean."""
+    lo = np.array(vc.point_cloud_range[:3], np.float32)
+    vs = np.array(vc.voxel_size, np.float32)
+    grid = np.array(vc.grid_size)
+    voxels: dict[tuple[int, int, int], list[np.ndarray]] = {}
+    for p in points:
+        i = np.floor((p[:3] - lo) / vs).astype(int)
+        if np.any(i < 0) or np.any(i >= grid):
+            continue
+        key = (int(i[2]), int(i[1]), int(i[0]))
+        if key not in voxels:
+            if len(voxels) == cap:
+                continue
+            voxels[key] = []
+        if len(voxels[key]) < vc.max_points_per_voxel:
+            voxels[key].append(p)
+    return voxels
+
+
+@pytest.mark.parametrize("name, cap", [("kitti", 200_000), ("kitti", 5000), ("realtime", 30000)])
+def test_voxelizer_equals_the_slow_reference_on_real_scans(realdata, name, cap):
+    vc = replace(preset(name).voxel, max_voxels_test=cap)
+    pts = kitti_scans(realdata, 1)[0]
+    out = Voxelizer(vc, 4)([pts], training=False)
+    ref = reference_voxels(pts, vc, cap)
+    keys = [tuple(int(v) for v in c) for c in out.coords[:, 1:].tolist()]
+    assert keys == list(ref)  # same voxels, same first-come order
+    assert out.coords.dtype == torch.int32 and torch.all(out.coords[:, 0] == 0)
+    want = np.stack([np.mean(ref[k], axis=0) for k in keys])
+    np.testing.assert_allclose(out.features.numpy(), want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(out.num_points.numpy(), [len(ref[k]) for k in keys])
+
+
+def test_occupancy_target_is_never_truncated_by_the_cap(realdata):
+    vc = replace(preset("kitti").voxel, max_voxels_test=5000, max_voxels_train=5000)
+    pts = kitti_scans(realdata, 1)[0]
+    capped = Voxelizer(vc, 4)([pts], training=True, generator=torch.Generator().manual_seed(0))
+    target = occupied_coords(pts, vc)
+    full = reference_voxels(pts, vc, 10 ** 9)
+    assert len(capped.coords) == 5000 and len(target) == len(full) > 40_000
+    assert {tuple(c) for c in target.tolist()} == set(full)
+
+
+def test_batches_prepend_the_sample_index(realdata):
+    a, b = kitti_scans(realdata, 2)
+    vc = preset("realtime").voxel
+    out = Voxelizer(vc, 4)([a, b], training=False)
+    n0 = len(Voxelizer(vc, 4)([a], training=False).coords)
+    assert out.batch_size == 2 and torch.all(out.coords[:n0, 0] == 0) and torch.all(out.coords[n0:, 0] == 1)
+
+
+# ------------------------------------------------------------------ masking
+def test_masking_bands_and_ratios_on_real_scans(realdata):
+    cfg = preset("realtime")
+    scans = kitti_scans(realdata, 4)
+    vox = Voxelizer(cfg.voxel, 4)(scans, training=False)
+    masked = range_aware_mask(vox.coords, cfg.voxel, cfg.masking, torch.Generator().manual_seed(0))
+    bands = band_index(horizontal_range(vox.coords, cfg.voxel), cfg.masking.band_edges)
+    for b in range(4):
+        for band, ratio in enumerate(cfg.masking.ratios):
+            sel = (vox.coords[:, 0] == b) & (bands == band)
+            if sel.sum() >= 50:
+                assert abs(masked[sel].float().mean().item() - ratio) <= 0.02
+    # independent per sample: the masked pattern of sample 0 is not sample 1's pattern shifted
+    again = range_aware_mask(vox.coords, cfg.voxel, cfg.masking, torch.Generator().manual_seed(0))
+    other = range_aware_mask(vox.coords, cfg.voxel, cfg.masking, torch.Generator().manual_seed(1))
+    assert torch.equal(masked, again) and not torch.equal(masked, other)
+    visible = vox.coords[~masked]
+    assert len(torch.unique(visible, dim=0)) == len(visible)  # no duplicates
+    assert len(visible) + int(masked.sum()) == len(vox.coords)  # nothing lost
+    assert not range_aware_mask(vox.coords, cfg.voxel, cfg.masking, ratios=(0.0, 0.0, 0.0)).any()
+
+
+def test_samples_are_masked_independently():
+    cfg = preset("realtime")
+    one = torch.tensor([[0, 10, 128, 140 + i] for i in range(60)], dtype=torch.int32)  # 5 to 29 m ahead
+    two = torch.cat([one, one.clone().index_fill_(1, torch.tensor([0]), 1)])
+    m = range_aware_mask(two, cfg.voxel, cfg.masking, torch.Generator().manual_seed(3))
+    assert m[:60].sum() == m[60:].sum() == 54
+    assert not torch.equal(m[:60], m[60:])
+
+
+def test_bands_are_metres_from_the_sensor_whatever_the_grid_origin():
+    for name in ("kitti", "realtime", "waymo"):
+        vc = preset(name).voxel
+        lo, vs = vc.point_cloud_range, vc.voxel_size
+        # the voxel whose centre lies 40 m ahead of the sensor, at the sensor's height
+        ix, iy, iz = (int((40.0 - lo[0]) / vs[0]), int((0.0 - lo[1]) / vs[1]), int((0.0 - lo[2]) / vs[2]))
+        c = torch.tensor([[0, iz, iy, ix]])
+        d = horizontal_range(c, vc)
+        assert abs(d.item() - 40.0) < vs[0]
+        assert band_index(d, (30.0, 50.0)).item() == 1
+        np.testing.assert_allclose(voxel_centers(c, vc)[0, 0].item(), 40.0, atol=vs[0])
+
+
+# ------------------------------------------------------------------ encoder and decoder
+def test_encoder_state_dict_matches_openpcdet():
+    enc = VoxelBackBone8x(4, preset("kitti").voxel.sparse_shape)
+    sd = enc.state_dict()
+    assert len(sd) == 72
+    assert sum(p.numel() for p in enc.parameters()) == 711_872
+    assert tuple(sd["conv_input.0.weight"].shape) == (16, 3, 3, 3, 4)
+    assert tuple(sd["conv_out.0.weight"].shape) == (128, 3, 1, 1, 64)
+    assert tuple(sd["conv4.0.0.weight"].shape) == (64, 3, 3, 3, 64)
+    expected = ["conv_input.0.weight"] + [f"conv_input.1.{s}" for s in
+                                          ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+    blocks = ["conv1.0"] + [f"conv{i}.{j}" for i in (2, 3, 4) for j in range(3)]
+    for b in blocks:
+        expected += [f"{b}.0.weight"] + [f"{b}.1.{s}" for s in
+                                         ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+    expected += ["conv_out.0.weight"] + [f"conv_out.1.{s}" for s in
+                                         ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")]
+    assert list(sd) == expected
+    bn = enc.conv2[0][1]
+    assert bn.eps == 1e-3 and bn.momentum == 0.01
+    assert enc.conv2[0][0].indice_key == "spconv2" and enc.conv2[1][0].indice_key == "subm2"
+    assert enc.conv_out[0].indice_key == "spconv_down2"
+
+
+def test_forward_shapes_and_every_encoder_parameter_gets_a_gradient(realdata):
+    from occmae_core.model.occmae import OccupancyMAE
+
+    torch.manual_seed(0)
+    model = OccupancyMAE(preset("realtime"))
+    pts = [torch.from_numpy(p) for p in kitti_scans(realdata, 2)]
+    out = model(pts, torch.Generator().manual_seed(0))
+    assert out.logits.shape == (2, 41, 256, 256)
+    assert out.target.sum() > out.visible.sum() > 0 and not (out.masked & out.visible).any()
+    out.loss.backward()
+    missing = [n for n, p in model.encoder.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+    assert missing == []
+    pred = model.eval().predict(pts[:1])
+    assert pred.probabilities.shape == (1, 41, 256, 256)
+    assert pred.encoded.spatial_shape == [2, 32, 32] and pred.encoded.features.shape[1] == 128
+    assert [pred.multi_scale[k].features.shape[1] for k in ("x_conv1", "x_conv2", "x_conv3", "x_conv4")] == \
+        [16, 32, 64, 64]
+    with pytest.raises(ValueError, match=r"expects 4 point features \(x, y, z, intensity\); sample 0 has shape"):
+        model.predict([torch.zeros(10, 5)])
+
+
+# ------------------------------------------------------------------ focal loss
+def test_focal_loss_equals_its_formula_by_hand():
+    logits = torch.tensor([2.0, -1.0, 0.5, -3.0])
+    targets = torch.tensor([1.0, 1.0, 0.0, 0.0])
+    alpha, gamma = 0.25, 2.0
+    total = 0.0
+    for x, y in zip(logits.tolist(), targets.tolist()):
+        p = 1 / (1 + math.exp(-x))
+        p_t = p if y else 1 - p
+        a_t = alpha if y else 1 - alpha
+        total += -a_t * (1 - p_t) ** gamma * math.log(p_t)
+    assert focal_loss(logits, targets, alpha, gamma).item() == pytest.approx(total / 2, rel=1e-6)
+
+
+def test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable():
+    torch.manual_seed(0)
+    logits = torch.randn(1000) * 5
+    targets = (torch.rand(1000) < 0.1).float()
+    w = torch.where(targets > 0, 0.25, 0.75)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets, weight=w, reduction="sum")
+    assert focal_loss(logits, targets, 0.25, 0.0).item() == pytest.approx(bce.item() / targets.sum().item(), rel=1e-5)
+    extreme = focal_loss(torch.tensor([80.0, -80.0, 80.0]), torch.tensor([1.0, 0.0, 0.0]))
+    assert torch.isfinite(extreme) and extreme.item() == pytest.approx(0.75 * 80.0, rel=1e-4)
+    weight = torch.tensor([1.0, 0.0, 0.0])
+    assert focal_loss(torch.tensor([80.0, -80.0, 80.0]), torch.tensor([1.0, 0.0, 0.0]), weight=weight).item() < 1e-6
