@@ -73,9 +73,11 @@ class MaskingConfig:
 
 @dataclass
 class DecoderConfig:
-    """kind: "dense" (the paper's three transposed 3D convolutions)."""
+    """kind: "dense" (the paper's three transposed 3D convolutions); prior_probability: initial occupancy
+    probability of every voxel (the last layer's bias, focal-loss style)."""
 
     kind: str = "dense"
+    prior_probability: float = 0.01
 
 
 @dataclass
@@ -141,6 +143,8 @@ class OccMAEConfig:
                               "is alpha and gamma swapped: use alpha 0.25, gamma 2)")
         if self.loss.supervise not in ("all", "masked_and_free", "masked"):
             raise ConfigError(f"loss.supervise {self.loss.supervise!r}; choose all, masked_and_free or masked")
+        if not 0.0 < self.decoder.prior_probability < 1.0:
+            raise ConfigError(f"decoder.prior_probability {self.decoder.prior_probability} must lie in (0, 1)")
         if self.decoder.kind != "dense":
             raise ConfigError(f"decoder.kind {self.decoder.kind!r}; the available decoder is 'dense'")
         self._check_dense_decoder()

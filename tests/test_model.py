@@ -215,3 +215,43 @@ def test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable():
     assert torch.isfinite(extreme) and extreme.item() == pytest.approx(0.75 * 80.0, rel=1e-4)
     weight = torch.tensor([1.0, 0.0, 0.0])
     assert focal_loss(torch.tensor([80.0, -80.0, 80.0]), torch.tensor([1.0, 0.0, 0.0]), weight=weight).item() < 1e-6
+
+
+def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
+    """100 CPU steps on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans
+    far above the same model untrained (both with BatchNorm statistics re-estimated the same way)."""
+    import copy
+
+    from occmae_core.evaluate import average_precision, recall_at_precision
+    from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
+
+    scans = [torch.from_numpy(s) for s in kitti_scans(realdata)]
+    train, held_out = scans[:5] + scans[6:11], [scans[5], scans[11]]
+    torch.manual_seed(0)
+    model = OccupancyMAE(preset("realtime"))
+    untrained = copy.deepcopy(model)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(100):
+        idx = torch.randint(len(train), (2,), generator=g)
+        out = model([train[i] for i in idx], g)
+        opt.zero_grad()
+        out.loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+
+    def score(m):
+        recalibrate_batchnorm(m, [[s] for s in train], torch.Generator().manual_seed(5))
+        m.eval()
+        res = []
+        for scan in held_out:
+            with torch.no_grad():
+                o = m([scan], torch.Generator().manual_seed(123))  # the paper's masking, fixed seed
+            s, lab = o.logits[~o.visible], o.masked[~o.visible]
+            res.append((recall_at_precision(s, lab, 0.2), average_precision(s, lab)))
+        return res
+
+    before, after = score(untrained), score(model)
+    for (r0, ap0), (r1, ap1) in zip(before, after):
+        assert r1 >= r0 + 0.2, (before, after)
+        assert ap1 >= 3 * ap0 + 0.05, (before, after)

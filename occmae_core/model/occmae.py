@@ -56,7 +56,8 @@ class OccupancyMAE(nn.Module):
         super().__init__()
         self.config = config.validate()
         self.encoder = VoxelBackBone8x(config.features.num_features, config.voxel.sparse_shape)
-        self.decoder = DECODERS[config.decoder.kind](self.encoder.num_point_features)
+        self.decoder = DECODERS[config.decoder.kind](self.encoder.num_point_features,
+                                                     config.decoder.prior_probability)
         self._voxelizers: dict[torch.device, Voxelizer] = {}
 
     @property
@@ -151,3 +152,29 @@ class OccupancyMAE(nn.Module):
             if p.ndim != 2 or p.shape[1] != len(want):
                 raise ValueError(f"the model expects {len(want)} point features ({', '.join(want)}); sample {b} "
                                  f"has shape {tuple(p.shape)}")
+
+
+@torch.no_grad()
+def recalibrate_batchnorm(model: OccupancyMAE, batches: list[list[torch.Tensor]],
+                          generator: torch.Generator | None = None) -> None:
+    """Re-estimate every BatchNorm's running statistics as the plain average over ``batches`` (training
+    forwards, masking included), then restore the momenta.
+
+    OpenPCDet's BatchNorm momentum of 0.01 needs thousands of steps before the running statistics describe
+    the trained weights; after a short pretraining run, evaluation in eval mode would otherwise use statistics
+    of the initial weights.
+    """
+    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    was_training = model.training
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    model.train()
+    try:
+        for batch in batches:
+            model(batch, generator)
+    finally:
+        for m, mom in zip(norms, momenta):
+            m.momentum = mom
+        model.train(was_training)
