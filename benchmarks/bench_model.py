@@ -95,10 +95,18 @@ def bench_preset(name: str, scans: list[np.ndarray], repeats: int, backward: boo
         t["visible"] = len(seen.coords)
         t["occupied"] = int(target.sum())
         t["gflop"] = encoder_gflop(model, enc, len(seen.coords))
-        rows.append(t)
         del logits, target, loss, enc
+        model.eval()  # inference: every voxel, test-time cap
+        with torch.no_grad():
+            full = model.voxelizer()(pts, training=False)
+            (enc, _), t["encode_all"] = timed(lambda: model.encode(full))
+            t["gflop_all"] = encoder_gflop(model, enc, len(full.coords))
+            t["voxels_all"] = len(full.coords)
+        model.train()
+        rows.append(t)
     return {k: float(np.median([r[k] for r in rows])) if k in rows[0] else None for k in
-            ("voxelize", "mask", "encode", "decode", "loss", "backward", "voxels", "visible", "occupied", "gflop")}
+            ("voxelize", "mask", "encode", "decode", "loss", "backward", "voxels", "visible", "occupied", "gflop",
+             "encode_all", "gflop_all", "voxels_all")}
 
 
 def main() -> None:
@@ -119,15 +127,16 @@ def main() -> None:
     for name in args.presets:
         r = bench_preset(name, scans, args.repeats, name not in args.no_backward_for)
         ms = lambda k: "-" if r[k] is None else f"{1e3 * r[k]:.0f}"
-        achieved = r["gflop"] / r["encode"]
+        achieved = r["gflop_all"] / r["encode_all"]
         rows.append([name, "x".join(str(v) for v in preset(name).voxel.grid_size), f"{r['voxels']:.0f}",
                      f"{r['visible']:.0f}", f"{r['occupied']:.0f}", ms("voxelize"), ms("mask"), ms("encode"),
-                     ms("decode"), ms("loss"), ms("backward"), f"{r['gflop']:.2f}",
-                     f"{achieved:.1f} ({achieved / peak:.1%})"])
+                     f"{r['gflop']:.2f}", ms("decode"), ms("loss"), ms("backward"), f"{r['voxels_all']:.0f}",
+                     ms("encode_all"), f"{r['gflop_all']:.2f}", f"{achieved:.1f} ({achieved / peak:.1%})"])
     print(f"{args.threads} threads; float32 matmul peak measured here: {peak:.0f} GFLOP/s; median of {args.repeats} "
           "real KITTI scans; times in ms")
-    print(table(["preset", "grid x*y*z", "voxels", "visible", "occupied", "voxelize", "mask", "encode", "decode",
-                 "loss", "backward", "enc GFLOP", "enc GFLOP/s (of peak)"], rows))
+    print("training step (masked, train cap) | inference encode (every voxel, test cap)")
+    print(table(["preset", "grid x*y*z", "voxels", "visible", "occupied", "voxelize", "mask", "encode", "GFLOP",
+                 "decode", "loss", "backward", "| voxels", "encode", "GFLOP", "GFLOP/s (of peak)"], rows))
 
 
 if __name__ == "__main__":
