@@ -1,7 +1,18 @@
 """Completion metrics: precision, recall, F1 and average precision over masked voxels, and baselines."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
 import torch
+import torch.nn.functional as F
+
+from occmae_core.config import VoxelConfig
+from occmae_core.masking import range_aware_mask
+from occmae_core.voxelize import Voxels
+
+if TYPE_CHECKING:
+    from occmae_core.model.occmae import OccupancyMAE
 
 
 def pr_curve(scores: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -27,3 +38,118 @@ def recall_at_precision(scores: torch.Tensor, labels: torch.Tensor, precision: f
     p, r = pr_curve(scores, labels)
     ok = p >= precision
     return float(r[ok].max()) if ok.any() else 0.0
+
+
+BANDS = (("0-30", 0.0, 30.0), ("30-50", 30.0, 50.0), ("50-inf", 50.0, float("inf")))
+
+
+@dataclass
+class CompletionCase:
+    """One masked frame: bool grids [41, ny, nx] of the visible input and the (uncapped) occupancy."""
+
+    visible: torch.Tensor
+    target: torch.Tensor
+    origin: str
+
+
+def masked_cases(model: "OccupancyMAE", points: list[torch.Tensor], origins: list[str], seed: int
+                 ) -> list[tuple[CompletionCase, Voxels]]:
+    """Voxelize (test cap) and mask each frame with the configured ratios and a generator seeded from ``seed``
+    and the frame's position, so that every method is scored on the same visible voxels."""
+    cases = []
+    for i, (p, origin) in enumerate(zip(points, origins)):
+        vox = model.voxelizer()([p.to(model.device)], training=False)
+        hidden = range_aware_mask(vox.coords, model.config.voxel, model.config.masking,
+                                  torch.Generator().manual_seed(seed + i))
+        seen = vox.select(~hidden)
+        cases.append((CompletionCase(model.dense(seen.coords, 1)[0], model.occupancy([p])[0], origin), seen))
+    return cases
+
+
+def score_grid(model: "OccupancyMAE", seen: Voxels) -> torch.Tensor:
+    """Occupancy probabilities [41, ny, nx] from the visible voxels."""
+    with torch.no_grad():
+        encoded, _ = model.encode(seen)
+        return torch.sigmoid(model.decoder(encoded))[0]
+
+
+def dilation_grid(case: CompletionCase) -> torch.Tensor:
+    """Non-learned baseline: the visible voxels dilated by one voxel (3 x 3 x 3), as 0/1 scores."""
+    v = case.visible.float()[None, None]
+    return F.max_pool3d(v, 3, stride=1, padding=1)[0, 0]
+
+
+def band_grid(config: VoxelConfig, shape: tuple[int, int, int]) -> torch.Tensor:
+    """[41, ny, nx] int band index of every voxel by horizontal distance of its centre from the sensor."""
+    nz, ny, nx = shape
+    x = (torch.arange(nx) + 0.5) * config.voxel_size[0] + config.point_cloud_range[0]
+    y = (torch.arange(ny) + 0.5) * config.voxel_size[1] + config.point_cloud_range[1]
+    r = torch.hypot(x[None, :], y[:, None])
+    edges = torch.tensor([b[2] for b in BANDS[:-1]])
+    return torch.bucketize(r, edges, right=True).expand(nz, ny, nx)
+
+
+def completion_metrics(scores: list[torch.Tensor], cases: list[CompletionCase], config: VoxelConfig,
+                       threshold: float) -> dict[str, Any]:
+    """Precision, recall, F1 at ``threshold`` and AP over masked voxels: every voxel the encoder did not see is
+    a candidate, positives are occupied ones. Overall and per range band."""
+    bands = band_grid(config, tuple(cases[0].target.shape))
+    s_all, l_all, b_all = [], [], []
+    for s, c in zip(scores, cases):
+        cand = ~c.visible
+        s_all.append(s[cand].float().cpu())
+        l_all.append(c.target[cand].cpu())
+        b_all.append(bands.to(cand.device)[cand].cpu())
+    s, lab, band = torch.cat(s_all), torch.cat(l_all), torch.cat(b_all)
+
+    def block(sel: torch.Tensor) -> dict[str, float]:
+        ss, ll = s[sel], lab[sel]
+        pred = ss >= threshold
+        tp = float((pred & ll).sum())
+        p = tp / max(float(pred.sum()), 1.0)
+        r = tp / max(float(ll.sum()), 1.0)
+        return {"precision": p, "recall": r, "f1": 2 * p * r / max(p + r, 1e-12), "ap": average_precision(ss, ll),
+                "positives": int(ll.sum())}
+
+    out = {"overall": block(torch.ones_like(lab)), "bands": {}}
+    for k, (name, _, _) in enumerate(BANDS):
+        out["bands"][name] = block(band == k)
+    return out
+
+
+def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None = None, seed: int = 0,
+                        png_dir: str | None = None, threshold: float | None = None) -> dict[str, Any]:
+    """``occmae eval``: the checkpoint, the same model untrained, and the dilation baseline, scored on the same
+    masked frames. Returns ``{"model", "untrained", "dilation"}`` metric blocks plus ``frames``."""
+    from occmae_core.checkpoint import load_model
+    from occmae_core.features import point_features
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.sources import iter_frames
+
+    model, _ = load_model(checkpoint)
+    config = model.config
+    thr = config.train.threshold if threshold is None else threshold
+    frames = list(iter_frames(sources, topic, fields=list(config.features.extra)))
+    if not frames:
+        raise ValueError(f"no frames in {sources}")
+    points = [torch.from_numpy(point_features(f, config.features)) for f in frames]
+    origins = [str(f.origin) for f in frames]
+    torch.manual_seed(seed)
+    untrained = OccupancyMAE(config).eval()
+    cases = masked_cases(model, points, origins, seed)
+    results: dict[str, Any] = {"frames": origins, "threshold": thr}
+    scores_by = {}
+    for name, fn in (("model", lambda seen, c: score_grid(model, seen)),
+                     ("untrained", lambda seen, c: score_grid(untrained, seen)),
+                     ("dilation", lambda seen, c: dilation_grid(c))):
+        scores = [fn(seen, c) for c, seen in cases]
+        scores_by[name] = scores
+        results[name] = completion_metrics(scores, [c for c, _ in cases], config.voxel, thr)
+    if png_dir is not None:
+        from occmae_core.render import completion_png
+
+        for i, (c, _) in enumerate(cases):
+            m = results["model"]["overall"]
+            completion_png(c.visible, c.target, scores_by["model"][i] >= thr, f"{png_dir}/frame_{i:04d}.png",
+                           title=f"{c.origin}  masked F1 {m['f1']:.3f}  AP {m['ap']:.3f} (all frames)")
+    return results

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterator, Protocol, Sequence
 
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
 from occmae_core.sources.frame import Frame, FrameOrigin
@@ -386,7 +386,7 @@ class Bag:
                                "index out of date")
 
     def frames(self, topic: str | None = None, *, fields: Sequence[str] | None = None, drop_zeros: bool = False,
-               poses: Any = None) -> Iterator[Frame]:
+               poses: Any = None, select: Callable[[int], bool] | None = None) -> Iterator[Frame]:
         """Decoded frames of the PointCloud2 topic (see :meth:`pointcloud_topic`).
 
         Args:
@@ -394,11 +394,14 @@ class Bag:
             fields: channels to decode after x, y, z (default: every field of the message).
             drop_zeros: drop exact (0, 0, 0) points (no-return marker of older Ouster recordings).
             poses: a :class:`~occmae_core.sources.poses.PoseBuffer` to attach poses from, or None.
+            select: decode only the frames whose index it accepts (sharding); the others are skipped undecoded.
 
         Raises :class:`BagReadError` naming file, topic and index for a message that does not decode.
         """
         info = self.pointcloud_topic(topic)
         for index, (_, log_time, msg) in enumerate(self.messages([info.topic])):
+            if select is not None and not select(index):
+                continue
             try:
                 frame = frame_from_message(msg, log_time, FrameOrigin(str(self.path), info.topic, index),
                                            fields=fields, drop_zeros=drop_zeros)

@@ -1,0 +1,81 @@
+"""Checkpoints: written atomically, loaded with ``torch.load(weights_only=True)``, self-describing.
+
+A checkpoint holds the model's state, the full configuration, the versions that wrote it and the spconv weight
+layout; training checkpoints add the optimizer, scheduler, RNG and data position. Both the trainer and the node
+load through :func:`load_model`.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from occmae_core import __version__
+from occmae_core.config import OccMAEConfig
+from occmae_core.model.encoder import SPCONV_WEIGHT_LAYOUT
+from occmae_core.model.occmae import OccupancyMAE
+
+FORMAT = "occmae-checkpoint-1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used as asked; the message names the file and what differs."""
+
+
+def versions() -> dict[str, str]:
+    import spconv
+
+    return {"occmae": __version__, "torch": str(torch.__version__), "spconv": str(getattr(spconv, "__version__", "?"))}
+
+
+def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:
+    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``: a crash or a
+    full disk leaves the previous checkpoint intact."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def model_checkpoint(model: OccupancyMAE, **extra: Any) -> dict[str, Any]:
+    """The minimal checkpoint of a model (what the node needs), plus ``extra`` entries."""
+    return {"format": FORMAT, "config": model.config.to_dict(), "model": model.state_dict(), "versions": versions(),
+            "spconv_weight_layout": SPCONV_WEIGHT_LAYOUT, **extra}
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load with ``weights_only=True`` and check the format and weight layout."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises assorted errors for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an occmae checkpoint (format {ckpt.get('format') if isinstance(ckpt, dict) else type(ckpt).__name__!r})")
+    layout = ckpt.get("spconv_weight_layout")
+    if layout != SPCONV_WEIGHT_LAYOUT:
+        raise CheckpointError(f"{path}: spconv weights stored as {layout!r}; this spconv uses {SPCONV_WEIGHT_LAYOUT!r}")
+    return ckpt
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[OccupancyMAE, dict[str, Any]]:
+    """(model in eval mode, checkpoint dict) from a checkpoint file; the configuration comes from the file."""
+    ckpt = load_checkpoint(path, map_location)
+    config = OccMAEConfig.from_dict(ckpt["config"])
+    model = OccupancyMAE(config).to(map_location)
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt

@@ -1,0 +1,1 @@
+"""Pretraining: streaming data and the training loop."""

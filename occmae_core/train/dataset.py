@@ -1,0 +1,143 @@
+"""Streaming frames for pretraining: sharded over ranks and data-loader workers, shuffled through a bounded
+buffer, with label-free augmentation only (flip, rotation, scaling; never ground-truth copy-paste).
+
+Frame ``g`` (its position in the concatenation of all sources, in order) belongs to shard ``g % num_shards``.
+Every shard is read by exactly one (rank, accumulation slot, worker), so no frame is read twice in an epoch, and
+the order within a shard depends only on (seed, epoch, shard): a run on 2 ranks sees the same batches as a run on
+1 rank that accumulates 2 micro-batches.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+from torch.utils.data import IterableDataset, get_worker_info
+
+from occmae_core.config import OccMAEConfig
+from occmae_core.features import point_features
+from occmae_core.sources import expand_sources
+from occmae_core.sources.bags import Bag, is_bag
+from occmae_core.sources.files import read_point_file
+
+
+@dataclass
+class Sample:
+    """points: (N, C) float32 features in the configuration's channel order; origin: where it came from."""
+
+    points: torch.Tensor
+    origin: str
+    index: int
+
+
+def count_frames(paths: list[Path], topic: str | None) -> list[int]:
+    """Frames in each source (bags: the declared count of the cloud topic; files: 1)."""
+    counts = []
+    for p in paths:
+        if is_bag(p):
+            with Bag(p) as bag:
+                counts.append(bag.pointcloud_topic(topic).count)
+        else:
+            counts.append(1)
+    return counts
+
+
+def shard_sizes(total: int, num_shards: int) -> list[int]:
+    """Frames in each shard when frame g goes to shard g % num_shards."""
+    return [len(range(k, total, num_shards)) for k in range(num_shards)]
+
+
+def steps_per_epoch(total: int, num_shards: int, batch_size: int) -> int:
+    """Steps every shard can fill with whole batches (all ranks must take the same number of steps)."""
+    return min(shard_sizes(total, num_shards)) // batch_size
+
+
+def augment(points: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+    """OpenPCDet's label-free augmentations: flip across the x axis (p = 0.5), rotation about z in
+    [-pi/4, pi/4], global scaling in [0.95, 1.05]. Only x, y, z change."""
+    pts = points.clone()
+    if rng.random() < 0.5:
+        pts[:, 1] = -pts[:, 1]
+    a = rng.uniform(-math.pi / 4, math.pi / 4)
+    c, s = math.cos(a), math.sin(a)
+    x, y = pts[:, 0].clone(), pts[:, 1].clone()
+    pts[:, 0], pts[:, 1] = c * x - s * y, s * x + c * y
+    pts[:, :3] *= rng.uniform(0.95, 1.05)
+    return pts
+
+
+class FrameStream(IterableDataset):
+    """Frames of shard ``shard`` of ``num_shards`` for one epoch, shuffled and augmented.
+
+    Args:
+        sources: bags, point files, folders, globs.
+        config: gives the point features.
+        shard, num_shards: this stream's share (data-loader workers subdivide it further).
+        shuffle_buffer: frames held for shuffling (memory: about this many clouds).
+        seed, epoch: the order and the augmentation follow from (seed, epoch, shard).
+        skip: samples to drop at the start (resuming mid-epoch).
+        limit: stop after this many samples (whole batches per shard).
+    """
+
+    def __init__(self, sources: list[str | Path], config: OccMAEConfig, topic: str | None = None, shard: int = 0,
+                 num_shards: int = 1, shuffle_buffer: int = 16, seed: int = 0, epoch: int = 0,
+                 augment: bool = True, skip: int = 0, limit: int | None = None):
+        super().__init__()
+        self.paths = expand_sources(sources)
+        self.config, self.topic = config, topic
+        self.shard, self.num_shards = shard, num_shards
+        self.shuffle_buffer, self.seed, self.epoch = max(1, shuffle_buffer), seed, epoch
+        self.augment, self.skip, self.limit = augment, skip, limit
+
+    def _frames(self, shard: int, num_shards: int) -> Iterator[Sample]:
+        """This shard's frames in source order, decoded (frames of other shards are skipped undecoded)."""
+        g0 = 0
+        fields = list(self.config.features.extra)
+        for p in self.paths:
+            if is_bag(p):
+                with Bag(p) as bag:
+                    n = bag.pointcloud_topic(self.topic).count
+                    base = g0
+                    for f in bag.frames(self.topic, fields=fields,
+                                        select=lambda i, b=base: (b + i) % num_shards == shard):
+                        yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin),
+                                     base + f.origin.index)
+                g0 += n
+            else:
+                if g0 % num_shards == shard:
+                    f = read_point_file(p, g0)
+                    yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), g0)
+                g0 += 1
+
+    def __iter__(self) -> Iterator[Sample]:
+        info = get_worker_info()
+        shard, num_shards = self.shard, self.num_shards
+        if info is not None and info.num_workers > 1:
+            # g % (S * W) == k + S * w implies g % S == k: each worker reads a part of this shard
+            shard, num_shards = shard + num_shards * info.id, num_shards * info.num_workers
+        rng = np.random.default_rng([self.seed, self.epoch, shard, num_shards])
+
+        def shuffled() -> Iterator[Sample]:
+            buffer: list[Sample] = []
+            for sample in self._frames(shard, num_shards):
+                buffer.append(sample)
+                if len(buffer) >= self.shuffle_buffer:
+                    yield buffer.pop(int(rng.integers(len(buffer))))
+            while buffer:
+                yield buffer.pop(int(rng.integers(len(buffer))))
+
+        for n, sample in enumerate(shuffled()):
+            if self.limit is not None and n >= self.skip + self.limit:
+                return
+            if self.augment:  # drawn for skipped samples too, so that a resumed run continues the same stream
+                sample = Sample(augment(sample.points, rng), sample.origin, sample.index)
+            if n >= self.skip:
+                yield sample
+
+
+def collate(samples: list[Sample]) -> list[Sample]:
+    """Clouds differ in size: a batch is a list."""
+    return samples

@@ -1,0 +1,299 @@
+"""Pretraining, evaluation and export: streaming shards, DDP on gloo against one process, exact resume, signals,
+atomic and weights-only checkpoints, the OpenPCDet export, and the eval report."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from occmae_core.checkpoint import CheckpointError, load_checkpoint, load_model, save_atomic
+from occmae_core.config import preset
+from occmae_core.train.dataset import FrameStream, count_frames, shard_sizes, steps_per_epoch
+from occmae_core.train.loop import PretrainOptions, pretrain
+
+OCCMAE = [str(Path(sys.executable).with_name("occmae"))]
+
+
+@pytest.fixture(scope="module")
+def small_bag(tmp_path_factory) -> Path:
+    from occmae_core.simulate import write_simulated_bag
+
+    return write_simulated_bag(tmp_path_factory.mktemp("train") / "vlp16", "vlp16", 12, seed=11, progress=False)
+
+
+@pytest.fixture(scope="module")
+def eval_bag(tmp_path_factory) -> Path:
+    from occmae_core.simulate import write_simulated_bag
+
+    return write_simulated_bag(tmp_path_factory.mktemp("eval") / "vlp16", "vlp16", 3, seed=12, progress=False)
+
+
+def params(path: Path) -> dict[str, torch.Tensor]:
+    ckpt = load_checkpoint(path)
+    names = {n for n, _ in _model_of(ckpt).named_parameters()}
+    return {k: v for k, v in ckpt["model"].items() if k in names}
+
+
+def _model_of(ckpt):
+    from occmae_core.config import OccMAEConfig
+    from occmae_core.model.occmae import OccupancyMAE
+
+    return OccupancyMAE(OccMAEConfig.from_dict(ckpt["config"]))
+
+
+# ------------------------------------------------------------------ streaming data
+def test_shards_are_disjoint_and_cover_every_frame(small_bag, tmp_path):
+    cfg = preset("realtime")
+    seen = []
+    for k in range(3):
+        stream = FrameStream([small_bag], cfg, shard=k, num_shards=3, shuffle_buffer=4, seed=0, epoch=0)
+        seen.append([s.index for s in stream])
+    flat = sum(seen, [])
+    assert sorted(flat) == list(range(12)) and len(set(flat)) == 12
+    assert [len(s) for s in seen] == shard_sizes(12, 3) == [4, 4, 4]
+    assert all(i % 3 == k for k, s in enumerate(seen) for i in s)
+    # shuffled within the shard, differently in another epoch, identically for the same (seed, epoch)
+    again = [s.index for s in FrameStream([small_bag], cfg, shard=0, num_shards=3, shuffle_buffer=4, epoch=0)]
+    other = [s.index for s in FrameStream([small_bag], cfg, shard=0, num_shards=1, shuffle_buffer=12, epoch=1)]
+    assert again == seen[0] and other != list(range(12))
+    assert steps_per_epoch(13, 3, 2) == 2
+
+
+def test_dataloader_workers_split_a_shard(small_bag):
+    from torch.utils.data import DataLoader
+
+    from occmae_core.train.dataset import collate
+
+    cfg = preset("realtime")
+    stream = FrameStream([small_bag], cfg, shard=1, num_shards=2, shuffle_buffer=2, augment=False)
+    got = [s.index for b in DataLoader(stream, batch_size=1, collate_fn=collate, num_workers=2) for s in b]
+    assert sorted(got) == [1, 3, 5, 7, 9, 11]
+
+
+def test_augmentation_is_label_free_and_rigid(small_bag):
+    from occmae_core.train.dataset import augment
+
+    pts = torch.randn(100, 4) * 10
+    out = augment(pts, np.random.default_rng(0))
+    torch.testing.assert_close(out[:, 3], pts[:, 3])
+    r0, r1 = torch.linalg.norm(pts[:, :3], dim=1), torch.linalg.norm(out[:, :3], dim=1)
+    scale = (r1 / r0).median()
+    assert 0.95 <= scale <= 1.05
+    torch.testing.assert_close(r1, r0 * scale, rtol=1e-4, atol=1e-4)
+
+
+# ------------------------------------------------------------------ DDP against one process
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, bag: str, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    pretrain(preset("realtime"), PretrainOptions(sources=[bag], out_dir=Path(out), batch_size=1, epochs=1,
+                                                 shuffle_buffer=3, max_steps=3, progress=False, device="cpu"))
+    torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_processes_equal_one_process_with_the_same_global_batch(small_bag, tmp_path):
+    port = _free_port()
+    mp.spawn(_ddp_worker, args=(2, port, str(small_bag), str(tmp_path / "ddp")), nprocs=2, join=True)
+    # one thread on both sides: a float32 sum over millions of voxels changes in the 5th digit with the
+    # threads' partition of it, and Adam turns such differences into lr-sized steps for near-zero gradients
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=tmp_path / "one", batch_size=1,
+                                                 accumulate=2, epochs=1, shuffle_buffer=3, max_steps=3,
+                                                 progress=False, device="cpu"))
+    torch.set_num_threads(threads)
+    a, b = params(tmp_path / "ddp" / "last.pth"), params(tmp_path / "one" / "last.pth")
+    init = params_of_init()
+    moved = 0
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+        moved += int(not torch.allclose(a[k], init[k]))
+    assert moved > len(a) // 2  # the comparison is between trained weights, not two copies of the init
+    assert load_checkpoint(tmp_path / "ddp" / "last.pth")["world_size"] == 2
+
+
+def params_of_init() -> dict[str, torch.Tensor]:
+    from occmae_core.model.occmae import OccupancyMAE
+
+    torch.manual_seed(0)
+    m = OccupancyMAE(preset("realtime"))
+    return {k: v.detach() for k, v in m.named_parameters()}
+
+
+# ------------------------------------------------------------------ resume, signals, checkpoints
+def test_resume_continues_exactly(small_bag, tmp_path):
+    def opts(out, steps, resume=False):
+        return PretrainOptions(sources=[str(small_bag)], out_dir=out, batch_size=2, epochs=2, shuffle_buffer=3,
+                               max_steps=steps, progress=False, resume=resume, device="cpu")
+    cfg = preset("realtime")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # spconv's CPU kernels are not bitwise deterministic on several threads
+    pretrain(cfg, opts(tmp_path / "straight", 5))
+    pretrain(cfg, opts(tmp_path / "split", 2))
+    first = load_checkpoint(tmp_path / "split" / "last.pth")
+    assert (first["epoch"], first["step_in_epoch"], first["global_step"]) == (0, 2, 2)
+    pretrain(cfg, opts(tmp_path / "split", 5, resume=True))
+    torch.set_num_threads(threads)
+    a, b = params(tmp_path / "straight" / "last.pth"), params(tmp_path / "split" / "last.pth")
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    rows = (tmp_path / "split" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5 and rows[0].startswith("global_step,epoch,step,lr")
+
+
+def test_checkpoints_are_weights_only_and_self_describing(small_bag, tmp_path):
+    out = tmp_path / "run"
+    path = pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=out, batch_size=4,
+                                                        epochs=1, progress=False, device="cpu"))
+    assert path == out / "final.pth" and (out / "epoch_1.pth").exists() and (out / "config.yaml").exists()
+    ckpt = torch.load(out / "last.pth", weights_only=True)
+    assert {"model", "optimizer", "scheduler", "rng", "epoch", "step_in_epoch", "config", "versions",
+            "spconv_weight_layout"} <= set(ckpt)
+    assert ckpt["spconv_weight_layout"] == "KRSC" and ckpt["config"]["name"] == "realtime"
+    model, _ = load_model(path)
+    assert model.config == preset("realtime") and not model.training
+    assert list((out / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_atomic_save_keeps_the_previous_file_when_writing_fails(tmp_path):
+    path = tmp_path / "ckpt.pth"
+    save_atomic({"a": torch.ones(3)}, path)
+    with pytest.raises(Exception):
+        save_atomic({"bad": lambda: None}, path)  # cannot be pickled
+    assert torch.equal(torch.load(path, weights_only=True)["a"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pth"]
+    path.write_bytes(b"garbage")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(path)
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_cleanly(small_bag, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",
+                                      "--batch-size", "1", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not ((out / "metrics.csv").exists()
+                                          and len((out / "metrics.csv").read_text().splitlines()) >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 0, stderr[-2000:]
+    assert "interrupted by SIGTERM" in stdout and "Traceback" not in stderr
+    ckpt = load_checkpoint(out / "last.pth")
+    assert ckpt["global_step"] >= 2 and not (out / "final.pth").exists()
+
+
+# ------------------------------------------------------------------ export and eval
+def test_export_loads_every_backbone_key_into_voxelbackbone8x(small_bag, tmp_path):
+    from occmae_core.model.encoder import VoxelBackBone8x
+
+    run = tmp_path / "run"
+    pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=run, batch_size=4, epochs=1,
+                                                 progress=False, device="cpu"))
+    out = tmp_path / "pcdet.pth"
+    res = subprocess.run(OCCMAE + ["export", str(run / "final.pth"), "--openpcdet", str(out)], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "loads 72 of 72 backbone keys" in res.stdout
+    exported = torch.load(out, weights_only=True)
+    assert set(exported) == {"model_state", "epoch", "version"}
+    # what OpenPCDet's load_params_from_file does: copy keys whose name and shape match, skip the rest
+    detector = VoxelBackBone8x(4, preset("realtime").voxel.sparse_shape)
+    target = detector.state_dict()
+    updated = {}
+    for key, val in exported["model_state"].items():
+        k = key[len("backbone_3d."):]
+        if k in target and target[k].shape == val.shape:
+            updated[k] = val
+    assert len(updated) == len(target) == 72
+    detector.load_state_dict(updated, strict=True)
+    trained = load_checkpoint(run / "final.pth")["model"]
+    torch.testing.assert_close(detector.state_dict()["conv_input.0.weight"], trained["encoder.conv_input.0.weight"])
+
+    res = subprocess.run(OCCMAE + ["export", str(run / "final.pth"), "--openpcdet", str(tmp_path / "x.pth"),
+                                   "--num-point-features", "5"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "trained on 4 point features" in res.stderr and "--force" in res.stderr
+    res = subprocess.run(OCCMAE + ["export", str(run / "final.pth"), "--openpcdet", str(tmp_path / "x.pth"),
+                                   "--num-point-features", "5", "--force"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "backbone_3d.conv_input.0.weight" in res.stdout and "SHAPE MISMATCH" in res.stdout
+    assert "loads 71 of 72" in res.stdout
+
+
+def test_eval_writes_json_and_pictures(small_bag, eval_bag, tmp_path):
+    run = tmp_path / "run"
+    pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=run, batch_size=4, epochs=1,
+                                                 progress=False, device="cpu"))
+    res = subprocess.run(OCCMAE + ["eval", str(run / "final.pth"), str(eval_bag), "--json", str(tmp_path / "e.json"),
+                                   "--png", str(tmp_path / "png")], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert set(data) == {"model", "untrained", "dilation"}
+    for block in data.values():
+        assert set(block["bands"]) == {"0-30", "30-50", "50-inf"}
+        for m in [block["overall"], *block["bands"].values()]:
+            assert {"precision", "recall", "f1", "ap"} <= set(m) and all(0 <= m[k] <= 1 for k in ("precision", "f1", "ap"))
+    d = data["dilation"]["overall"]
+    assert d["recall"] > 0.3 and d["precision"] > 0.05  # a real, non-trivial baseline
+    assert data["model"]["overall"]["positives"] == d["positives"] > 1000
+    pngs = sorted((tmp_path / "png").glob("*.png"))
+    assert len(pngs) == 3
+    from PIL import Image
+
+    img = Image.open(pngs[0])
+    assert img.width > 4 * 256 and img.height > 256
+
+
+def test_eval_names_missing_point_features(tmp_path, small_bag):
+    from pypcd4 import PointCloud
+
+    run = tmp_path / "run"
+    pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=run, batch_size=4, epochs=1,
+                                                 progress=False, device="cpu", recalibrate_frames=0))
+    PointCloud.from_xyz_points(np.random.rand(100, 3).astype(np.float32)).save(tmp_path / "xyz.pcd")
+    res = subprocess.run(OCCMAE + ["eval", str(run / "final.pth"), str(tmp_path / "xyz.pcd")], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2
+    assert "expects 4 point features (x, y, z, intensity); this source gives 3 (x, y, z)" in res.stderr
+
+
+def test_acceptance_realtime_3_epochs_on_real_kitti(realdata, tmp_path):
+    """The issue's acceptance run: 3 epochs of the realtime preset on 10 real scans, evaluated on the held-out
+    object and sequence scans; the pretrained model must be ahead of the untrained one in AP overall and in every
+    band with voxels (the dilation comparison is printed; see the closing note for where it stands)."""
+    train = tmp_path / "train"
+    train.mkdir()
+    for i in range(5):
+        for kind in ("object", "sequence"):
+            (train / f"{kind}_{i}.bin").symlink_to(realdata / f"kitti_{kind}" / f"{i:06d}.bin")
+    held = [str(realdata / "kitti_object/000005.bin"), str(realdata / "kitti_sequence/000005.bin")]
+    run = tmp_path / "run"
+    res = subprocess.run(OCCMAE + ["pretrain", str(train), "--preset", "realtime", "--epochs", "3", "--batch-size",
+                                   "1", "--out", str(run)], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    res = subprocess.run(OCCMAE + ["eval", str(run / "final.pth"), *held, "--json", str(tmp_path / "e.json")],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    print(res.stdout)
+    data = json.loads((tmp_path / "e.json").read_text())
+    assert data["model"]["overall"]["ap"] > 2 * data["untrained"]["overall"]["ap"]
+    for band, m in data["model"]["bands"].items():
+        if m["positives"] > 100:
+            assert m["ap"] > data["untrained"]["bands"][band]["ap"], band
