@@ -10,9 +10,13 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(include=["occmae_core", "occmae_core.*", "occmae_ros", "occmae_ros.*"]),
+    package_data={"occmae_ros": ["checkpoints/*.pth"]},
+    include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", ["config/occupancy_node.yaml"]),
+        (f"share/{PACKAGE}/launch", ["launch/occupancy.launch.py"]),
     ],
     install_requires=["numpy", "rosbags>=0.11", "mcap>=1.2", "mcap-ros1-support", "pyyaml", "tqdm", "pillow"],
     extras_require={"test": ["pytest", "hypothesis"]},
@@ -20,6 +24,8 @@ setup(
     entry_points={
         "console_scripts": [
             "occmae = occmae_core.cli:main",
+            "occupancy_node = occmae_ros.occupancy_node:main",
+            "bag_player = occmae_ros.bag_player:main",
         ],
     },
 )

@@ -7,6 +7,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+# A private DDS domain for this test run, on this machine only, inherited by every process the tests start.
+os.environ["ROS_DOMAIN_ID"] = os.environ.get("OCCMAE_TEST_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 REALDATA = Path(os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
 SAMPLE_BAG = ROOT / "bags" / "sample_vlp16"
 

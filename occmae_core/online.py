@@ -1,0 +1,109 @@
+"""Online inference on one cloud at a time: what the ROS node computes, without ROS.
+
+points -> range filter -> predict (nothing masked) -> occupied voxels above a threshold, a bird's-eye occupancy
+grid over a height band, the stride-8 encoder voxels and, on request, the dense BEV feature map.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from occmae_core.model.occmae import OccupancyMAE
+from occmae_core.voxelize import voxel_centers
+
+
+@dataclass
+class OnlineResult:
+    """occupied_xyz: (K, 3) float32 voxel centres (m) with probability >= threshold, probabilities (K,);
+    grid: (ny, nx) int8, 0..100 occupancy of the height band, -1 outside [min_range, max_range];
+    feature_xyz (M, 3) and features (M, 128): the stride-8 encoder output; bev_features: (256, ny/8, nx/8) or
+    None; timings_ms: per stage."""
+
+    occupied_xyz: np.ndarray
+    probabilities: np.ndarray
+    grid: np.ndarray
+    feature_xyz: np.ndarray
+    features: np.ndarray
+    bev_features: np.ndarray | None
+    input_points: int
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class OnlinePredictor:
+    """Per-cloud inference with the node's parameters.
+
+    Args:
+        model: a model in eval mode.
+        threshold: probability at or above which a voxel is published as occupied.
+        min_range, max_range: horizontal range of the input points kept, metres.
+        bev_z_min, bev_z_max: height band (sensor frame, m) projected into the occupancy grid.
+    """
+
+    def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
+                 max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0):
+        self.model = model.eval()
+        self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
+        self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
+        v = model.config.voxel
+        nz, ny, nx = v.sparse_shape
+        zc = v.point_cloud_range[2] + (np.arange(nz) + 0.5) * v.voxel_size[2]
+        self._band = torch.from_numpy((zc >= bev_z_min) & (zc <= bev_z_max))
+        xc = v.point_cloud_range[0] + (np.arange(nx) + 0.5) * v.voxel_size[0]
+        yc = v.point_cloud_range[1] + (np.arange(ny) + 0.5) * v.voxel_size[1]
+        r = np.hypot(xc[None, :], yc[:, None])
+        self._outside = (r < min_range) | (r > max_range)
+
+    def process(self, points: np.ndarray, want_bev_features: bool = False) -> OnlineResult:
+        """``points``: (N, C) float32 in the model's feature order (x, y, z first)."""
+        t = {}
+        t0 = time.perf_counter()
+        r = np.hypot(points[:, 0], points[:, 1])
+        pts = points[(r >= self.min_range) & (r <= self.max_range)]
+        t1 = time.perf_counter()
+        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))])
+        t2 = time.perf_counter()
+        prob = pred.probabilities[0]  # [41, ny, nx]
+        occ = torch.nonzero(prob >= self.threshold)
+        xyz = voxel_centers(occ, self.model.config.voxel).numpy()
+        p = prob[occ[:, 0], occ[:, 1], occ[:, 2]].numpy()
+        band = prob[self._band.to(prob.device)].amax(dim=0) if bool(self._band.any()) else torch.zeros(prob.shape[1:])
+        grid = np.round(band.numpy() * 100.0).astype(np.int8)
+        grid[self._outside] = -1
+        t3 = time.perf_counter()
+        enc = pred.encoded
+        feats = enc.features.detach().numpy()
+        fxyz = self._stride8_centres(enc.indices)
+        bev = None
+        if want_bev_features:
+            dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
+            bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
+        t4 = time.perf_counter()
+        t.update(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3, features=(t4 - t3) * 1e3)
+        return OnlineResult(xyz.astype(np.float32), p.astype(np.float32), grid, fxyz, feats, bev, len(pts), t)
+
+    def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
+        """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""
+        v = self.model.config.voxel
+        idx = indices[:, 1:].numpy().astype(np.float32)
+        zr = v.point_cloud_range[5] - v.point_cloud_range[2]
+        out = np.empty((len(idx), 3), np.float32)
+        out[:, 0] = v.point_cloud_range[0] + (idx[:, 2] + 0.5) * v.voxel_size[0] * 8
+        out[:, 1] = v.point_cloud_range[1] + (idx[:, 1] + 0.5) * v.voxel_size[1] * 8
+        out[:, 2] = v.point_cloud_range[2] + (idx[:, 0] + 0.5) * zr / 2
+        return out
+
+    @property
+    def grid_resolution(self) -> float:
+        return float(self.model.config.voxel.voxel_size[0])
+
+    @property
+    def grid_origin(self) -> tuple[float, float]:
+        r = self.model.config.voxel.point_cloud_range
+        return float(r[0]), float(r[1])
+
+    @property
+    def voxel_size(self) -> tuple[float, float, float]:
+        return tuple(self.model.config.voxel.voxel_size)  # type: ignore[return-value]

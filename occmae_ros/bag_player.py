@@ -1,0 +1,116 @@
+"""``bag_player``: publish the clouds (and the cloud frame's poses) of any bag occmae reads, at the recorded rate.
+
+For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
+the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
+(reliable or sensor_data). Poses, where the bag has /tf or Odometry, go out as geometry_msgs/PoseStamped on
+``~/pose`` (tf2_msgs is not available from PyPI).
+"""
+from __future__ import annotations
+
+import time
+
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import PointCloud2
+
+from occmae_core.sources import Bag
+from occmae_core.sources.bags import stamp_ns
+from occmae_core.sources.poses import PoseLookupError, read_poses
+from occmae_ros.messages import cloud_from_serialized, header_of
+
+
+def _pose_msg(pose, stamp: int, frame: str) -> PoseStamped:
+    import numpy as np
+
+    msg = PoseStamped()
+    msg.header = header_of(stamp, frame)
+    msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in pose[:3, 3])
+    m = pose[:3, :3]
+    w = float(np.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2)
+    w4 = 4 * w if w > 1e-9 else 1e-9
+    msg.pose.orientation.w = w
+    msg.pose.orientation.x = float((m[2, 1] - m[1, 2]) / w4)
+    msg.pose.orientation.y = float((m[0, 2] - m[2, 0]) / w4)
+    msg.pose.orientation.z = float((m[1, 0] - m[0, 1]) / w4)
+    return msg
+
+
+class BagPlayer(Node):
+    def __init__(self) -> None:
+        super().__init__("bag_player")
+        self.declare_parameter("bag", "")
+        self.declare_parameter("topic", "")
+        self.declare_parameter("rate", 1.0)
+        self.declare_parameter("loop", False)
+        self.declare_parameter("output_topic", "points")
+        self.declare_parameter("qos", "reliable")
+        self.path = str(self.get_parameter("bag").value)
+        if not self.path:
+            raise ValueError("set the bag parameter: --ros-args -p bag:=PATH")
+        qos = qos_profile_sensor_data if self.get_parameter("qos").value == "sensor_data" else \
+            QoSProfile(depth=5, reliability=QoSReliabilityPolicy.RELIABLE)
+        self.pub = self.create_publisher(PointCloud2, str(self.get_parameter("output_topic").value), qos)
+        self.pub_pose = self.create_publisher(PoseStamped, "~/pose", 10)
+        self.published = 0
+
+    def wait_for_subscribers(self, timeout: float = 5.0) -> int:
+        """Wait (at most ``timeout`` s) until someone subscribes, so that the first clouds are not lost to
+        discovery; returns the subscriber count."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and self.pub.get_subscription_count() == 0:
+            time.sleep(0.05)
+        time.sleep(0.3)  # the remaining subscribers of the same graph change
+        return self.pub.get_subscription_count()
+
+    def play(self) -> int:
+        """Publish the bag once (or forever with loop); returns the clouds published."""
+        rate = float(self.get_parameter("rate").value)
+        topic = str(self.get_parameter("topic").value) or None
+        while rclpy.ok():
+            with Bag(self.path) as bag:
+                info = bag.pointcloud_topic(topic)
+                poses = read_poses(bag)
+                start_wall, start_log = time.monotonic(), None
+                for _, log_time, msg in bag.messages([info.topic]):
+                    start_log = log_time if start_log is None else start_log
+                    due = start_wall + (log_time - start_log) / 1e9 / max(rate, 1e-6)
+                    delay = due - time.monotonic()
+                    if delay > 0:
+                        time.sleep(delay)
+                    stamp = stamp_ns(msg.header)
+                    self.pub.publish(cloud_from_serialized(msg, stamp, str(msg.header.frame_id)))
+                    self.published += 1
+                    if len(poses):
+                        try:
+                            pose = poses.lookup(str(msg.header.frame_id), stamp)
+                            self.pub_pose.publish(_pose_msg(pose, stamp, poses.root(str(msg.header.frame_id))))
+                        except PoseLookupError:
+                            pass
+                    if not rclpy.ok():
+                        break
+            self.get_logger().info(f"played {info.count} clouds of {info.topic} from {self.path}")
+            if not self.get_parameter("loop").value:
+                break
+        return self.published
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = BagPlayer()
+        node.wait_for_subscribers()
+        node.play()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,171 @@
+"""Run the occupancy node on a bag through the bag player, in separate processes, and measure it.
+
+    python -m occmae_ros.live_run BAG [--checkpoint CKPT] [--rate 1.0] [--png OUT.png] [--json OUT.json]
+
+End-to-end latency of a frame is the time from the cloud reaching this process (a subscriber of the input topic,
+like any consumer of the driver) to its ``~/occupancy`` reaching this process, matched by header stamp. Frames
+the node dropped to keep up are counted, not timed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _stamp(msg) -> int:
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | None = None,
+        topic: str | None = None, timeout: float = 600.0, node_params: list[str] | None = None) -> dict:
+    import rclpy
+    from nav_msgs.msg import OccupancyGrid
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Float32
+
+    bindir = Path(sys.executable).parent
+    env = dict(os.environ)
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    params = ["-p", "publish_features:=false"] + sum((["-p", p] for p in node_params or []), [])
+    if checkpoint:
+        params += ["-p", f"checkpoint:={checkpoint}"]
+    node_proc = subprocess.Popen([str(bindir / "occupancy_node"), "--ros-args", "-r", "points:=/points", *params],
+                                 env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rclpy.init()
+    node = rclpy.create_node(f"occmae_live_run_{os.getpid()}")
+    qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+    arrivals: dict[int, float] = {}
+    answers: dict[int, float] = {}
+    proc_ms: list[float] = []
+    last = {}
+    lock = threading.Lock()
+
+    def on_points(msg):
+        with lock:
+            arrivals[_stamp(msg)] = time.monotonic()
+            last["points"] = msg
+
+    def on_occ(msg):
+        with lock:
+            answers[_stamp(msg)] = time.monotonic()
+            last["occupancy"] = msg
+
+    def on_grid(msg):
+        with lock:
+            last["grid"] = msg
+
+    node.create_subscription(PointCloud2, "/points", on_points, qos)
+    node.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occ, qos)
+    node.create_subscription(OccupancyGrid, "/occupancy_node/occupancy_grid", on_grid, qos)
+    node.create_subscription(Float32, "/occupancy_node/processing_time_ms", lambda m: proc_ms.append(m.data), 10)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+    spin = threading.Thread(target=ex.spin, daemon=True)
+    spin.start()
+    try:
+        # the node subscribes once it sees a publisher: this one makes it do so before the player starts
+        warm = node.create_publisher(PointCloud2, "/points", qos)
+        end = time.time() + 120
+        while time.time() < end and node.count_subscribers("/points") < 2:  # the node's and this process's
+            if node_proc.poll() is not None:
+                raise RuntimeError(f"occupancy_node exited:\n{node_proc.stdout.read()[-3000:]}")
+            time.sleep(0.1)
+        if node.count_subscribers("/points") < 2:
+            raise RuntimeError("occupancy_node did not subscribe to /points within 120 s")
+        player_args = [str(bindir / "bag_player"), "--ros-args", "-p", f"bag:={bag}", "-p", f"rate:={rate}",
+                       "-p", "output_topic:=/points"]
+        if topic:
+            player_args += ["-p", f"topic:={topic}"]
+        player = subprocess.run(player_args, env=env, capture_output=True, text=True, timeout=timeout)
+        if player.returncode != 0:
+            raise RuntimeError(f"bag_player failed:\n{player.stderr[-3000:]}")
+        time.sleep(2.0)  # let the last frame through
+        node.destroy_publisher(warm)
+    finally:
+        ex.shutdown()
+        node_proc.terminate()
+        try:
+            log, _ = node_proc.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+            log, _ = node_proc.communicate()
+    with lock:
+        lat = sorted((answers[s] - arrivals[s]) * 1e3 for s in answers if s in arrivals)
+        n_in, n_out = len(arrivals), len(answers)
+        grid, points = last.get("grid"), last.get("points")
+    node.destroy_node()
+    rclpy.shutdown()
+    pct = lambda q: float(np.percentile(lat, q)) if lat else float("nan")
+    summary = {"bag": str(bag), "frames_in": n_in, "frames_answered": n_out, "frames_dropped": n_in - n_out,
+               "latency_ms_p50": pct(50), "latency_ms_p99": pct(99), "latency_ms_max": max(lat) if lat else float("nan"),
+               "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"), "rate": rate}
+    if png and grid is not None:
+        summary["png"] = str(render_grid_png(grid, points, png))
+    return summary
+
+
+def render_grid_png(grid, points, path: str) -> Path:
+    """The last ~/occupancy_grid (grey: 0..100, dark blue: unknown) with the input points on top (orange)."""
+    from PIL import Image, ImageDraw
+
+    from occmae_core.pointcloud2 import decode
+
+    w, h = grid.info.width, grid.info.height
+    cells = np.array(grid.data, dtype=np.int8).reshape(h, w)
+    img = np.zeros((h, w, 3), np.uint8)
+    known = cells >= 0
+    v = (cells.clip(0, 100) * 2.55).astype(np.uint8)
+    img[known] = np.stack([v, v, v], axis=-1)[known]
+    img[~known] = (10, 20, 50)
+    if points is not None:
+        xyz = decode(points, ["x", "y", "z"]).points
+        ix = ((xyz[:, 0] - grid.info.origin.position.x) / grid.info.resolution).astype(int)
+        iy = ((xyz[:, 1] - grid.info.origin.position.y) / grid.info.resolution).astype(int)
+        ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+        img[iy[ok], ix[ok]] = (255, 140, 0)
+    scale = max(1, 768 // max(w, h))
+    pic = Image.fromarray(img[::-1]).resize((w * scale, h * scale), Image.NEAREST)
+    canvas = Image.new("RGB", (pic.width, pic.height + 20), (0, 0, 0))
+    canvas.paste(pic, (0, 20))
+    ImageDraw.Draw(canvas).text((4, 4), "occupancy grid (grey = probability, blue = unknown), input points orange",
+                                fill=(255, 255, 255))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    canvas.save(path)
+    return Path(path)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bag")
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--topic")
+    ap.add_argument("--rate", type=float, default=1.0)
+    ap.add_argument("--png", default="out/last_prediction.png")
+    ap.add_argument("--json")
+    args = ap.parse_args(argv)
+    s = run(args.bag, args.checkpoint, args.rate, args.png, args.topic)
+    print(f"{s['bag']}: {s['frames_in']} clouds in, {s['frames_answered']} answered, {s['frames_dropped']} dropped "
+          f"to keep up")
+    print(f"end-to-end latency p50 {s['latency_ms_p50']:.0f} ms, p99 {s['latency_ms_p99']:.0f} ms, max "
+          f"{s['latency_ms_max']:.0f} ms; node processing p50 {s['processing_ms_p50']:.0f} ms")
+    if "png" in s:
+        print(f"last prediction: {s['png']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(s, indent=2))
+    return 0 if s["frames_answered"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,303 @@
+"""``occupancy_node``: PointCloud2 in; predicted occupancy, a bird's-eye grid and backbone features out.
+
+The subscription callback only stores the newest cloud; a worker thread processes it. Clouds that arrive while
+the worker is busy replace the waiting one and are counted as dropped. A cloud that cannot be decoded is
+rejected with one warning that names the problem; the node goes on with the next one.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from importlib import resources
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import OccupancyGrid
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.node import Node
+from rclpy.qos import (QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy,
+                       qos_profile_best_available, qos_profile_sensor_data, qos_profile_system_default)
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import Float32, Float32MultiArray
+from visualization_msgs.msg import MarkerArray
+
+from occmae_core.checkpoint import load_model
+from occmae_core.online import OnlinePredictor
+from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_ros import messages
+
+INPUT_QOS = {
+    "best_available": qos_profile_best_available,
+    "sensor_data": qos_profile_sensor_data,
+    "reliable": QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability=QoSReliabilityPolicy.RELIABLE),
+    "system_default": qos_profile_system_default,
+}
+#: Large outputs are published RELIABLE with a small depth: BEST_EFFORT drops multi-MB messages between processes.
+OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability=QoSReliabilityPolicy.RELIABLE,
+                        durability=QoSDurabilityPolicy.VOLATILE)
+MAX_POINTS = 5_000_000
+
+
+def default_checkpoint() -> str:
+    """The bundled checkpoint (realtime preset, trained on simulator bags; see README)."""
+    return str(resources.files("occmae_ros") / "checkpoints" / "realtime_sim.pth")
+
+
+def _describe(text: str, lo: float | None = None, hi: float | None = None, integer: bool = False
+              ) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    return d
+
+
+class OccupancyNode(Node):
+    def __init__(self) -> None:
+        super().__init__("occupancy_node")
+        p = self.declare_parameter
+        p("checkpoint", default_checkpoint(), _describe("occmae checkpoint (.pth); default: the bundled one"))
+        p("device", "auto", _describe("auto, cpu or cuda"))
+        p("threshold", 0.3, _describe("occupancy probability published as occupied", 0.0, 1.0))
+        p("intensity_field", "intensity", _describe("input field used as the intensity feature"))
+        p("intensity_scale", 0.0, _describe("factor to 0..1 intensity; 0 = auto (1 or 1/255)", 0.0, 1.0))
+        p("min_range", 0.0, _describe("points nearer than this (horizontal, m) are ignored", 0.0, 1000.0))
+        p("max_range", 200.0, _describe("points farther than this (horizontal, m) are ignored", 0.0, 1000.0))
+        p("bev_z_min", -1.5, _describe("bottom of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
+        p("bev_z_max", 1.0, _describe("top of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
+        p("publish_occupancy", True, _describe("publish ~/occupancy"))
+        p("publish_grid", True, _describe("publish ~/occupancy_grid"))
+        p("publish_features", True, _describe("publish ~/features"))
+        p("publish_bev_features", False, _describe("publish ~/bev_features"))
+        p("publish_markers", False, _describe("publish ~/occupancy_markers"))
+        p("max_markers", 20000, _describe("voxels in ~/occupancy_markers at most", 1, 1_000_000, integer=True))
+        p("input_qos", "best_available", _describe("best_available, sensor_data, reliable or system_default"))
+        p("num_threads", 2, _describe("torch CPU threads", 1, 256, integer=True))
+
+        torch.set_num_threads(int(self.get_parameter("num_threads").value))
+        self.device = self._device(str(self.get_parameter("device").value))
+        self.checkpoint = str(self.get_parameter("checkpoint").value)
+        model, _ = load_model(self.checkpoint, self.device)
+        self.channels = model.config.features.channels
+        self.intensity_auto = True
+        self.predictor = OnlinePredictor(model)
+        self._apply_params()
+        self.add_on_set_parameters_callback(self._on_params)
+
+        self.pub_occupancy = self.create_publisher(PointCloud2, "~/occupancy", OUTPUT_QOS)
+        self.pub_grid = self.create_publisher(OccupancyGrid, "~/occupancy_grid", OUTPUT_QOS)
+        self.pub_features = self.create_publisher(PointCloud2, "~/features", OUTPUT_QOS)
+        self.pub_bev = self.create_publisher(Float32MultiArray, "~/bev_features", OUTPUT_QOS)
+        self.pub_markers = self.create_publisher(MarkerArray, "~/occupancy_markers", OUTPUT_QOS)
+        self.pub_time = self.create_publisher(Float32, "~/processing_time_ms", 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+        qos_name = str(self.get_parameter("input_qos").value)
+        if qos_name not in INPUT_QOS:
+            self.get_logger().warning(f"input_qos {qos_name!r} is not one of {sorted(INPUT_QOS)}; using best_available")
+            qos_name = "best_available"
+        self.qos_name = qos_name
+        self.sub = None
+        self._subscribe()
+
+        self._lock = threading.Lock()
+        self._pending: PointCloud2 | None = None
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.received = self.processed = self.dropped = self.rejected = 0
+        self._times: deque[float] = deque(maxlen=100)
+        self._in_stamps: deque[float] = deque(maxlen=50)
+        self._out_stamps: deque[float] = deque(maxlen=50)
+        self._last_rejection = ""
+        self._worker = threading.Thread(target=self._work, name="occmae-worker", daemon=True)
+        self._worker.start()
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"occupancy_node ready: checkpoint {self.checkpoint} ({model.config.name} preset, "
+                               f"features {', '.join(self.channels)}), device {self.device}, input QoS {qos_name}")
+
+    # ------------------------------------------------------------------ parameters
+    def _device(self, name: str) -> torch.device:
+        if name == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if name == "cuda" and not torch.cuda.is_available():
+            self.get_logger().warning("device cuda requested but CUDA is not available; using cpu")
+            return torch.device("cpu")
+        return torch.device(name)
+
+    def _apply_params(self, overrides: dict | None = None) -> None:
+        get = lambda n: (overrides or {}).get(n, self.get_parameter(n).value)
+        m = self.predictor.model
+        self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
+                                         float(get("bev_z_min")), float(get("bev_z_max")))
+        self.intensity_field = str(get("intensity_field"))
+        scale = float(get("intensity_scale"))
+        self.intensity_scale = None if scale == 0.0 else scale
+        self.publish = {k: bool(get(f"publish_{k}")) for k in ("occupancy", "grid", "features", "bev_features",
+                                                               "markers")}
+        self.max_markers = int(get("max_markers"))
+
+    def _on_params(self, params) -> SetParametersResult:
+        fixed = {"checkpoint", "device", "input_qos", "num_threads"}
+        changed = {q.name: q.value for q in params}
+        if fixed & set(changed):
+            return SetParametersResult(successful=False,
+                                       reason=f"{', '.join(sorted(fixed & set(changed)))} apply at start-up only")
+        with self._lock:
+            self._apply_params(changed)
+        return SetParametersResult(successful=True)
+
+    def _on_incompatible_qos(self, event) -> None:
+        self.get_logger().warning(
+            f"incompatible QoS with a publisher of {self.resolve_topic_name('points')} (policy "
+            f"{event.last_policy_kind}); the "
+            "input subscription is not receiving. Fix: set input_qos to match the driver (reliable for RELIABLE "
+            "publishers such as Livox, sensor_data for BEST_EFFORT), or keep best_available")
+
+    # ------------------------------------------------------------------ input
+    def _subscribe(self) -> None:
+        """Subscribe to ``points``. BEST_AVAILABLE resolves its policies against the publishers that exist when
+        the subscription is created, and with none it picks the strictest (RELIABLE, TRANSIENT_LOCAL,
+        MANUAL_BY_TOPIC), which no ordinary driver matches; so with best_available the node waits for the first
+        publisher before subscribing."""
+        if self.qos_name == "best_available" and self.count_publishers(self.resolve_topic_name("points")) == 0:
+            if not hasattr(self, "_wait_timer"):
+                self.get_logger().info(f"waiting for a publisher on {self.resolve_topic_name('points')}")
+                self._wait_timer = self.create_timer(0.2, self._subscribe)
+            return
+        if hasattr(self, "_wait_timer"):
+            self.destroy_timer(self._wait_timer)
+            del self._wait_timer
+        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
+        self.sub = self.create_subscription(PointCloud2, "points", self._on_cloud, INPUT_QOS[self.qos_name],
+                                            event_callbacks=events)
+
+    def _on_cloud(self, msg: PointCloud2) -> None:
+        with self._lock:
+            self.received += 1
+            self._in_stamps.append(time.monotonic())
+            if self._pending is not None:
+                self.dropped += 1
+            self._pending = msg
+        self._wake.set()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            if not self._wake.wait(timeout=0.2):
+                continue
+            with self._lock:
+                msg, self._pending = self._pending, None
+                self._wake.clear()
+            if msg is None:
+                continue
+            try:
+                self._process(msg)
+            except (PointCloudLayoutError, ValueError, KeyError) as exc:
+                self.rejected += 1
+                self._last_rejection = str(exc)
+                self.get_logger().warning(f"rejected cloud (stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}, "
+                                          f"frame {msg.header.frame_id!r}): {exc}")
+            except Exception as exc:  # the node must not die on one message
+                self.rejected += 1
+                self._last_rejection = f"{type(exc).__name__}: {exc}"
+                self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
+
+    def _features(self, msg: PointCloud2) -> np.ndarray:
+        if msg.width * msg.height > MAX_POINTS:
+            raise PointCloudLayoutError(f"{msg.width} x {msg.height} points exceeds the limit of {MAX_POINTS}")
+        names = [f.name for f in msg.fields]
+        want = [self.intensity_field if c == "intensity" else c for c in self.channels]
+        missing = [w for w in want if w not in names]
+        if missing:
+            raise PointCloudLayoutError(f"cloud has no field {missing[0]!r} (fields: {', '.join(names)}); the model "
+                                        f"needs {', '.join(self.channels)} (set intensity_field to rename intensity)")
+        pts = decode(msg, want).points
+        if "intensity" in self.channels:
+            col = pts[:, self.channels.index("intensity")]
+            scale = self.intensity_scale
+            if scale is None:
+                scale = 1.0 if col.size == 0 or float(col.max()) <= 1.0 else 1.0 / 255.0
+            if scale != 1.0:
+                col *= np.float32(scale)
+        return pts
+
+    # ------------------------------------------------------------------ processing and output
+    def _process(self, msg: PointCloud2) -> None:
+        t0 = time.perf_counter()
+        pts = self._features(msg)
+        with self._lock:
+            predictor, publish = self.predictor, dict(self.publish)
+        active = {k: on and self._subscribed(k) for k, on in publish.items()}
+        res = predictor.process(pts, want_bev_features=active["bev_features"])
+        header = msg.header
+        if active["occupancy"]:
+            self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities))
+        if active["grid"]:
+            self.pub_grid.publish(messages.occupancy_grid(res.grid, predictor.grid_resolution, predictor.grid_origin,
+                                                          header))
+        if active["features"]:
+            self.pub_features.publish(messages.feature_cloud(res.feature_xyz, res.features, header))
+        if active["bev_features"] and res.bev_features is not None:
+            self.pub_bev.publish(messages.float32_multiarray(res.bev_features, ("C", "H", "W")))
+        if active["markers"]:
+            self.pub_markers.publish(messages.cube_markers(res.occupied_xyz, predictor.voxel_size, header,
+                                                           self.max_markers))
+        ms = (time.perf_counter() - t0) * 1e3
+        self.pub_time.publish(Float32(data=float(ms)))
+        self._times.append(ms)
+        self.processed += 1
+        self._out_stamps.append(time.monotonic())
+
+    def _subscribed(self, output: str) -> bool:
+        pub = {"occupancy": self.pub_occupancy, "grid": self.pub_grid, "features": self.pub_features,
+               "bev_features": self.pub_bev, "markers": self.pub_markers}[output]
+        return pub.get_subscription_count() > 0
+
+    @staticmethod
+    def _rate(stamps: deque) -> float:
+        if len(stamps) < 2 or stamps[-1] - stamps[0] <= 0:
+            return 0.0
+        return (len(stamps) - 1) / (stamps[-1] - stamps[0])
+
+    def _publish_diagnostics(self) -> None:
+        times = sorted(self._times)
+        p50 = times[len(times) // 2] if times else 0.0
+        level = DiagnosticStatus.OK
+        message = "ok"
+        if self.rejected:
+            level, message = DiagnosticStatus.WARN, f"last rejection: {self._last_rejection}"
+        values = {"processing_time_ms_p50": f"{p50:.1f}", "input_rate_hz": f"{self._rate(self._in_stamps):.2f}",
+                  "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
+                  "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
+                  "device": str(self.device), "checkpoint": self.checkpoint}
+        self.pub_diag.publish(messages.diagnostics("occmae: occupancy_node", self.get_fully_qualified_name(), level,
+                                                   message, values, self.get_clock().now().to_msg()))
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._worker.join(timeout=2.0)
+        super().destroy_node()
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = OccupancyNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,268 @@
+"""The ROS 2 node with real rclpy in separate processes (a private ROS_DOMAIN_ID for the run, see conftest):
+the colcon build and ros2-run lookup, real KITTI clouds through the bag player, bad clouds, parameters."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy  # noqa: E402
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import OccupancyGrid  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+from std_msgs.msg import Float32MultiArray  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+
+
+class Listener:
+    """A test-side node that records every message of the node's outputs and can publish clouds."""
+
+    def __init__(self, ns: str = "/occupancy_node"):
+        self.node = rclpy.create_node(f"test_listener_{os.getpid()}")
+        self.got: dict[str, list] = {k: [] for k in ("occupancy", "grid", "features", "bev", "markers", "diag")}
+        self.lock = threading.Lock()
+        for key, typ, topic in (("occupancy", PointCloud2, f"{ns}/occupancy"), ("grid", OccupancyGrid, f"{ns}/occupancy_grid"),
+                                ("features", PointCloud2, f"{ns}/features"), ("bev", Float32MultiArray, f"{ns}/bev_features"),
+                                ("markers", MarkerArray, f"{ns}/occupancy_markers"), ("diag", DiagnosticArray, "/diagnostics")):
+            self.node.create_subscription(typ, topic, lambda m, k=key: self._add(k, m), RELIABLE)
+        self.pub = self.node.create_publisher(PointCloud2, "/points", RELIABLE)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def _add(self, key, msg):
+        with self.lock:
+            self.got[key].append(msg)
+
+    def count(self, key) -> int:
+        with self.lock:
+            return len(self.got[key])
+
+    def wait(self, pred, timeout=60.0) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            if pred():
+                return True
+            time.sleep(0.05)
+        return False
+
+    def diag_value(self, key: str) -> str | None:
+        with self.lock:
+            for msg in reversed(self.got["diag"]):
+                for st in msg.status:
+                    if st.name.startswith("occmae"):
+                        return {kv.key: kv.value for kv in st.values}.get(key)
+        return None
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+@pytest.fixture(scope="module")
+def ros():
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def start_node(*params: str) -> subprocess.Popen:
+    args = [str(BIN / "occupancy_node"), "--ros-args", "-r", "points:=/points",
+            "-p", "publish_bev_features:=true", "-p", "publish_markers:=true", *sum((["-p", p] for p in params), [])]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc: subprocess.Popen) -> str:
+    proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+@pytest.fixture(scope="module")
+def node(ros):
+    proc = start_node("threshold:=0.3")
+    listener = Listener()
+    ok = listener.wait(lambda: listener.count("diag") > 0, timeout=90)
+    if not ok:
+        out = stop(proc)
+        pytest.fail(f"occupancy_node did not come up:\n{out[-3000:]}")
+    yield proc, listener
+    listener.close()
+    stop(proc)
+
+
+def fields_of(msg: PointCloud2) -> list[str]:
+    return [f.name for f in msg.fields]
+
+
+def xyz_of(msg: PointCloud2) -> np.ndarray:
+    from occmae_core.pointcloud2 import decode
+
+    return decode(msg, ["x", "y", "z"]).points
+
+
+@pytest.mark.parametrize("bag, frame", [("bags_ros2/kitti_sequence_velodyne_mcap", "velodyne"),
+                                        ("bags_ros2/kitti_object_pclxyzi_sqlite3", "lidar")])
+def test_real_clouds_reach_every_output_with_their_stamp_and_frame(node, realdata, bag, frame):
+    from occmae_core.sources import iter_frames
+
+    proc, lst = node
+    stamps = {f.stamp_ns for f in iter_frames([realdata / bag], fields=[])}
+    before = {k: lst.count(k) for k in lst.got}
+    player = subprocess.run([str(BIN / "bag_player"), "--ros-args", "-p", f"bag:={realdata / bag}", "-p", "rate:=0.25",
+                             "-p", "output_topic:=/points"], capture_output=True, text=True, timeout=120)
+    assert player.returncode == 0, player.stderr[-2000:]
+    assert lst.wait(lambda: all(lst.count(k) > before[k] for k in ("occupancy", "grid", "features", "bev", "markers")),
+                    timeout=60), {k: lst.count(k) - before[k] for k in lst.got}
+    time.sleep(1.0)
+    with lst.lock:
+        new = {k: lst.got[k][before[k]:] for k in ("occupancy", "grid", "features")}
+    from occmae_core.config import preset
+
+    pcr = preset("realtime").voxel.point_cloud_range
+    for key, msgs in new.items():
+        for m in msgs:
+            assert m.header.frame_id == frame
+            assert m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec in stamps
+    occ = new["occupancy"][-1]
+    assert fields_of(occ) == ["x", "y", "z", "probability"] and occ.width > 100
+    xyz = xyz_of(occ)
+    assert np.all(xyz >= np.array(pcr[:3]) - 1e-3) and np.all(xyz <= np.array(pcr[3:]) + 1e-3)
+    feats = new["features"][-1]
+    assert fields_of(feats)[:3] == ["x", "y", "z"] and len(fields_of(feats)) == 3 + 128
+    grid = new["grid"][-1]
+    assert grid.info.width == grid.info.height == 256 and grid.info.resolution == pytest.approx(0.4)
+    assert grid.info.origin.position.x == pytest.approx(pcr[0])
+    data = np.array(grid.data, dtype=np.int8)
+    assert data.min() >= -1 and data.max() <= 100 and (data > 30).any()
+    with lst.lock:
+        bev = lst.got["bev"][-1]
+    assert [d.label for d in bev.layout.dim] == ["C", "H", "W"] and [d.size for d in bev.layout.dim] == [256, 32, 32]
+
+
+def _good_cloud(n=20000, seed=0) -> PointCloud2:
+    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+    from occmae_ros.messages import header_of, to_ros_cloud
+
+    rng = np.random.default_rng(seed)
+    arr = np.zeros(n, VELODYNE_DTYPE)
+    arr["x"], arr["y"] = rng.uniform(-30, 30, n), rng.uniform(-30, 30, n)
+    arr["z"] = -1.7 + rng.normal(0, 0.02, n)
+    arr["intensity"] = rng.uniform(0, 100, n)
+    return to_ros_cloud(encode(arr), header_of(1_000_000_000 + seed, "lidar"))
+
+
+def _bad_clouds() -> list[tuple[str, PointCloud2]]:
+    import array
+
+    from occmae_core.pointcloud2 import encode
+    from occmae_ros.messages import header_of, to_ros_cloud
+
+    no_intensity = to_ros_cloud(encode({"x": np.ones(10), "y": np.ones(10), "z": np.ones(10)}), header_of(5, "lidar"))
+    truncated = _good_cloud(100, 1)
+    truncated.data = array.array("B", bytes(truncated.data)[:500])
+    absurd = _good_cloud(10, 2)
+    absurd.width = 3_000_000_000 // 22
+    overlapping = _good_cloud(10, 3)
+    overlapping.fields[2].offset = 20
+    return [("intensity", no_intensity), ("need at least", truncated), ("exceeds", absurd), ("runs past", overlapping)]
+
+
+def test_bad_clouds_are_rejected_and_good_ones_answered(node):
+    proc, lst = node
+    time.sleep(1.5)
+    rejected0 = int(lst.diag_value("rejected") or 0)
+    processed0 = int(lst.diag_value("processed") or 0)
+    answered = 0
+    for i, (_, bad) in enumerate(_bad_clouds()):
+        n0 = lst.count("occupancy")
+        lst.pub.publish(bad)
+        time.sleep(0.5)
+        lst.pub.publish(_good_cloud(seed=10 + i))
+        assert lst.wait(lambda: lst.count("occupancy") > n0, timeout=30)
+        answered += 1
+    assert lst.wait(lambda: int(lst.diag_value("rejected") or 0) == rejected0 + 4
+                    and int(lst.diag_value("processed") or 0) >= processed0 + answered, timeout=10), \
+        (lst.diag_value("rejected"), lst.diag_value("processed"))
+    assert proc.poll() is None  # still alive
+
+
+def test_raising_the_threshold_publishes_fewer_voxels(node):
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    proc, lst = node
+    client = lst.node.create_client(SetParameters, "/occupancy_node/set_parameters")
+    assert client.wait_for_service(timeout_sec=20)
+    counts = []
+    for thr in (0.2, 0.6):
+        req = SetParameters.Request(parameters=[Parameter(name="threshold", value=ParameterValue(
+            type=ParameterType.PARAMETER_DOUBLE, double_value=thr))])
+        fut = client.call_async(req)
+        assert lst.wait(lambda: fut.done(), timeout=20) and fut.result().results[0].successful
+        n0 = lst.count("occupancy")
+        lst.pub.publish(_good_cloud(seed=42))
+        assert lst.wait(lambda: lst.count("occupancy") > n0, timeout=30)
+        with lst.lock:
+            counts.append(lst.got["occupancy"][-1].width)
+    assert counts[0] > counts[1], counts
+    req = SetParameters.Request(parameters=[Parameter(name="device", value=ParameterValue(
+        type=ParameterType.PARAMETER_STRING, string_value="cuda"))])
+    fut = client.call_async(req)
+    assert lst.wait(lambda: fut.done(), timeout=20)
+    assert not fut.result().results[0].successful and "start-up only" in fut.result().results[0].reason
+
+
+def test_colcon_build_and_the_ros2_run_lookup(ros, tmp_path):
+    colcon = BIN / "colcon"
+    if not colcon.exists():
+        pytest.skip("colcon is not installed in this environment")
+    src = tmp_path / "src" / "occmae_ros"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "install", "log", "*.egg-info",
+                                                              "__pycache__", ".pytest_cache", ".hypothesis", "bags"))
+    res = subprocess.run([str(colcon), "build", "--base-paths", str(tmp_path / "src"), "--build-base",
+                          str(tmp_path / "build"), "--install-base", str(tmp_path / "install")],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    env = dict(os.environ, AMENT_PREFIX_PATH=f"{tmp_path / 'install' / 'occmae_ros'}:{sys.prefix}")
+    # what `ros2 run occmae_ros occupancy_node` does: the ament index, then lib/<package>/<executable>
+    lookup = subprocess.run([sys.executable, "-c", (
+        "import os, sys; from ament_index_python.packages import get_package_prefix;"
+        "p = get_package_prefix('occmae_ros'); exe = os.path.join(p, 'lib', 'occmae_ros', 'occupancy_node');"
+        "assert os.path.isfile(exe) and os.access(exe, os.X_OK), exe; print(exe)")],
+        env=env, capture_output=True, text=True, timeout=60)
+    assert lookup.returncode == 0, lookup.stderr
+    exe = lookup.stdout.strip()
+    share = tmp_path / "install" / "occmae_ros" / "share" / "occmae_ros"
+    assert (share / "package.xml").exists() and (share / "config" / "occupancy_node.yaml").exists()
+    assert (share / "launch" / "occupancy.launch.py").exists()
+    proc = subprocess.Popen([exe, "--ros-args", "-r", "__node:=built_node", "--params-file",
+                             str(share / "config" / "occupancy_node.yaml")], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lst = Listener(ns="/built_node")
+    try:
+        assert lst.wait(lambda: any(st.hardware_id.endswith("built_node") for m in list(lst.got["diag"])
+                                    for st in m.status), timeout=90), "the built executable never answered"
+    finally:
+        lst.close()
+        out = stop(proc)
+    assert "occupancy_node ready" in out
