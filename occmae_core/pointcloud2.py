@@ -61,7 +61,7 @@ class CloudMessage:
     is_bigendian: bool
     point_step: int
     row_step: int
-    data: array.array
+    data: array.array | np.ndarray
     is_dense: bool
 
 

@@ -217,6 +217,18 @@ def test_missing_xyz_is_named():
 
 
 # ------------------------------------------------------------------ wire parsers against rosbags
+def rosbags_cloud(ts, cloud: CloudMessage, sec: int, nanosec: int, frame_id: str):
+    """A rosbags sensor_msgs/PointCloud2 carrying ``cloud``."""
+    t = ts.types
+    return t["sensor_msgs/msg/PointCloud2"](
+        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+                                        frame_id=frame_id),
+        height=cloud.height, width=cloud.width,
+        fields=[t["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype, count=f.count)
+                for f in cloud.fields],
+        is_bigendian=False, point_step=cloud.point_step, row_step=cloud.row_step,
+        data=np.frombuffer(cloud.data, np.uint8), is_dense=cloud.is_dense)
+
 @pytest.mark.parametrize("little_endian", [True, False])
 def test_cdr_and_ros1_parsers_agree_with_rosbags(little_endian):
     from rosbags.typesys import Stores, get_typestore
@@ -226,13 +238,7 @@ def test_cdr_and_ros1_parsers_agree_with_rosbags(little_endian):
     arr = random_points(LAYOUTS["livox"], 33, np.random.default_rng(7), nan_every=3)
     cloud = encode(arr, organized_shape=(3, 11), row_padding=2)
     ts = get_typestore(Stores.ROS2_JAZZY)
-    t = ts.types
-    msg = t["sensor_msgs/msg/PointCloud2"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=12, nanosec=345), frame_id="lidar_top"),
-        height=3, width=11, fields=[t["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype,
-                                                                    count=f.count) for f in cloud.fields],
-        is_bigendian=False, point_step=cloud.point_step, row_step=cloud.row_step,
-        data=np.frombuffer(cloud.data, np.uint8), is_dense=False)
+    msg = rosbags_cloud(ts, cloud, 12, 345, "lidar_top")
     raw = ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2", little_endian=little_endian)
     parsed = parse_cdr_pointcloud2(raw)
     assert parsed.header.stamp == 12 * 10 ** 9 + 345 and parsed.header.frame_id == "lidar_top"
@@ -256,12 +262,7 @@ def test_truncated_cdr_names_the_problem():
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
-    t = ts.types
-    msg = t["sensor_msgs/msg/PointCloud2"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=1, nanosec=2), frame_id="v"),
-        height=1, width=4, fields=[t["sensor_msgs/msg/PointField"](name=f.name, offset=f.offset, datatype=f.datatype,
-                                                                   count=f.count) for f in cloud.fields],
-        is_bigendian=False, point_step=22, row_step=88, data=np.frombuffer(cloud.data, np.uint8), is_dense=True)
+    msg = rosbags_cloud(ts, cloud, 1, 2, "v")
     raw = bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
     with pytest.raises(WireFormatError, match="runs past the message end"):
         parse_cdr_pointcloud2(raw[:-40])

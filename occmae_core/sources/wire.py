@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occmae_core.pointcloud2 import PointField
+from occmae_core.pointcloud2 import CloudMessage, PointField
 
 
 class WireFormatError(ValueError):
@@ -28,18 +28,10 @@ class CloudHeader:
 
 
 @dataclass
-class SerializedCloud:
+class SerializedCloud(CloudMessage):
     """PointCloud2 attributes over a serialized buffer; ``data`` is a read-only uint8 view into it."""
 
-    header: CloudHeader
-    height: int
-    width: int
-    fields: list[PointField]
-    is_bigendian: bool
-    point_step: int
-    row_step: int
-    data: np.ndarray
-    is_dense: bool
+    header: CloudHeader = None  # type: ignore[assignment]
 
 
 class _Cursor:
@@ -105,7 +97,7 @@ def _body(c: _Cursor, header: CloudHeader, nul: bool) -> SerializedCloud:
     point_step, row_step = c.u32(), c.u32()
     data = c.blob()
     is_dense = bool(c.u8()) if c.pos < len(c.buf) else True
-    return SerializedCloud(header, height, width, fields, is_bigendian, point_step, row_step, data, is_dense)
+    return SerializedCloud(height, width, fields, is_bigendian, point_step, row_step, data, is_dense, header)
 
 
 def parse_cdr_pointcloud2(raw: bytes | memoryview | np.ndarray) -> SerializedCloud:

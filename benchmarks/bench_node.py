@@ -1,0 +1,94 @@
+"""End-to-end latency of occupancy_node at 10 Hz on real 64-beam KITTI scans, per preset (separate processes).
+
+    python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60]
+
+A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
+plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets). It never leaves the temporary
+folder (KITTI licence). Presets other than realtime run with untrained weights: latency does not depend on them.
+Goal for the realtime preset on 2 CPU cores: p50 <= 100 ms, p99 <= 150 ms, no growing backlog.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import REALDATA, table  # noqa: E402
+
+from occmae_core.checkpoint import model_checkpoint, save_atomic  # noqa: E402
+from occmae_core.config import PRESETS, preset  # noqa: E402
+from occmae_core.model.occmae import OccupancyMAE  # noqa: E402
+from occmae_core.online import OnlinePredictor  # noqa: E402
+from occmae_core.pointcloud2 import encode  # noqa: E402
+from occmae_core.sources.writer import BagWriter  # noqa: E402
+from occmae_ros.live_run import run  # noqa: E402
+from occmae_ros.occupancy_node import default_checkpoint  # noqa: E402
+
+DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "elongation", "time_lag"],
+                  "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4", "<f4", "<f4"],
+                  "offsets": [0, 4, 8, 12, 16, 18, 22, 26], "itemsize": 30})
+
+
+def write_bag(path: Path, frames: int) -> list[np.ndarray]:
+    scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in sorted((REALDATA / "kitti_sequence").glob("*.bin"))]
+    with BagWriter(path) as w:
+        for i in range(frames):
+            s = scans[i % len(scans)]
+            arr = np.zeros(len(s), DTYPE)
+            for k, name in enumerate(("x", "y", "z", "intensity")):
+                arr[name] = s[:, k]
+            w.write_cloud("/velodyne_points", encode(arr), 1_700_000_000_000_000_000 + i * 100_000_000, "velodyne")
+    return scans
+
+
+def stage_times(name: str, ckpt: str, scans: list[np.ndarray]) -> dict[str, float]:
+    from occmae_core.checkpoint import load_model
+
+    model, _ = load_model(ckpt)
+    pred = OnlinePredictor(model)
+    rows = []
+    for s in scans[:3] * 2:
+        pts = np.concatenate([s, np.zeros((len(s), model.config.features.num_features - 4), np.float32)], axis=1)
+        rows.append(pred.process(np.ascontiguousarray(pts)).timings_ms)
+    return {k: float(np.median([r[k] for r in rows[1:]])) for k in rows[0]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", nargs="+", default=["realtime", "nuscenes", "kitti"])
+    ap.add_argument("--frames", type=int, default=60)
+    args = ap.parse_args()
+    if not (REALDATA / "kitti_sequence").exists():
+        sys.exit(f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
+    torch.set_num_threads(2)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = Path(tmp) / "kitti_10hz"
+        scans = write_bag(bag, args.frames)
+        for name in args.presets:
+            if name == "realtime":
+                ckpt = default_checkpoint()
+            else:
+                torch.manual_seed(0)
+                ckpt = str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))), Path(tmp) / f"{name}.pth"))
+            st = stage_times(name, ckpt, scans)
+            s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true"])
+            goal = name == "realtime"
+            met = "yes" if s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150 and s["frames_dropped"] == 0 \
+                else "NO"
+            rows.append([name, s["frames_in"], s["frames_answered"], s["frames_dropped"], f"{s['latency_ms_p50']:.0f}",
+                         f"{s['latency_ms_p99']:.0f}", f"{s['processing_ms_p50']:.0f}",
+                         " / ".join(f"{st[k]:.0f}" for k in ("filter", "model", "occupancy", "features")),
+                         met if goal else "-"])
+    print(f"10 Hz, {args.frames} real HDL-64E clouds per preset, 2 CPU threads in the node; times in ms")
+    print(table(["preset", "in", "answered", "dropped", "e2e p50", "e2e p99", "node p50",
+                 "stages: filter / model / occupancy / features", "goal met"], rows))
+
+
+if __name__ == "__main__":
+    main()
