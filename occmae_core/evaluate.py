@@ -153,3 +153,26 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
             completion_png(c.visible, c.target, scores_by["model"][i] >= thr, f"{png_dir}/frame_{i:04d}.png",
                            title=f"{c.origin}  masked F1 {m['f1']:.3f}  AP {m['ap']:.3f} (all frames)")
     return results
+
+
+def best_f1_threshold(scores: list[torch.Tensor], labels: list[torch.Tensor], bins: int = 1000) -> float:
+    """The probability threshold (to 1/``bins``) that maximises F1 over the pooled elements; histograms, so it
+    costs one pass however many voxels there are."""
+    pos = torch.zeros(bins, dtype=torch.float64)
+    neg = torch.zeros(bins, dtype=torch.float64)
+    for s, lab in zip(scores, labels):
+        idx = (s.float().clamp(0, 1 - 1e-7) * bins).long()
+        pos += torch.bincount(idx[lab], minlength=bins).double()
+        neg += torch.bincount(idx[~lab], minlength=bins).double()
+    tp = pos.flip(0).cumsum(0).flip(0)  # predicted positive: score >= bin start
+    fp = neg.flip(0).cumsum(0).flip(0)
+    f1 = 2 * tp / (2 * tp + fp + (pos.sum() - tp)).clamp(min=1)
+    return float(torch.argmax(f1)) / bins
+
+
+def calibrate_threshold(model: "OccupancyMAE", points: list[torch.Tensor], seed: int = 0) -> float:
+    """Masked-voxel F1-optimal threshold of ``model`` on ``points`` (label-free: the masking makes the labels)."""
+    cases = masked_cases(model, points, [""] * len(points), seed)
+    scores = [score_grid(model, seen)[~c.visible] for c, seen in cases]
+    labels = [c.target[~c.visible] for c, _ in cases]
+    return best_f1_threshold(scores, labels)

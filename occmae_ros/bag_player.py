@@ -2,7 +2,7 @@
 
 For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
 the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
-(reliable or sensor_data). Poses, where the bag has /tf or Odometry, go out as geometry_msgs/PoseStamped on
+(reliable or sensor_data), ``restamp`` (stamp each cloud with the time it is published). Poses, where the bag has /tf or Odometry, go out as geometry_msgs/PoseStamped on
 ``~/pose`` (tf2_msgs is not available from PyPI).
 """
 from __future__ import annotations
@@ -46,6 +46,7 @@ class BagPlayer(Node):
         self.declare_parameter("loop", False)
         self.declare_parameter("output_topic", "points")
         self.declare_parameter("qos", "reliable")
+        self.declare_parameter("restamp", False)
         self.path = str(self.get_parameter("bag").value)
         if not self.path:
             raise ValueError("set the bag parameter: --ros-args -p bag:=PATH")
@@ -67,6 +68,7 @@ class BagPlayer(Node):
     def play(self) -> int:
         """Publish the bag once (or forever with loop); returns the clouds published."""
         rate = float(self.get_parameter("rate").value)
+        restamp = bool(self.get_parameter("restamp").value)
         topic = str(self.get_parameter("topic").value) or None
         while rclpy.ok():
             with Bag(self.path) as bag:
@@ -80,7 +82,10 @@ class BagPlayer(Node):
                     if delay > 0:
                         time.sleep(delay)
                     stamp = stamp_ns(msg.header)
-                    self.pub.publish(cloud_from_serialized(msg, stamp, str(msg.header.frame_id)))
+                    out = cloud_from_serialized(msg, stamp, str(msg.header.frame_id))
+                    if restamp:  # the publish time, for end-to-end latency measured from the header
+                        out.header.stamp = self.get_clock().now().to_msg()
+                    self.pub.publish(out)
                     self.published += 1
                     if len(poses):
                         try:

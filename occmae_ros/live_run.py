@@ -2,9 +2,9 @@
 
     python -m occmae_ros.live_run BAG [--checkpoint CKPT] [--rate 1.0] [--png OUT.png] [--json OUT.json]
 
-End-to-end latency of a frame is the time from the cloud reaching this process (a subscriber of the input topic,
-like any consumer of the driver) to its ``~/occupancy`` reaching this process, matched by header stamp. Frames
-the node dropped to keep up are counted, not timed.
+The player stamps every cloud with the time it publishes it (``restamp``); the end-to-end latency of a frame is
+the time from that stamp to its ``~/occupancy`` reaching this process (which does not itself subscribe to the
+multi-MB input, so it adds no load). Frames the node dropped to keep up are counted, not timed.
 """
 from __future__ import annotations
 
@@ -46,27 +46,20 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     rclpy.init()
     node = rclpy.create_node(f"occmae_live_run_{os.getpid()}")
     qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
-    arrivals: dict[int, float] = {}
-    answers: dict[int, float] = {}
+    answers: dict[int, float] = {}  # header stamp -> latency ms
     proc_ms: list[float] = []
     last = {}
     lock = threading.Lock()
 
-    def on_points(msg):
-        with lock:
-            arrivals[_stamp(msg)] = time.monotonic()
-            last["points"] = msg
-
     def on_occ(msg):
         with lock:
-            answers[_stamp(msg)] = time.monotonic()
+            answers[_stamp(msg)] = (time.time_ns() - _stamp(msg)) / 1e6
             last["occupancy"] = msg
 
     def on_grid(msg):
         with lock:
             last["grid"] = msg
 
-    node.create_subscription(PointCloud2, "/points", on_points, qos)
     node.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occ, qos)
     node.create_subscription(OccupancyGrid, "/occupancy_node/occupancy_grid", on_grid, qos)
     node.create_subscription(Float32, "/occupancy_node/processing_time_ms", lambda m: proc_ms.append(m.data), 10)
@@ -78,14 +71,14 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         # the node subscribes once it sees a publisher: this one makes it do so before the player starts
         warm = node.create_publisher(PointCloud2, "/points", qos)
         end = time.time() + 120
-        while time.time() < end and node.count_subscribers("/points") < 2:  # the node's and this process's
+        while time.time() < end and node.count_subscribers("/points") < 1:
             if node_proc.poll() is not None:
                 raise RuntimeError(f"occupancy_node exited:\n{node_proc.stdout.read()[-3000:]}")
             time.sleep(0.1)
-        if node.count_subscribers("/points") < 2:
+        if node.count_subscribers("/points") < 1:
             raise RuntimeError("occupancy_node did not subscribe to /points within 120 s")
         player_args = [str(bindir / "bag_player"), "--ros-args", "-p", f"bag:={bag}", "-p", f"rate:={rate}",
-                       "-p", "output_topic:=/points"]
+                       "-p", "output_topic:=/points", "-p", "restamp:=true"]
         if topic:
             player_args += ["-p", f"topic:={topic}"]
         player = subprocess.run(player_args, env=env, capture_output=True, text=True, timeout=timeout)
@@ -101,10 +94,20 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         except subprocess.TimeoutExpired:
             node_proc.kill()
             log, _ = node_proc.communicate()
+    from occmae_core.sources import Bag
+
+    with Bag(bag) as b:
+        n_in = b.pointcloud_topic(topic).count
     with lock:
-        lat = sorted((answers[s] - arrivals[s]) * 1e3 for s in answers if s in arrivals)
-        n_in, n_out = len(arrivals), len(answers)
-        grid, points = last.get("grid"), last.get("points")
+        lat = sorted(answers.values())
+        n_out = len(answers)
+        grid = last.get("grid")
+    points = None
+    if png and grid is not None:  # the input cloud of the last answered frame, for the picture
+        from occmae_core.sources import iter_frames
+
+        frames = list(iter_frames([bag], topic, fields=[]))
+        points = frames[min(len(frames) - 1, n_in - 1)]
     node.destroy_node()
     rclpy.shutdown()
     pct = lambda q: float(np.percentile(lat, q)) if lat else float("nan")
@@ -117,10 +120,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
 
 
 def render_grid_png(grid, points, path: str) -> Path:
-    """The last ~/occupancy_grid (grey: 0..100, dark blue: unknown) with the input points on top (orange)."""
+    """The last ~/occupancy_grid (grey: 0..100, dark blue: unknown) with the bag's last cloud on top (orange)."""
     from PIL import Image, ImageDraw
-
-    from occmae_core.pointcloud2 import decode
 
     w, h = grid.info.width, grid.info.height
     cells = np.array(grid.data, dtype=np.int8).reshape(h, w)
@@ -130,7 +131,7 @@ def render_grid_png(grid, points, path: str) -> Path:
     img[known] = np.stack([v, v, v], axis=-1)[known]
     img[~known] = (10, 20, 50)
     if points is not None:
-        xyz = decode(points, ["x", "y", "z"]).points
+        xyz = points.xyz
         ix = ((xyz[:, 0] - grid.info.origin.position.x) / grid.info.resolution).astype(int)
         iy = ((xyz[:, 1] - grid.info.origin.position.y) / grid.info.resolution).astype(int)
         ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)

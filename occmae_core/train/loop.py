@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from occmae_core.checkpoint import load_checkpoint, model_checkpoint, save_atomic
 from occmae_core.config import OccMAEConfig
+from occmae_core.evaluate import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
 from occmae_core.sources import expand_sources
 from occmae_core.train.dataset import FrameStream, collate, count_frames, steps_per_epoch
@@ -49,7 +50,7 @@ class PretrainOptions:
     device: str = "auto"
     progress: bool = True
     augment: bool = True
-    recalibrate_frames: int = 32       # BatchNorm statistics re-estimated on this many frames at the end
+    recalibrate_frames: int = 32       # BatchNorm statistics (and the threshold) re-estimated on these at the end
     max_steps: int | None = None       # stop early (tests)
 
 
@@ -247,6 +248,12 @@ def _recalibrate(model: OccupancyMAE, config: OccMAEConfig, opts: PretrainOption
     for s in stream:
         batches.append([s.points.to(device)])
     recalibrate_batchnorm(model, batches, torch.Generator().manual_seed(opts.seed))
+    # Focal loss keeps probabilities low: pick the masked-voxel F1-optimal threshold on (a few of) the same frames
+    model.eval()
+    threshold = calibrate_threshold(model, [b[0] for b in batches[:8]], opts.seed)
+    model.config = model.config.merged({"train": {"threshold": threshold}})
+    log.info("calibrated occupancy threshold %.3f (masked-voxel F1 on %d training frames)", threshold,
+             min(8, len(batches)))
 
 
 def _check_resumable(ckpt: dict, config: OccMAEConfig, world: int, accumulate: int, batch: int, seed: int,
