@@ -58,18 +58,23 @@ class OnlinePredictor:
 
     def process(self, points: np.ndarray, want_bev_features: bool = False) -> OnlineResult:
         """``points``: (N, C) float32 in the model's feature order (x, y, z first)."""
-        t = {}
+        timings = {}
         t0 = time.perf_counter()
         r = np.hypot(points[:, 0], points[:, 1])
         pts = points[(r >= self.min_range) & (r <= self.max_range)]
         t1 = time.perf_counter()
         pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))])
         t2 = time.perf_counter()
-        prob = pred.probabilities[0]  # [41, ny, nx]
-        occ = torch.nonzero(prob >= self.threshold)
+        # sigmoid is monotonic: threshold and max-project the logits, and take the sigmoid of the few results only
+        logits = pred.logits[0]  # [41, ny, nx]
+        t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
+        occ = torch.nonzero(logits >= t)
         xyz = voxel_centers(occ, self.model.config.voxel).numpy()
-        p = prob[occ[:, 0], occ[:, 1], occ[:, 2]].numpy()
-        band = prob[self._band.to(prob.device)].amax(dim=0) if bool(self._band.any()) else torch.zeros(prob.shape[1:])
+        p = torch.sigmoid(logits[occ[:, 0], occ[:, 1], occ[:, 2]]).numpy()
+        if bool(self._band.any()):
+            band = torch.sigmoid(logits[self._band.to(logits.device)].amax(dim=0))
+        else:
+            band = torch.zeros(logits.shape[1:])
         grid = np.round(band.numpy() * 100.0).astype(np.int8)
         grid[self._outside] = -1
         t3 = time.perf_counter()
@@ -81,8 +86,9 @@ class OnlinePredictor:
             dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
             bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
         t4 = time.perf_counter()
-        t.update(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3, features=(t4 - t3) * 1e3)
-        return OnlineResult(xyz.astype(np.float32), p.astype(np.float32), grid, fxyz, feats, bev, len(pts), t)
+        timings.update(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
+                       features=(t4 - t3) * 1e3)
+        return OnlineResult(xyz.astype(np.float32), p.astype(np.float32), grid, fxyz, feats, bev, len(pts), timings)
 
     def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
         """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""

@@ -266,3 +266,23 @@ def test_colcon_build_and_the_ros2_run_lookup(ros, tmp_path):
         lst.close()
         out = stop(proc)
     assert "occupancy_node ready" in out
+
+
+def test_incompatible_qos_is_logged_with_the_fix(ros):
+    from rclpy.qos import qos_profile_sensor_data
+
+    proc = subprocess.Popen([str(BIN / "occupancy_node"), "--ros-args", "-r", "__node:=qos_node", "-r",
+                             "points:=/qos_points", "-p", "input_qos:=reliable"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = rclpy.create_node(f"qos_test_{os.getpid()}")
+    pub = node.create_publisher(PointCloud2, "/qos_points", qos_profile_sensor_data)  # BEST_EFFORT
+    try:
+        end = time.time() + 90
+        while time.time() < end and node.count_subscribers("/qos_points") == 0:
+            time.sleep(0.2)
+        time.sleep(2.0)
+        pub.publish(_good_cloud(100))
+    finally:
+        out = stop(proc)
+        node.destroy_node()
+    assert "incompatible QoS" in out and "RELIABILITY" in out and "input_qos" in out, out[-2000:]

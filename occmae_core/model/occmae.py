@@ -40,13 +40,18 @@ class TrainOutput:
 
 @dataclass
 class Prediction:
-    """probabilities: [B, 41, ny, nx] occupancy; encoded: the stride-8 sparse tensor (128 channels);
+    """logits: [B, 41, ny, nx] occupancy logits; encoded: the stride-8 sparse tensor (128 channels);
     multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input."""
 
-    probabilities: torch.Tensor
+    logits: torch.Tensor
     encoded: spconv.SparseConvTensor
     multi_scale: dict[str, spconv.SparseConvTensor]
     voxels: Voxels
+
+    @property
+    def probabilities(self) -> torch.Tensor:
+        """[B, 41, ny, nx] sigmoid of the logits (computed on each access: the grid has millions of voxels)."""
+        return torch.sigmoid(self.logits)
 
 
 class OccupancyMAE(nn.Module):
@@ -144,7 +149,7 @@ class OccupancyMAE(nn.Module):
             hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator, mask_ratios)
             voxels = voxels.select(~hidden)
         encoded, multi = self.encode(voxels)
-        return Prediction(torch.sigmoid(self.decoder(encoded)), encoded, multi, voxels)
+        return Prediction(self.decoder(encoded), encoded, multi, voxels)
 
     def _check_features(self, points: list[torch.Tensor]) -> None:
         want = self.config.features.channels
