@@ -95,7 +95,7 @@ def bench_preset(name: str, scans: list[np.ndarray], repeats: int, backward: boo
         t["visible"] = len(seen.coords)
         t["occupied"] = int(target.sum())
         t["gflop"] = encoder_gflop(model, enc, len(seen.coords))
-        del logits, target, loss, enc
+        logits = target = loss = enc = None  # free the full-grid tensors before the inference pass
         model.eval()  # inference: every voxel, test-time cap
         with torch.no_grad():
             full = model.voxelizer()(pts, training=False)

@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, table  # noqa: E402
 
 from occmae_core.checkpoint import model_checkpoint, save_atomic  # noqa: E402
-from occmae_core.config import PRESETS, preset  # noqa: E402
+from occmae_core.config import preset  # noqa: E402
 from occmae_core.model.occmae import OccupancyMAE  # noqa: E402
 from occmae_core.online import OnlinePredictor  # noqa: E402
 from occmae_core.pointcloud2 import encode  # noqa: E402

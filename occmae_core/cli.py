@@ -35,7 +35,7 @@ def _simulate(args: argparse.Namespace) -> int:
 def _pretrain(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from occmae_core.config import OccMAEConfig, preset
+    from occmae_core.config import preset
     from occmae_core.train.loop import PretrainOptions, pretrain
 
     config = preset(args.preset)

@@ -11,7 +11,7 @@ fields, ``count > 1``, both byte orders (converted by copying, never by swapping
 from __future__ import annotations
 
 import array
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Mapping, Sequence
 
 import numpy as np

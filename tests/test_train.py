@@ -18,7 +18,7 @@ import torch.multiprocessing as mp
 
 from occmae_core.checkpoint import CheckpointError, load_checkpoint, load_model, save_atomic
 from occmae_core.config import preset
-from occmae_core.train.dataset import FrameStream, count_frames, shard_sizes, steps_per_epoch
+from occmae_core.train.dataset import FrameStream, shard_sizes, steps_per_epoch
 from occmae_core.train.loop import PretrainOptions, pretrain
 
 OCCMAE = [str(Path(sys.executable).with_name("occmae"))]

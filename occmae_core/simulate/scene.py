@@ -203,7 +203,6 @@ class StreetScene:
         normal_cos = np.ones((A, B))
         self._cast_ground(origin, dirs, rng_out, label, refl, normal_cos, max_range)
         prims = self.primitives(t)
-        az_of_col = 2 * np.pi * np.arange(A) / A
         col_step = 2 * np.pi / A
 
         def columns(cx: float, cy: float, radius: float) -> np.ndarray | None:
