@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from occmae_core.config import PointFeatureConfig
+from occmae_core.sources import scale_intensity
 from occmae_core.sources.frame import Frame
 
 
@@ -22,11 +23,7 @@ def point_features(frame: Frame, features: PointFeatureConfig) -> np.ndarray:
         raise FeatureMismatchError(
             f"{frame.origin}: the model expects {len(want)} point features ({', '.join(want)}); this source gives "
             f"{len(frame.channels)} ({', '.join(frame.channels)}), without {', '.join(missing)}")
-    out = frame.points[:, [frame.channels.index(c) for c in want]]
+    out = np.ascontiguousarray(frame.points[:, [frame.channels.index(c) for c in want]], dtype=np.float32)
     if "intensity" in want:
-        col = out[:, want.index("intensity")]
-        scale = features.intensity_scale
-        factor = (1.0 if col.size == 0 or float(col.max()) <= 1.0 else 1.0 / 255.0) if scale == "auto" else float(scale)
-        if factor != 1.0:
-            col *= np.float32(factor)
-    return np.ascontiguousarray(out, dtype=np.float32)
+        scale_intensity(out[:, want.index("intensity")], features.intensity_scale)
+    return out

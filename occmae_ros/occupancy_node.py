@@ -30,6 +30,7 @@ from visualization_msgs.msg import MarkerArray
 from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_core.sources import scale_intensity
 from occmae_ros import messages
 
 INPUT_QOS = {
@@ -219,12 +220,8 @@ class OccupancyNode(Node):
                                         f"needs {', '.join(self.channels)} (set intensity_field to rename intensity)")
         pts = decode(msg, want).points
         if "intensity" in self.channels:
-            col = pts[:, self.channels.index("intensity")]
-            scale = self.intensity_scale
-            if scale is None:
-                scale = 1.0 if col.size == 0 or float(col.max()) <= 1.0 else 1.0 / 255.0
-            if scale != 1.0:
-                col *= np.float32(scale)
+            scale_intensity(pts[:, self.channels.index("intensity")],
+                            "auto" if self.intensity_scale is None else self.intensity_scale)
         return pts
 
     # ------------------------------------------------------------------ processing and output

@@ -12,7 +12,7 @@ from occmae_core.sources.files import PointFileError, is_point_file, iter_point_
 from occmae_core.sources.frame import Frame, FrameOrigin
 
 __all__ = ["Bag", "BagReadError", "Frame", "FrameOrigin", "PointFileError", "SourceError", "TopicInfo",
-           "expand_sources", "iter_frames", "normalize_intensity"]
+           "expand_sources", "iter_frames", "normalize_intensity", "scale_intensity"]
 
 
 class SourceError(ValueError):
@@ -78,7 +78,11 @@ def normalize_intensity(frame: Frame, scale: float | str = "auto") -> float:
     """
     if "intensity" not in frame.channels:
         return 1.0
-    col = frame.channel("intensity")
+    return scale_intensity(frame.channel("intensity"), scale)
+
+
+def scale_intensity(col: np.ndarray, scale: float | str = "auto") -> float:
+    """Scale an intensity column in place to 0..1; ``scale`` as in :func:`normalize_intensity`. Returns the factor."""
     if scale == "auto":
         factor = 1.0 if col.size == 0 or float(col.max()) <= 1.0 else 1.0 / 255.0
     else:
