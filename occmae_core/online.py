@@ -56,39 +56,46 @@ class OnlinePredictor:
         r = np.hypot(xc[None, :], yc[:, None])
         self._outside = (r < min_range) | (r > max_range)
 
-    def process(self, points: np.ndarray, want_bev_features: bool = False) -> OnlineResult:
-        """``points``: (N, C) float32 in the model's feature order (x, y, z first)."""
-        timings = {}
+    def process(self, points: np.ndarray, want_bev_features: bool = False, want_occupancy: bool = True
+                ) -> OnlineResult:
+        """``points``: (N, C) float32 in the model's feature order (x, y, z first). ``want_occupancy=False``
+        skips the decoder (features only): the occupancy fields of the result are then empty."""
         t0 = time.perf_counter()
         r = np.hypot(points[:, 0], points[:, 1])
         pts = points[(r >= self.min_range) & (r <= self.max_range)]
         t1 = time.perf_counter()
-        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))])
+        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy)
         t2 = time.perf_counter()
-        # sigmoid is monotonic: threshold and max-project the logits, and take the sigmoid of the few results only
-        logits = pred.logits[0]  # [41, ny, nx]
+        if want_occupancy:
+            xyz, p, grid = self._occupancy(pred.logits[0])
+        else:
+            xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
+        t3 = time.perf_counter()
+        enc = pred.encoded
+        bev = None
+        if want_bev_features:
+            dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
+            bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
+        feats, fxyz = enc.features.detach().numpy(), self._stride8_centres(enc.indices)
+        t4 = time.perf_counter()
+        timings = dict(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
+                       features=(t4 - t3) * 1e3)
+        return OnlineResult(xyz, p, grid, fxyz, feats, bev, len(pts), timings)
+
+    def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Occupied voxel centres, their probabilities, and the BEV grid from [41, ny, nx] logits. Sigmoid is
+        monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid."""
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         occ = torch.nonzero(logits >= t)
-        xyz = voxel_centers(occ, self.model.config.voxel).numpy()
-        p = torch.sigmoid(logits[occ[:, 0], occ[:, 1], occ[:, 2]]).numpy()
+        xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)
+        p = torch.sigmoid(logits[occ[:, 0], occ[:, 1], occ[:, 2]]).numpy().astype(np.float32)
         if bool(self._band.any()):
             band = torch.sigmoid(logits[self._band.to(logits.device)].amax(dim=0))
         else:
             band = torch.zeros(logits.shape[1:])
         grid = np.round(band.numpy() * 100.0).astype(np.int8)
         grid[self._outside] = -1
-        t3 = time.perf_counter()
-        enc = pred.encoded
-        feats = enc.features.detach().numpy()
-        fxyz = self._stride8_centres(enc.indices)
-        bev = None
-        if want_bev_features:
-            dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
-            bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
-        t4 = time.perf_counter()
-        timings.update(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
-                       features=(t4 - t3) * 1e3)
-        return OnlineResult(xyz.astype(np.float32), p.astype(np.float32), grid, fxyz, feats, bev, len(pts), timings)
+        return xyz, p, grid
 
     def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
         """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""

@@ -231,7 +231,8 @@ class OccupancyNode(Node):
         with self._lock:
             predictor, publish = self.predictor, dict(self.publish)
         active = {k: on and self._subscribed(k) for k, on in publish.items()}
-        res = predictor.process(pts, want_bev_features=active["bev_features"])
+        res = predictor.process(pts, want_bev_features=active["bev_features"],
+                                want_occupancy=active["occupancy"] or active["grid"] or active["markers"])
         header = msg.header
         if active["occupancy"]:
             self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities))

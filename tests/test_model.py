@@ -255,3 +255,30 @@ def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
     for (r0, ap0), (r1, ap1) in zip(before, after):
         assert r1 >= r0 + 0.2, (before, after)
         assert ap1 >= 3 * ap0 + 0.05, (before, after)
+
+
+def test_online_predictor_outputs_and_the_features_only_mode(realdata):
+    from occmae_core.checkpoint import load_model
+    from occmae_core.online import OnlinePredictor
+    from occmae_ros.occupancy_node import default_checkpoint
+
+    model, _ = load_model(default_checkpoint())  # the bundled, simulator-trained checkpoint
+    scan = kitti_scans(realdata, 1)[0]
+    low, high = OnlinePredictor(model, threshold=0.1), OnlinePredictor(model, threshold=0.3, max_range=40.0)
+    a, b = low.process(scan, want_bev_features=True), high.process(scan)
+    assert len(a.occupied_xyz) > len(b.occupied_xyz) > 0 and np.all(a.probabilities >= 0.1)
+    assert a.grid.shape == (256, 256) and a.grid.dtype == np.int8 and a.grid.max() <= 100
+    assert (b.grid == -1).sum() > (a.grid == -1).sum()  # beyond max_range the grid is unknown
+    assert a.features.shape[1] == 128 and a.bev_features.shape == (256, 32, 32)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # spconv's CPU kernels are bitwise deterministic only on one thread
+    try:
+        a = low.process(scan)
+        f = low.process(scan, want_occupancy=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(f.occupied_xyz) == 0 and (f.grid == -1).all()
+    # spconv may emit the stride-8 voxels in another order from run to run; compare them by position
+    oa, of = np.lexsort(a.feature_xyz.T), np.lexsort(f.feature_xyz.T)
+    np.testing.assert_array_equal(f.feature_xyz[of], a.feature_xyz[oa])
+    np.testing.assert_allclose(f.features[of], a.features[oa], rtol=1e-6, atol=1e-6)

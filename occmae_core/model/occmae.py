@@ -43,7 +43,7 @@ class Prediction:
     """logits: [B, 41, ny, nx] occupancy logits; encoded: the stride-8 sparse tensor (128 channels);
     multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input."""
 
-    logits: torch.Tensor
+    logits: torch.Tensor | None
     encoded: spconv.SparseConvTensor
     multi_scale: dict[str, spconv.SparseConvTensor]
     voxels: Voxels
@@ -136,11 +136,12 @@ class OccupancyMAE(nn.Module):
 
     @torch.no_grad()
     def predict(self, points: list[torch.Tensor], mask_ratios: tuple[float, ...] | None = None,
-                generator: torch.Generator | None = None) -> Prediction:
-        """Inference: occupancy probabilities and backbone features.
+                generator: torch.Generator | None = None, decode: bool = True) -> Prediction:
+        """Inference: occupancy logits and backbone features.
 
         ``mask_ratios`` None or all zeros encodes every voxel (online use); the paper's ratios reproduce the
-        pretraining task for evaluation.
+        pretraining task for evaluation. ``decode=False`` skips the decoder (backbone features only; ``logits``
+        is then None).
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
@@ -149,7 +150,7 @@ class OccupancyMAE(nn.Module):
             hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator, mask_ratios)
             voxels = voxels.select(~hidden)
         encoded, multi = self.encode(voxels)
-        return Prediction(self.decoder(encoded), encoded, multi, voxels)
+        return Prediction(self.decoder(encoded) if decode else None, encoded, multi, voxels)
 
     def _check_features(self, points: list[torch.Tensor]) -> None:
         want = self.config.features.channels
