@@ -61,11 +61,17 @@ def _eval(args: argparse.Namespace) -> int:
         for band, m in [("overall", res[name]["overall"])] + list(res[name]["bands"].items()):
             rows.append(f"{name:10s} {band:8s} P {m['precision']:.3f}  R {m['recall']:.3f}  F1 {m['f1']:.3f}  "
                         f"AP {m['ap']:.3f}  ({m['positives']} masked voxels)")
-    print(f"{len(res['frames'])} frames, threshold {res['threshold']}")
+    if "true_occupancy" in res:
+        for name in ("model", "untrained", "dilation"):
+            m = res["true_occupancy"][name]["overall"]
+            rows.append(f"{name:10s} true occupancy (simulated scene): P {m['precision']:.3f}  R {m['recall']:.3f}  "
+                        f"F1 {m['f1']:.3f}  AP {m['ap']:.3f}  ({m['positives']} unseen voxels)")
+    print(f"{len(res['frames'])} frames, threshold {res['threshold']:.3f}")
     print("\n".join(rows))
     if args.json:
         with open(args.json, "w") as f:
-            json.dump({k: res[k] for k in ("model", "untrained", "dilation")}, f, indent=2)
+            json.dump({k: res[k] for k in ("model", "untrained", "dilation", "true_occupancy") if k in res}, f,
+                      indent=2)
     return 0
 
 

@@ -117,10 +117,32 @@ def completion_metrics(scores: list[torch.Tensor], cases: list[CompletionCase], 
     return out
 
 
+def true_cases(frames: list, cases: list[CompletionCase], voxel: VoxelConfig) -> list[CompletionCase] | None:
+    """For frames from simulated bags: the same visible voxels, with the scene's true occupancy (every surface
+    voxel, seen or not) as the target. None unless every frame comes from a simulated bag."""
+    from occmae_core.simulate import simulation_of
+
+    sims: dict[str, Any] = {}
+    out = []
+    for f, c in zip(frames, cases):
+        path = f.origin.path
+        if path not in sims:
+            sims[path] = simulation_of(path)
+        sim = sims[path]
+        if sim is None:
+            return None
+        occ = torch.from_numpy(sim.true_occupancy(f.origin.index, voxel.point_cloud_range, voxel.voxel_size)).long()
+        grid = torch.zeros_like(c.target)
+        grid[occ[:, 0], occ[:, 1], occ[:, 2]] = True
+        out.append(CompletionCase(c.visible, grid | c.target, c.origin))
+    return out
+
+
 def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None = None, seed: int = 0,
                         png_dir: str | None = None, threshold: float | None = None) -> dict[str, Any]:
     """``occmae eval``: the checkpoint, the same model untrained, and the dilation baseline, scored on the same
-    masked frames. Returns ``{"model", "untrained", "dilation"}`` metric blocks plus ``frames``."""
+    masked frames. Returns ``{"model", "untrained", "dilation"}`` metric blocks plus ``frames``; for simulated
+    bags also ``true_occupancy``: the same three scored against what the scene really holds."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.model.occmae import OccupancyMAE
@@ -139,12 +161,17 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     cases = masked_cases(model, points, origins, seed)
     results: dict[str, Any] = {"frames": origins, "threshold": thr}
     scores_by = {}
+    truth = true_cases(frames, [c for c, _ in cases], config.voxel)
+    if truth is not None:
+        results["true_occupancy"] = {}
     for name, fn in (("model", lambda seen, c: score_grid(model, seen)),
                      ("untrained", lambda seen, c: score_grid(untrained, seen)),
                      ("dilation", lambda seen, c: dilation_grid(c))):
         scores = [fn(seen, c) for c, seen in cases]
         scores_by[name] = scores
         results[name] = completion_metrics(scores, [c for c, _ in cases], config.voxel, thr)
+        if truth is not None:
+            results["true_occupancy"][name] = completion_metrics(scores, truth, config.voxel, thr)
     if png_dir is not None:
         from occmae_core.render import completion_png
 

@@ -67,7 +67,6 @@ class OccupancyNode(Node):
         p = self.declare_parameter
         p("checkpoint", default_checkpoint(), _describe("occmae checkpoint (.pth); default: the bundled one"))
         p("device", "auto", _describe("auto, cpu or cuda"))
-        p("threshold", 0.3, _describe("occupancy probability published as occupied", 0.0, 1.0))
         p("intensity_field", "intensity", _describe("input field used as the intensity feature"))
         p("intensity_scale", 0.0, _describe("factor to 0..1 intensity; 0 = auto (1 or 1/255)", 0.0, 1.0))
         p("min_range", 0.0, _describe("points nearer than this (horizontal, m) are ignored", 0.0, 1000.0))
@@ -87,6 +86,9 @@ class OccupancyNode(Node):
         self.device = self._device(str(self.get_parameter("device").value))
         self.checkpoint = str(self.get_parameter("checkpoint").value)
         model, _ = load_model(self.checkpoint, self.device)
+        # default: the threshold the checkpoint was calibrated with at the end of its pretraining
+        p("threshold", float(model.config.train.threshold),
+          _describe("occupancy probability published as occupied (default: the checkpoint's)", 0.0, 1.0))
         self.channels = model.config.features.channels
         self.intensity_auto = True
         self.predictor = OnlinePredictor(model)

@@ -246,7 +246,11 @@ def test_eval_writes_json_and_pictures(small_bag, eval_bag, tmp_path):
                                    "--png", str(tmp_path / "png")], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     data = json.loads((tmp_path / "e.json").read_text())
-    assert set(data) == {"model", "untrained", "dilation"}
+    assert set(data) == {"model", "untrained", "dilation", "true_occupancy"}  # a simulated bag: the true scene too
+    truth = data.pop("true_occupancy")
+    assert set(truth) == {"model", "untrained", "dilation"}
+    # the scene holds far more than the sensor saw, and all that was masked is in it
+    assert truth["dilation"]["overall"]["positives"] > 3 * data["dilation"]["overall"]["positives"]
     for block in data.values():
         assert set(block["bands"]) == {"0-30", "30-50", "50-inf"}
         for m in [block["overall"], *block["bands"].values()]:

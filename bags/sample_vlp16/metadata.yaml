@@ -1,7 +1,8 @@
 rosbag2_bagfile_information:
   compression_format: ''
   compression_mode: ''
-  custom_data: null
+  custom_data:
+    occmae.simulation: '{"sensor": "vlp16", "seed": 7, "frames": 12}'
   duration:
     nanoseconds: 1100000000
   files:

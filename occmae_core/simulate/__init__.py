@@ -6,6 +6,7 @@ at that sweep, so that completion can be scored against what is there, not only 
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from occmae_core.simulate.lidar import SENSORS, LidarModel
 from occmae_core.simulate.scene import Label, StreetScene
 
 __all__ = ["Label", "LidarModel", "SENSORS", "SIM_DTYPE", "SimulatedFrame", "Simulation", "StreetScene",
-           "write_simulated_bag"]
+           "simulation_of", "write_simulated_bag"]
 
 #: Velodyne ROS 2 driver layout (x, y, z, intensity f4; ring u2 @16; time f4 @18) plus ``label`` u2 @22.
 SIM_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "label"],
@@ -26,6 +27,23 @@ SIM_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "lab
 FRAME_PERIOD_NS = 100_000_000
 START_NS = 1_700_000_000_000_000_000
 BASE_FRAME, FIXED_FRAME = "base_link", "map"
+#: metadata.yaml custom_data key that marks a simulated bag and says how to rebuild its scene.
+SIMULATION_KEY = "occmae.simulation"
+
+
+def simulation_of(path: str | Path) -> "Simulation | None":
+    """The Simulation that wrote bag folder ``path`` (from its metadata), or None for any other source."""
+    meta = Path(path) / "metadata.yaml"
+    if not meta.is_file():
+        return None
+    import yaml
+
+    info = (yaml.safe_load(meta.read_text()) or {}).get("rosbag2_bagfile_information") or {}
+    spec = (info.get("custom_data") or {}).get(SIMULATION_KEY)
+    if not spec:
+        return None
+    spec = json.loads(spec)
+    return Simulation(spec["sensor"], int(spec["seed"]))
 
 
 @dataclass
@@ -130,6 +148,7 @@ def write_simulated_bag(path: str | Path, sensor: str, frames: int, seed: int = 
     topic = topic or sim.sensor.topic
     ident = np.array([0.0, 0.0, 0.0, 1.0])
     with BagWriter(path) as writer:
+        writer.set_custom_data(SIMULATION_KEY, json.dumps({"sensor": sensor, "seed": seed, "frames": frames}))
         writer.write_transforms("/tf_static", START_NS, [
             (BASE_FRAME, sim.sensor.frame_id, np.array([0.0, 0.0, sim.sensor.mount_height_m]), ident)])
         for i in tqdm(range(frames), desc=f"simulate {sensor}", unit="frame", disable=not progress):

@@ -70,6 +70,10 @@ class BagWriter:
     def _write(self, topic: str, msgtype: str, msg: object, log_time_ns: int) -> None:
         self._writer.write(self._conn(topic, msgtype), log_time_ns, self.typestore.serialize_cdr(msg, msgtype))
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """A key/value pair in metadata.yaml's custom_data."""
+        self._writer.set_custom_data(key, value)
+
     def close(self) -> None:
         self._writer.close()
 
