@@ -88,11 +88,14 @@ class LossConfig:
         "all": every voxel of the grid (the paper);
         "masked_and_free": every voxel except the visible (input) ones;
         "masked": masked voxels and the free voxels within one voxel of them.
+    target_frames: occupancy target fused from this frame and the previous ``target_frames - 1`` frames of the
+        same bag, moved into this frame with the bag's poses (the paper's nuScenes setting uses 3).
     """
 
     alpha: float = 0.25
     gamma: float = 2.0
     supervise: str = "all"
+    target_frames: int = 1
 
 
 @dataclass
@@ -145,6 +148,8 @@ class OccMAEConfig:
             raise ConfigError(f"loss.supervise {self.loss.supervise!r}; choose all, masked_and_free or masked")
         if not 0.0 < self.decoder.prior_probability < 1.0:
             raise ConfigError(f"decoder.prior_probability {self.decoder.prior_probability} must lie in (0, 1)")
+        if self.loss.target_frames < 1:
+            raise ConfigError(f"loss.target_frames {self.loss.target_frames} must be at least 1")
         if self.decoder.kind != "dense":
             raise ConfigError(f"decoder.kind {self.decoder.kind!r}; the available decoder is 'dense'")
         self._check_dense_decoder()

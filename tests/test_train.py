@@ -302,3 +302,44 @@ def test_acceptance_realtime_3_epochs_on_real_kitti(realdata, tmp_path):
     for band, m in data["model"]["bands"].items():
         if m["positives"] > 100:
             assert m["ap"] > data["untrained"]["bands"][band]["ap"], band
+
+
+def test_multi_frame_targets_move_previous_frames_into_the_current_one(small_bag, tmp_path):
+    from occmae_core.simulate import Simulation
+    from occmae_core.sources import iter_frames
+
+    cfg = preset("realtime").merged({"loss": {"target_frames": 3}})
+    samples = {s.index: s for s in FrameStream([small_bag], cfg, shard=1, num_shards=2, augment=False)}
+    assert sorted(samples) == [1, 3, 5, 7, 9, 11]
+    frames = list(iter_frames([small_bag]))
+    sim = Simulation("vlp16", 11)
+    for i in (1, 5):
+        # frame i's target holds frames i-1 and i-2 (i = 1: only frame 0), moved by the ego motion
+        prev = [j for j in (i - 2, i - 1) if j >= 0]
+        want = np.concatenate([frames[j].xyz + (sim.sensor_pose(j)[:3, 3] - sim.sensor_pose(i)[:3, 3])
+                               for j in prev]).astype(np.float32)
+        np.testing.assert_allclose(samples[i].target.numpy(), want, atol=1e-4)
+    # the fused target has more occupied voxels than the frame alone, and pretraining runs with it
+    from occmae_core.model.occmae import OccupancyMAE
+
+    torch.manual_seed(0)
+    model = OccupancyMAE(cfg)
+    s = samples[5]
+    single = model([s.points], torch.Generator().manual_seed(0))
+    fused = model([s.points], torch.Generator().manual_seed(0), [s.target])
+    assert fused.target.sum() > 1.3 * single.target.sum()
+    path = pretrain(cfg, PretrainOptions(sources=[str(small_bag)], out_dir=tmp_path / "run", batch_size=2, epochs=1,
+                                         max_steps=2, progress=False, device="cpu"))
+    assert load_checkpoint(path)["config"]["loss"]["target_frames"] == 3
+
+
+def test_multi_frame_targets_need_poses(tmp_path):
+    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+    from occmae_core.sources.writer import BagWriter
+
+    with BagWriter(tmp_path / "noposes") as w:
+        for i in range(3):
+            w.write_cloud("/points", encode(np.zeros(10, VELODYNE_DTYPE)), i * 100_000_000 + 1, "lidar")
+    cfg = preset("realtime").merged({"loss": {"target_frames": 2}})
+    with pytest.raises(ValueError, match="target_frames is 2 but the bag has no poses"):
+        list(FrameStream([tmp_path / "noposes"], cfg))

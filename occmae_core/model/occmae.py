@@ -107,8 +107,13 @@ class OccupancyMAE(nn.Module):
         return (near & ~visible).float()
 
     # ------------------------------------------------------------------ training and inference
-    def forward(self, points: list[torch.Tensor], generator: torch.Generator | None = None) -> TrainOutput:
-        """Training step on a batch of (N_i, C) clouds: voxelize, mask, encode, decode, loss, metrics."""
+    def forward(self, points: list[torch.Tensor], generator: torch.Generator | None = None,
+                extra_targets: list[torch.Tensor | None] | None = None) -> TrainOutput:
+        """Training step on a batch of (N_i, C) clouds: voxelize, mask, encode, decode, loss, metrics.
+
+        ``extra_targets``: per sample, (M_i, >= 3) more points (e.g. neighbouring frames moved into this one)
+        whose voxels count as occupied in the target, though the encoder never sees them.
+        """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
         voxels = self.voxelizer()(points, training=True, generator=generator)
@@ -116,7 +121,10 @@ class OccupancyMAE(nn.Module):
         seen = voxels.select(~hidden)
         encoded, _ = self.encode(seen)
         logits = self.decoder(encoded)
-        target = self.occupancy(points)
+        target_points = points if extra_targets is None else [
+            p if e is None else torch.cat([p[:, :3], torch.as_tensor(e, dtype=torch.float32)[:, :3]])
+            for p, e in zip(points, extra_targets)]
+        target = self.occupancy(target_points)
         visible = self.dense(seen.coords, len(points))
         masked = target & ~visible
         weight = self.supervision(visible, masked)

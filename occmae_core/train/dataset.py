@@ -26,11 +26,13 @@ from occmae_core.sources.files import read_point_file
 
 @dataclass
 class Sample:
-    """points: (N, C) float32 features in the configuration's channel order; origin: where it came from."""
+    """points: (N, C) float32 features in the configuration's channel order; origin: where it came from;
+    target: (M, 3) points of neighbouring frames in this frame's coordinates (multi-frame targets) or None."""
 
     points: torch.Tensor
     origin: str
     index: int
+    target: torch.Tensor | None = None
 
 
 def count_frames(paths: list[Path], topic: str | None) -> list[int]:
@@ -55,18 +57,26 @@ def steps_per_epoch(total: int, num_shards: int, batch_size: int) -> int:
     return min(shard_sizes(total, num_shards)) // batch_size
 
 
-def augment(points: torch.Tensor, rng: np.random.Generator) -> torch.Tensor:
+def augment(points: torch.Tensor, rng: np.random.Generator, *also: torch.Tensor | None) -> torch.Tensor:
     """OpenPCDet's label-free augmentations: flip across the x axis (p = 0.5), rotation about z in
-    [-pi/4, pi/4], global scaling in [0.95, 1.05]. Only x, y, z change."""
-    pts = points.clone()
-    if rng.random() < 0.5:
-        pts[:, 1] = -pts[:, 1]
+    [-pi/4, pi/4], global scaling in [0.95, 1.05]. Only x, y, z change. Tensors in ``also`` (e.g. the
+    multi-frame target points) get the same transform; then a tuple is returned."""
+    flip = rng.random() < 0.5
     a = rng.uniform(-math.pi / 4, math.pi / 4)
+    scale = rng.uniform(0.95, 1.05)
     c, s = math.cos(a), math.sin(a)
-    x, y = pts[:, 0].clone(), pts[:, 1].clone()
-    pts[:, 0], pts[:, 1] = c * x - s * y, s * x + c * y
-    pts[:, :3] *= rng.uniform(0.95, 1.05)
-    return pts
+
+    def apply(t: torch.Tensor | None) -> torch.Tensor | None:
+        if t is None:
+            return None
+        pts = t.clone()
+        if flip:
+            pts[:, 1] = -pts[:, 1]
+        x, y = pts[:, 0].clone(), pts[:, 1].clone()
+        pts[:, 0], pts[:, 1] = c * x - s * y, s * x + c * y
+        pts[:, :3] *= scale
+        return pts
+    return (apply(points), *(apply(t) for t in also)) if also else apply(points)
 
 
 class FrameStream(IterableDataset):
@@ -96,15 +106,23 @@ class FrameStream(IterableDataset):
         """This shard's frames in source order, decoded (frames of other shards are skipped undecoded)."""
         g0 = 0
         fields = list(self.config.features.extra)
+        k = self.config.loss.target_frames
         for p in self.paths:
             if is_bag(p):
                 with Bag(p) as bag:
                     n = bag.pointcloud_topic(self.topic).count
                     base = g0
-                    for f in bag.frames(self.topic, fields=fields,
-                                        select=lambda i, b=base: (b + i) % num_shards == shard):
-                        yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin),
-                                     base + f.origin.index)
+                    poses = _poses_for_targets(bag, k)
+                    mine = lambda i, b=base: (b + i) % num_shards == shard  # noqa: E731
+                    # with multi-frame targets, a frame is also read when one of the next k - 1 frames is ours
+                    needed = lambda i: any(mine(i + j) for j in range(k))  # noqa: E731
+                    history: list = []
+                    for f in bag.frames(self.topic, fields=fields, select=needed, poses=poses):
+                        i = f.origin.index
+                        history = [h for h in history if h.origin.index >= i - (k - 1)] + [f]
+                        if mine(i):
+                            yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin),
+                                         base + i, _fused_target(history[:-1], f) if k > 1 else None)
                 g0 += n
             else:
                 if g0 % num_shards == shard:
@@ -133,9 +151,35 @@ class FrameStream(IterableDataset):
             if self.limit is not None and n >= self.skip + self.limit:
                 return
             if self.augment:  # drawn for skipped samples too, so that a resumed run continues the same stream
-                sample = Sample(augment(sample.points, rng), sample.origin, sample.index)
+                pts, target = augment(sample.points, rng, sample.target)
+                sample = Sample(pts, sample.origin, sample.index, target)
             if n >= self.skip:
                 yield sample
+
+
+def _poses_for_targets(bag: Bag, k: int):
+    """The bag's poses when multi-frame targets need them (k > 1), else None."""
+    if k <= 1:
+        return None
+    from occmae_core.sources.poses import read_poses
+
+    poses = read_poses(bag)
+    if not len(poses):
+        raise ValueError(f"{bag.path}: loss.target_frames is {k} but the bag has no poses (/tf, /tf_static or "
+                         "nav_msgs/Odometry) to move neighbouring frames into each other")
+    return poses
+
+
+def _fused_target(previous: list, frame) -> torch.Tensor | None:
+    """(M, 3) float32: the x, y, z of ``previous`` frames moved into ``frame``'s coordinates by their poses."""
+    if not previous:
+        return None
+    inv = np.linalg.inv(frame.pose)
+    parts = []
+    for f in previous:
+        m = inv @ f.pose
+        parts.append(f.xyz.astype(np.float64) @ m[:3, :3].T + m[:3, 3])
+    return torch.from_numpy(np.concatenate(parts).astype(np.float32))
 
 
 def collate(samples: list[Sample]) -> list[Sample]:

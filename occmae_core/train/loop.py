@@ -186,7 +186,9 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
                     gen = torch.Generator().manual_seed(_seed_of(opts.seed, epoch, step, shard))
                     sync = nullcontext() if (not distributed or a == opts.accumulate - 1) else net.no_sync()
                     with sync, autocast():
-                        res = net([s.points.to(device) for s in samples], gen)
+                        extra = [None if s.target is None else s.target.to(device) for s in samples]
+                        res = net([s.points.to(device) for s in samples], gen,
+                                  extra if any(e is not None for e in extra) else None)
                         loss = res.loss / opts.accumulate
                     scaler.scale(loss).backward()
                     for k, v in res.metrics.items():
