@@ -42,7 +42,6 @@ INPUT_QOS = {
 #: Large outputs are published RELIABLE with a small depth: BEST_EFFORT drops multi-MB messages between processes.
 OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability=QoSReliabilityPolicy.RELIABLE,
                         durability=QoSDurabilityPolicy.VOLATILE)
-MAX_POINTS = 5_000_000
 
 
 def default_checkpoint() -> str:
@@ -212,8 +211,6 @@ class OccupancyNode(Node):
                 self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
 
     def _features(self, msg: PointCloud2) -> np.ndarray:
-        if msg.width * msg.height > MAX_POINTS:
-            raise PointCloudLayoutError(f"{msg.width} x {msg.height} points exceeds the limit of {MAX_POINTS}")
         names = [f.name for f in msg.fields]
         want = [self.intensity_field if c == "intensity" else c for c in self.channels]
         missing = [w for w in want if w not in names]

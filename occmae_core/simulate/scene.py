@@ -235,27 +235,11 @@ class StreetScene:
             nc[better] = cos[better]
             normal_cos[cols] = nc
 
-        for k in range(len(prims.box_c)):
-            c, h = prims.box_c[k], prims.box_h[k]
-            cols = columns(c[0], c[1], float(np.hypot(h[0], h[1])))
-            if cols is None:
-                continue
-            tt, cos = _ray_box(origin, dirs[cols], c, h, prims.box_yaw[k])
-            update(cols, tt, int(prims.box_label[k]), float(prims.box_refl[k]), cos)
-        for k in range(len(prims.cyl_xy)):
-            xy = prims.cyl_xy[k]
-            cols = columns(xy[0], xy[1], float(prims.cyl_r[k]))
-            if cols is None:
-                continue
-            tt, cos = _ray_cylinder(origin, dirs[cols], xy, prims.cyl_z[k], float(prims.cyl_r[k]))
-            update(cols, tt, int(prims.cyl_label[k]), float(prims.cyl_refl[k]), cos)
-        for k in range(len(prims.sph_c)):
-            c = prims.sph_c[k]
-            cols = columns(c[0], c[1], float(prims.sph_r[k]))
-            if cols is None:
-                continue
-            tt, cos = _ray_sphere(origin, dirs[cols], c, float(prims.sph_r[k]))
-            update(cols, tt, int(prims.sph_label[k]), float(prims.sph_refl[k]), cos)
+        for cx, cy, radius, hit, lab, rf in _shapes(prims, origin):
+            cols = columns(cx, cy, radius)
+            if cols is not None:
+                tt, cos = hit(dirs[cols])
+                update(cols, tt, lab, rf, cos)
         far = rng_out > max_range
         rng_out[far] = np.inf
         label[far] = 0
@@ -314,6 +298,22 @@ class StreetScene:
         pts = np.concatenate([p for p in out if len(p)], axis=0)
         keep = np.all((pts >= lo) & (pts < hi), axis=1)
         return pts[keep]
+
+
+def _shapes(p: Primitives, o: np.ndarray):
+    """Every primitive as (centre x, centre y, bounding radius in x-y, ray intersector, label, reflectivity);
+    the intersector maps unit directions (..., 3) from origin ``o`` to (distance, |cos incidence|)."""
+    for k in range(len(p.box_c)):
+        c, h = p.box_c[k], p.box_h[k]
+        yield (c[0], c[1], float(np.hypot(h[0], h[1])),
+               lambda d, c=c, h=h, yaw=p.box_yaw[k]: _ray_box(o, d, c, h, yaw), int(p.box_label[k]), float(p.box_refl[k]))
+    for k in range(len(p.cyl_xy)):
+        xy, r = p.cyl_xy[k], float(p.cyl_r[k])
+        yield (xy[0], xy[1], r, lambda d, xy=xy, z=p.cyl_z[k], r=r: _ray_cylinder(o, d, xy, z, r),
+               int(p.cyl_label[k]), float(p.cyl_refl[k]))
+    for k in range(len(p.sph_c)):
+        c, r = p.sph_c[k], float(p.sph_r[k])
+        yield (c[0], c[1], r, lambda d, c=c, r=r: _ray_sphere(o, d, c, r), int(p.sph_label[k]), float(p.sph_refl[k]))
 
 
 def _ray_box(o: np.ndarray, d: np.ndarray, c: np.ndarray, h: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:

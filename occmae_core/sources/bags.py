@@ -120,24 +120,25 @@ class _McapBackend:
     other topics unreadable.
     """
 
-    def __init__(self, path: Path, profile: str):
+    def __init__(self, path: Path):
         from mcap.reader import make_reader
 
+        self.path = path
+        self._file = open(path, "rb")
+        try:
+            self._reader = make_reader(self._file)
+            profile = self._reader.get_header().profile
+            self._summary = self._reader.get_summary()
+        except Exception as exc:  # the mcap library raises its own types for bad magic, records and truncation
+            self._file.close()
+            raise BagReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
         if profile == "ros1":
             from mcap_ros1.decoder import DecoderFactory
             self._cloud_parser = parse_ros1_pointcloud2
         else:
             from mcap_ros2.decoder import DecoderFactory
             self._cloud_parser = parse_cdr_pointcloud2
-        self.path = path
         self._factory = DecoderFactory()
-        self._file = open(path, "rb")
-        try:
-            self._reader = make_reader(self._file)
-            self._summary = self._reader.get_summary()
-        except Exception as exc:  # the mcap library raises its own types for bad magic, records and truncation
-            self._file.close()
-            raise BagReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
         if self._summary is None:
             self._file.close()
             raise BagReadError(f"{path}: MCAP file has no summary section (unfinished recording?)")
@@ -232,17 +233,6 @@ def _ros2_type_name(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
-def mcap_profile(path: Path) -> str:
-    """The profile in an MCAP file's header ('ros1', 'ros2', ...)."""
-    from mcap.reader import make_reader
-
-    try:
-        with open(path, "rb") as f:
-            return make_reader(f).get_header().profile
-    except Exception as exc:  # the mcap library raises its own error types for bad magic and truncation
-        raise BagReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
-
-
 def is_bag(path: Path) -> bool:
     """True for a rosbag2 folder, an .mcap, .db3 or ROS 1 .bag file."""
     return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix in (".mcap", ".db3", ".bag")
@@ -279,7 +269,7 @@ def _storage_files(folder: Path, meta: dict | None = None) -> list[Path]:
 def _open_file(path: Path) -> _Backend:
     """A backend for one bag file (not a folder)."""
     if path.suffix == ".mcap":
-        return _McapBackend(path, "ros1" if mcap_profile(path) == "ros1" else "ros2")
+        return _McapBackend(path)
     try:
         return _RosbagsBackend([path])
     except Exception as exc:
