@@ -84,8 +84,8 @@ def bench_preset(name: str, scans: list[np.ndarray], repeats: int, backward: boo
         vox, t["voxelize"] = timed(lambda: model.voxelizer()(pts, training=True, generator=g))
         hidden, t["mask"] = timed(lambda: range_aware_mask(vox.coords, cfg.voxel, cfg.masking, g))
         seen = vox.select(~hidden)
-        (enc, _), t["encode"] = timed(lambda: model.encode(seen))
-        logits, t["decode"] = timed(lambda: model.decoder(enc))
+        (enc, multi), t["encode"] = timed(lambda: model.encode(seen))
+        logits, t["decode"] = timed(lambda: model.decode(enc, multi))
         target = model.occupancy(pts)
         loss, t["loss"] = timed(lambda: focal_loss(logits, target, cfg.loss.alpha, cfg.loss.gamma))
         if backward:

@@ -75,10 +75,25 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
+# Settings added after checkpoints had been written, with the value that reproduces those checkpoints' models.
+_BEFORE_THE_SETTING = {"decoder": {"shortcut": False, "zero_init": False}}
+
+
+def checkpoint_config(ckpt: dict[str, Any]) -> OccMAEConfig:
+    """The configuration stored in ``ckpt``; settings it predates take the value its model was built with."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in ckpt["config"].items()}
+    for section, values in _BEFORE_THE_SETTING.items():
+        for key, value in values.items():
+            data.setdefault(section, {}).setdefault(key, value)
+    return OccMAEConfig.from_dict(data)
+
+
 def load_model(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[OccupancyMAE, dict[str, Any]]:
     """(model in eval mode, checkpoint dict) from a checkpoint file; the configuration comes from the file."""
     ckpt = load_checkpoint(path, map_location)
-    config = OccMAEConfig.from_dict(ckpt["config"])
-    model = OccupancyMAE(config).to(map_location)
-    model.load_state_dict(ckpt["model"])
+    model = OccupancyMAE(checkpoint_config(ckpt)).to(map_location)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: its weights do not fit its configuration ({exc})") from exc
     return model.eval(), ckpt

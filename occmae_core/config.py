@@ -73,11 +73,19 @@ class MaskingConfig:
 
 @dataclass
 class DecoderConfig:
-    """kind: "dense" (the paper's three transposed 3D convolutions); prior_probability: initial occupancy
-    probability of every voxel (the last layer's bias, focal-loss style)."""
+    """kind: "dense" (the paper's three transposed 3D convolutions);
+    prior_probability: initial occupancy probability of every voxel (the last layer's bias, focal-loss style);
+    zero_init: the last layer's weights start at zero, so the untrained decoder adds the same logit everywhere
+        instead of noise;
+    shortcut: add a learned 3 x 3 x 3 filter over the visible voxels at full resolution, one per masking band,
+        to the logits (:class:`~occmae_core.model.occmae.VisibleShortcut`; not in the paper);
+    shortcut_init: its initial weight, in logits per visible neighbour."""
 
     kind: str = "dense"
     prior_probability: float = 0.01
+    zero_init: bool = True
+    shortcut: bool = True
+    shortcut_init: float = 2.0
 
 
 @dataclass
@@ -86,7 +94,8 @@ class LossConfig:
 
     supervise: which voxels enter the loss:
         "all": every voxel of the grid (the paper);
-        "masked_and_free": every voxel except the visible (input) ones;
+        "masked_and_free": every voxel except the visible (input) ones, the voxels evaluation scores (default:
+            the shortcut hands the visible ones to the output, so scoring them teaches nothing);
         "masked": masked voxels and the free voxels within one voxel of them.
     target_frames: occupancy target fused from this frame and the previous ``target_frames - 1`` frames of the
         same bag, moved into this frame with the bag's poses (the paper's nuScenes setting uses 3).
@@ -94,13 +103,16 @@ class LossConfig:
 
     alpha: float = 0.25
     gamma: float = 2.0
-    supervise: str = "all"
+    supervise: str = "masked_and_free"
     target_frames: int = 1
 
 
 @dataclass
 class TrainConfig:
-    """Reference optimiser settings (Adam one-cycle) and loop defaults."""
+    """Reference optimiser settings (Adam one-cycle) and loop defaults; threshold: occupancy probability above
+    which a voxel counts as occupied (pretraining replaces it with the masked-F1-optimal one); shortcut_lr_scale:
+    the decoder shortcut's learning rate relative to ``lr`` (27 weights per band that Adam moves by about the
+    learning rate per step: at ``lr`` itself, 0.1 logit in a 30-step run)."""
 
     lr: float = 0.003
     weight_decay: float = 0.01
@@ -108,6 +120,7 @@ class TrainConfig:
     epochs: int = 3
     batch_size: int = 4
     threshold: float = 0.5
+    shortcut_lr_scale: float = 100.0
 
 
 @dataclass
@@ -150,6 +163,8 @@ class OccMAEConfig:
             raise ConfigError(f"decoder.prior_probability {self.decoder.prior_probability} must lie in (0, 1)")
         if self.loss.target_frames < 1:
             raise ConfigError(f"loss.target_frames {self.loss.target_frames} must be at least 1")
+        if self.train.shortcut_lr_scale <= 0:
+            raise ConfigError(f"train.shortcut_lr_scale {self.train.shortcut_lr_scale} must be positive")
         if self.decoder.kind != "dense":
             raise ConfigError(f"decoder.kind {self.decoder.kind!r}; the available decoder is 'dense'")
         self._check_dense_decoder()

@@ -16,21 +16,28 @@ if TYPE_CHECKING:
 
 
 def pr_curve(scores: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Precision and recall at every threshold of flat ``scores`` (descending), ``labels`` bool."""
-    order = torch.argsort(scores, descending=True)
-    hits = labels[order].to(torch.float64)
-    tp = torch.cumsum(hits, 0)
-    k = torch.arange(1, len(hits) + 1, dtype=torch.float64, device=hits.device)
-    return tp / k, tp / hits.sum().clamp(min=1)
+    """Precision and recall at every distinct threshold of flat ``scores`` (descending), ``labels`` bool.
+
+    Tied scores form one operating point: a method that gives many voxels the same score (the dilation baseline
+    gives only 0 or 1) is scored the same whatever order a sort leaves its ties in.
+    """
+    s, order = torch.sort(scores, descending=True)
+    tp = torch.cumsum(labels[order].to(torch.float64), 0)
+    last = torch.ones(len(s), dtype=torch.bool, device=s.device)
+    last[:-1] = s[1:] != s[:-1]  # the last element of each run of equal scores
+    k = torch.nonzero(last).squeeze(1)
+    tp = tp[k]
+    return tp / (k + 1).to(torch.float64), tp / labels.sum().clamp(min=1).to(torch.float64)
 
 
 def average_precision(scores: torch.Tensor, labels: torch.Tensor) -> float:
-    """Area under the precision-recall curve (mean precision at each true positive), 0 without positives."""
+    """Area under the step precision-recall curve, sum over thresholds of (recall gained) x precision (as
+    scikit-learn's ``average_precision_score``); 0 without positives."""
     if not labels.any():
         return 0.0
-    precision, _ = pr_curve(scores, labels)
-    order = torch.argsort(scores, descending=True)
-    return float(precision[labels[order]].mean())
+    precision, recall = pr_curve(scores, labels)
+    gained = torch.diff(recall, prepend=recall.new_zeros(1))
+    return float((gained * precision).sum())
 
 
 def recall_at_precision(scores: torch.Tensor, labels: torch.Tensor, precision: float) -> float:
@@ -69,8 +76,7 @@ def masked_cases(model: "OccupancyMAE", points: list[torch.Tensor], origins: lis
 def score_grid(model: "OccupancyMAE", seen: Voxels) -> torch.Tensor:
     """Occupancy probabilities [41, ny, nx] from the visible voxels."""
     with torch.no_grad():
-        encoded, _ = model.encode(seen)
-        return torch.sigmoid(model.decoder(encoded))[0]
+        return torch.sigmoid(model.decode(*model.encode(seen)))[0]
 
 
 def dilation_grid(case: CompletionCase) -> torch.Tensor:

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from occmae_core.checkpoint import load_checkpoint, save_atomic
+from occmae_core.checkpoint import checkpoint_config, load_checkpoint, save_atomic
 from occmae_core.config import OccMAEConfig
 from occmae_core.model.encoder import VoxelBackBone8x
 
@@ -54,7 +54,7 @@ def export_openpcdet(checkpoint: str | Path, out: str | Path, num_point_features
     """Write the OpenPCDet file; refuse (unless ``force``) when the detector's point features differ from the
     checkpoint's, since those weights would be silently skipped."""
     ckpt = load_checkpoint(checkpoint)
-    config = OccMAEConfig.from_dict(ckpt["config"])
+    config = checkpoint_config(ckpt)
     have = config.features.num_features
     want = have if num_point_features is None else num_point_features
     if want != have and not force:

@@ -170,17 +170,22 @@ def test_encoder_state_dict_matches_openpcdet():
 
 
 def test_forward_shapes_and_every_encoder_parameter_gets_a_gradient(realdata):
+    """From the second step on: the zero-initialised last decoder layer passes no gradient back at the first."""
     from occmae_core.model.occmae import OccupancyMAE
 
     torch.manual_seed(0)
     model = OccupancyMAE(preset("realtime"))
     pts = [torch.from_numpy(p) for p in kitti_scans(realdata, 2)]
-    out = model(pts, torch.Generator().manual_seed(0))
-    assert out.logits.shape == (2, 41, 256, 256)
-    assert out.target.sum() > out.visible.sum() > 0 and not (out.masked & out.visible).any()
-    out.loss.backward()
-    missing = [n for n, p in model.encoder.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
-    assert missing == []
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    for step in range(2):
+        opt.zero_grad()
+        out = model(pts, torch.Generator().manual_seed(0))
+        assert out.logits.shape == (2, 41, 256, 256)
+        assert out.target.sum() > out.visible.sum() > 0 and not (out.masked & out.visible).any()
+        out.loss.backward()
+        silent = [n for n, p in model.encoder.named_parameters() if p.grad is None or not torch.any(p.grad != 0)]
+        assert len(silent) == (len(list(model.encoder.parameters())) if step == 0 else 0), silent
+        opt.step()
     pred = model.eval().predict(pts[:1])
     assert pred.probabilities.shape == (1, 41, 256, 256)
     assert pred.encoded.spatial_shape == [2, 32, 32] and pred.encoded.features.shape[1] == 128
@@ -218,8 +223,9 @@ def test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable():
 
 
 def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
-    """100 CPU steps on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans
-    far above the same model untrained (both with BatchNorm statistics re-estimated the same way)."""
+    """The paper's encoder-decoder on its own (no shortcut, every voxel supervised, random last layer): 100 CPU
+    steps on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans far above
+    the same model untrained (both with BatchNorm statistics re-estimated the same way)."""
     import copy
 
     from occmae_core.evaluate import average_precision, recall_at_precision
@@ -227,8 +233,10 @@ def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
 
     scans = [torch.from_numpy(s) for s in kitti_scans(realdata)]
     train, held_out = scans[:5] + scans[6:11], [scans[5], scans[11]]
+    config = preset("realtime").merged({"decoder": {"shortcut": False, "zero_init": False},
+                                        "loss": {"supervise": "all"}})
     torch.manual_seed(0)
-    model = OccupancyMAE(preset("realtime"))
+    model = OccupancyMAE(config)
     untrained = copy.deepcopy(model)
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
@@ -282,3 +290,117 @@ def test_online_predictor_outputs_and_the_features_only_mode(realdata):
     oa, of = np.lexsort(a.feature_xyz.T), np.lexsort(f.feature_xyz.T)
     np.testing.assert_array_equal(f.feature_xyz[of], a.feature_xyz[oa])
     np.testing.assert_allclose(f.features[of], a.features[oa], rtol=1e-6, atol=1e-6)
+
+
+def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_order_of_ties():
+    from occmae_core.evaluate import average_precision
+
+    g = torch.Generator().manual_seed(0)
+    for _ in range(20):
+        scores = torch.randint(0, 6, (300,), generator=g).float() / 5  # many ties, like 0/1 dilation scores
+        labels = torch.rand(300, generator=g) < 0.3
+        expected, before = 0.0, 0.0
+        for t in sorted(set(scores.tolist()), reverse=True):  # one operating point per distinct score
+            sel = scores >= t
+            recall = float((sel & labels).sum() / labels.sum())
+            expected += (recall - before) * float((sel & labels).sum() / sel.sum())
+            before = recall
+        perm = torch.randperm(300, generator=g)
+        assert average_precision(scores, labels) == pytest.approx(expected, abs=1e-6)
+        assert average_precision(scores[perm], labels[perm]) == pytest.approx(expected, abs=1e-6)
+    assert average_precision(torch.tensor([0.9, 0.8, 0.1]), torch.tensor([True, False, True])) == pytest.approx(
+        0.5 * 1.0 + 0.5 * 2 / 3)
+
+
+def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(realdata):
+    """Against a dense reference: Conv3d over the one-hot band channels of the visible voxels, the output kept
+    where a visible voxel lies within one voxel."""
+    from occmae_core.model.occmae import VisibleShortcut
+
+    config = preset("realtime")
+    vox = Voxelizer(config.voxel, 4, torch.device("cpu"))([torch.from_numpy(kitti_scans(realdata, 1)[0])],
+                                                           training=False)
+    seen = vox.select(~range_aware_mask(vox.coords, config.voxel, config.masking, torch.Generator().manual_seed(0)))
+    shortcut = VisibleShortcut(0.0, config.voxel, config.masking.band_edges)
+    with torch.no_grad():
+        shortcut.conv.weight.copy_(torch.randn(shortcut.conv.weight.shape, generator=torch.Generator().manual_seed(1)))
+    shape = config.voxel.sparse_shape
+    logits = torch.full((1, *shape), -1.0)
+    import spconv.pytorch as spconv
+
+    visible = spconv.SparseConvTensor(torch.zeros(len(seen.coords), 16), seen.coords, list(shape), 1)
+    with torch.no_grad():
+        got = shortcut.add_to(logits, visible)[0] + 1.0
+
+    c = seen.coords.long()
+    band = band_index(horizontal_range(seen.coords, config.voxel), config.masking.band_edges)
+    dense = torch.zeros(3, *shape)
+    dense[band, c[:, 1], c[:, 2], c[:, 3]] = 1.0
+    kernel = shortcut.conv.weight.detach().permute(0, 4, 1, 2, 3)  # spconv [out, kz, ky, kx, in] -> torch layout
+    expected = torch.nn.functional.conv3d(dense[None], kernel, padding=1)[0, 0]
+    near = torch.nn.functional.max_pool3d(dense.sum(0)[None, None], 3, stride=1, padding=1)[0, 0] > 0
+    assert torch.allclose(got[near], expected[near], atol=1e-4)
+    assert torch.count_nonzero(got[~near]) == 0
+
+
+def test_untrained_model_scores_a_voxel_by_its_visible_neighbours(realdata):
+    """With the last decoder layer zero-initialised, the untrained model is logit(prior) plus ``shortcut_init``
+    per visible voxel in the 3 x 3 x 3 neighbourhood: a weighted dilation, the baseline training must beat."""
+    from occmae_core.model.occmae import OccupancyMAE
+
+    config = preset("realtime")
+    model = OccupancyMAE(config).eval()
+    scan = torch.from_numpy(kitti_scans(realdata, 1)[0])
+    pred = model.predict([scan], config.masking.ratios, torch.Generator().manual_seed(0))
+    visible = model.dense(pred.voxels.coords, 1).float()
+    count = torch.nn.functional.conv3d(visible[None], torch.ones(1, 1, 3, 3, 3), padding=1)[0]
+    prior = math.log(config.decoder.prior_probability / (1 - config.decoder.prior_probability))
+    assert torch.allclose(pred.logits, prior + config.decoder.shortcut_init * count, atol=1e-4)
+
+
+def test_the_shortcut_trains_at_its_own_learning_rate():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.train.loop import make_optimizer
+
+    config = preset("realtime").merged({"train": {"shortcut_lr_scale": 50.0}})
+    model = OccupancyMAE(config)
+    opt, sched = make_optimizer(model, config, total_steps=10)
+    rest, short = opt.param_groups
+    assert short["params"] == [model.shortcut.conv.weight]
+    assert len(rest["params"]) == len(list(model.parameters())) - 1
+    for _ in range(4):
+        opt.step()
+        sched.step()
+    assert short["lr"] == pytest.approx(50.0 * rest["lr"])
+    with pytest.raises(ConfigError, match="shortcut_lr_scale"):
+        preset("realtime").merged({"train": {"shortcut_lr_scale": 0.0}})
+
+
+def test_cpu_sparse_convolution_is_exact_on_several_threads(realdata):
+    """spconv's CPU scatter-add drops additions on more than one thread (see spconv_compat); with the patch, a
+    16-channel SparseConv3d on a real scan equals a dense Conv3d at every output voxel, run after run."""
+    import spconv.pytorch as spconv
+
+    import occmae_core.model.spconv_compat  # noqa: F401
+
+    config = preset("realtime")
+    vox = Voxelizer(config.voxel, 4, torch.device("cpu"))([torch.from_numpy(kitti_scans(realdata, 1)[0])],
+                                                           training=False)
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(len(vox.coords), 16, generator=g)
+    conv = spconv.SparseConv3d(16, 16, 3, padding=1, bias=False)
+    shape = config.voxel.sparse_shape
+    c = vox.coords.long()
+    dense = torch.zeros(16, *shape)
+    dense[:, c[:, 1], c[:, 2], c[:, 3]] = feats.T
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with torch.no_grad():
+            ref = torch.nn.functional.conv3d(dense[None], conv.weight.permute(0, 4, 1, 2, 3), padding=1)[0]
+            for _ in range(5):
+                out = conv(spconv.SparseConvTensor(feats, vox.coords, list(shape), 1))
+                i = out.indices.long()
+                assert torch.allclose(out.features, ref[:, i[:, 1], i[:, 2], i[:, 3]].T, atol=1e-4)
+    finally:
+        torch.set_num_threads(threads)

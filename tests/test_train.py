@@ -281,8 +281,8 @@ def test_eval_names_missing_point_features(tmp_path, small_bag):
 
 def test_acceptance_realtime_3_epochs_on_real_kitti(realdata, tmp_path):
     """The issue's acceptance run: 3 epochs of the realtime preset on 10 real scans, evaluated on the held-out
-    object and sequence scans; the pretrained model must be ahead of the untrained one in AP overall and in every
-    band with voxels (the dilation comparison is printed; see the closing note for where it stands)."""
+    object and sequence scans; the pretrained model must be ahead of the untrained one and of the dilation
+    baseline in masked F1 and AP, overall and in every band with voxels."""
     train = tmp_path / "train"
     train.mkdir()
     for i in range(5):
@@ -298,10 +298,14 @@ def test_acceptance_realtime_3_epochs_on_real_kitti(realdata, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     print(res.stdout)
     data = json.loads((tmp_path / "e.json").read_text())
-    assert data["model"]["overall"]["ap"] > 2 * data["untrained"]["overall"]["ap"]
-    for band, m in data["model"]["bands"].items():
-        if m["positives"] > 100:
-            assert m["ap"] > data["untrained"]["bands"][band]["ap"], band
+    blocks = [("overall", data["model"]["overall"], data["untrained"]["overall"], data["dilation"]["overall"])]
+    blocks += [(band, m, data["untrained"]["bands"][band], data["dilation"]["bands"][band])
+               for band, m in data["model"]["bands"].items() if m["positives"] > 0]
+    assert len(blocks) == 4  # the held-out scans have masked voxels in every band
+    for name, model, untrained, dilation in blocks:
+        for metric in ("f1", "ap"):
+            assert model[metric] > max(untrained[metric], dilation[metric]), (name, metric, model, untrained,
+                                                                              dilation)
 
 
 def test_multi_frame_targets_move_previous_frames_into_the_current_one(small_bag, tmp_path):

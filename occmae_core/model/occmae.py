@@ -5,6 +5,7 @@ the occupancy of the whole grid, and score it with a focal loss.
     masked  = range_aware_mask(voxels)          # 90 / 70 / 50 % of the voxels within 30 / 50 / beyond 50 m
     encoded = encoder(voxels[~masked])          # VoxelBackBone8x, stride 8
     logits  = decoder(encoded)                  # [B, 41, ny, nx]
+            + shortcut(voxels[~masked])         # learned 3x3x3 filter over the visible voxels (not in the paper)
     target  = occupancy(points)                 # every occupied voxel, no cap
     loss    = focal_loss(logits, target)
 """
@@ -17,8 +18,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occmae_core.config import OccMAEConfig
-from occmae_core.masking import range_aware_mask
+from occmae_core.config import OccMAEConfig, VoxelConfig
+from occmae_core.masking import band_index, horizontal_range, range_aware_mask
 from occmae_core.model.decoders import DECODERS
 from occmae_core.model.encoder import VoxelBackBone8x
 from occmae_core.model.losses import focal_loss
@@ -54,6 +55,42 @@ class Prediction:
         return torch.sigmoid(self.logits)
 
 
+class VisibleShortcut(nn.Module):
+    """A learned 3 x 3 x 3 filter over the visible voxels at full resolution, one per masking band, whose output
+    is added to the decoder's logits on the visible voxels dilated by one (the dilation baseline's support).
+
+    Why: the decoder sees the scene only through stride-8 features (3.2 m cells in the realtime preset) and cannot
+    place a voxel next to a visible one before it has learned to encode sub-cell positions, which takes far more
+    steps than a short run has. The shortcut is a learned "surfaces continue": the input of each visible voxel is
+    the one-hot of its range band (the masking ratio, and so the meaning of a visible neighbour, changes at the
+    band edges); every weight starts at ``init`` logits per visible neighbour and is trained with the rest (it
+    learns, for instance, that beyond 30 m a neighbour in the same horizontal layer counts more than one above
+    or below). It belongs to the decoder: export leaves it behind with the decoder.
+    """
+
+    def __init__(self, init: float, voxel: VoxelConfig, band_edges: tuple[float, ...]):
+        super().__init__()
+        self.voxel, self.band_edges = voxel, tuple(band_edges)
+        self.bands = len(self.band_edges) + 1
+        self.conv = spconv.SparseConv3d(self.bands, 1, 3, padding=1, bias=False)
+        nn.init.constant_(self.conv.weight, init)
+
+    def forward(self, visible: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
+        """Sparse tensor on the visible voxels (e.g. the encoder's stride-1 ``x_conv1``; only its indices are
+        used) -> one logit offset per output voxel, the visible voxels dilated by one."""
+        band = band_index(horizontal_range(visible.indices, self.voxel), self.band_edges)
+        onehot = F.one_hot(band, self.bands).to(self.conv.weight.dtype)
+        return self.conv(visible.replace_feature(onehot))
+
+    def add_to(self, logits: torch.Tensor, visible: spconv.SparseConvTensor) -> torch.Tensor:
+        """``logits`` [B, nz, ny, nx] plus the shortcut, added in place at the output voxels only (a second
+        dense grid would double the memory of the kitti preset's 92 M-voxel output)."""
+        out = self(visible)
+        i = out.indices.long()
+        return logits.index_put_((i[:, 0], i[:, 1], i[:, 2], i[:, 3]), out.features[:, 0].to(logits.dtype),
+                                 accumulate=True)
+
+
 class OccupancyMAE(nn.Module):
     """The whole model for one configuration (see :class:`~occmae_core.config.OccMAEConfig`)."""
 
@@ -62,7 +99,11 @@ class OccupancyMAE(nn.Module):
         self.config = config.validate()
         self.encoder = VoxelBackBone8x(config.features.num_features, config.voxel.sparse_shape)
         self.decoder = DECODERS[config.decoder.kind](self.encoder.num_point_features,
-                                                     config.decoder.prior_probability)
+                                                     config.decoder.prior_probability,
+                                                     config.decoder.zero_init)
+        dc = config.decoder
+        self.shortcut = (VisibleShortcut(dc.shortcut_init, config.voxel, config.masking.band_edges)
+                         if dc.shortcut else None)
         self._voxelizers: dict[torch.device, Voxelizer] = {}
 
     @property
@@ -93,6 +134,12 @@ class OccupancyMAE(nn.Module):
                   for b, p in enumerate(points)]
         return self.dense(torch.cat(coords), len(points))
 
+    def decode(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor]
+               ) -> torch.Tensor:
+        """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`)."""
+        logits = self.decoder(encoded)
+        return logits if self.shortcut is None else self.shortcut.add_to(logits, multi_scale["x_conv1"])
+
     def encode(self, voxels: Voxels) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
         return self.encoder(voxels.features, voxels.coords, voxels.batch_size)
 
@@ -119,8 +166,7 @@ class OccupancyMAE(nn.Module):
         voxels = self.voxelizer()(points, training=True, generator=generator)
         hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator)
         seen = voxels.select(~hidden)
-        encoded, _ = self.encode(seen)
-        logits = self.decoder(encoded)
+        logits = self.decode(*self.encode(seen))
         target_points = points if extra_targets is None else [
             p if e is None else torch.cat([p[:, :3], torch.as_tensor(e, dtype=torch.float32)[:, :3]])
             for p, e in zip(points, extra_targets)]
@@ -158,7 +204,7 @@ class OccupancyMAE(nn.Module):
             hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator, mask_ratios)
             voxels = voxels.select(~hidden)
         encoded, multi = self.encode(voxels)
-        return Prediction(self.decoder(encoded) if decode else None, encoded, multi, voxels)
+        return Prediction(self.decode(encoded, multi) if decode else None, encoded, multi, voxels)
 
     def _check_features(self, points: list[torch.Tensor]) -> None:
         want = self.config.features.channels
