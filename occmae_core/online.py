@@ -84,13 +84,17 @@ class OnlinePredictor:
 
     def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Occupied voxel centres, their probabilities, and the BEV grid from [41, ny, nx] logits. Sigmoid is
-        monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid."""
+        monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid.
+        The top layer (OpenPCDet's sparse shape is one voxel higher than the point-cloud range) is left out: it
+        lies above the range, no point can fall there, and what the decoder says of it is an artefact."""
+        nz = self.model.config.voxel.grid_size[2]
+        logits = logits[:nz]
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         occ = torch.nonzero(logits >= t)
         xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)
         p = torch.sigmoid(logits[occ[:, 0], occ[:, 1], occ[:, 2]]).numpy().astype(np.float32)
         if bool(self._band.any()):
-            band = torch.sigmoid(logits[self._band.to(logits.device)].amax(dim=0))
+            band = torch.sigmoid(logits[self._band[:nz].to(logits.device)].amax(dim=0))
         else:
             band = torch.zeros(logits.shape[1:])
         grid = np.round(band.numpy() * 100.0).astype(np.int8)

@@ -313,34 +313,36 @@ def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_o
 
 
 def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(realdata):
-    """Against a dense reference: Conv3d over the one-hot band channels of the visible voxels, the output kept
-    where a visible voxel lies within one voxel."""
+    """Against a dense reference: Conv3d over the one-hot band channels of the visible voxels (two samples),
+    nothing added farther than one voxel from a visible one, and gradients that reach the weights."""
     from occmae_core.model.occmae import VisibleShortcut
 
     config = preset("realtime")
-    vox = Voxelizer(config.voxel, 4, torch.device("cpu"))([torch.from_numpy(kitti_scans(realdata, 1)[0])],
+    vox = Voxelizer(config.voxel, 4, torch.device("cpu"))([torch.from_numpy(s) for s in kitti_scans(realdata, 2)],
                                                            training=False)
     seen = vox.select(~range_aware_mask(vox.coords, config.voxel, config.masking, torch.Generator().manual_seed(0)))
     shortcut = VisibleShortcut(0.0, config.voxel, config.masking.band_edges)
     with torch.no_grad():
-        shortcut.conv.weight.copy_(torch.randn(shortcut.conv.weight.shape, generator=torch.Generator().manual_seed(1)))
+        shortcut.weight.copy_(torch.randn(shortcut.weight.shape, generator=torch.Generator().manual_seed(1)))
     shape = config.voxel.sparse_shape
-    logits = torch.full((1, *shape), -1.0)
-    import spconv.pytorch as spconv
+    top = torch.tensor([[1, shape[0] - 2, 100, 100]], dtype=seen.coords.dtype)  # in the highest layer with points
+    coords = torch.cat([seen.coords, top])
+    got = shortcut.add_to(torch.zeros(2, *shape), coords)
 
-    visible = spconv.SparseConvTensor(torch.zeros(len(seen.coords), 16), seen.coords, list(shape), 1)
+    c = coords.long()
+    band = band_index(horizontal_range(coords, config.voxel), config.masking.band_edges)
+    dense = torch.zeros(2, 3, *shape)
+    dense[c[:, 0], band, c[:, 1], c[:, 2], c[:, 3]] = 1.0
     with torch.no_grad():
-        got = shortcut.add_to(logits, visible)[0] + 1.0
-
-    c = seen.coords.long()
-    band = band_index(horizontal_range(seen.coords, config.voxel), config.masking.band_edges)
-    dense = torch.zeros(3, *shape)
-    dense[band, c[:, 1], c[:, 2], c[:, 3]] = 1.0
-    kernel = shortcut.conv.weight.detach().permute(0, 4, 1, 2, 3)  # spconv [out, kz, ky, kx, in] -> torch layout
-    expected = torch.nn.functional.conv3d(dense[None], kernel, padding=1)[0, 0]
-    near = torch.nn.functional.max_pool3d(dense.sum(0)[None, None], 3, stride=1, padding=1)[0, 0] > 0
-    assert torch.allclose(got[near], expected[near], atol=1e-4)
-    assert torch.count_nonzero(got[~near]) == 0
+        expected = torch.nn.functional.conv3d(dense, shortcut.weight[None], padding=1)[:, 0]
+    near = torch.nn.functional.max_pool3d(dense.sum(1, keepdim=True), 3, stride=1, padding=1)[:, 0] > 0
+    assert expected[1, -1].abs().sum() > 0
+    expected[:, -1] = 0  # OpenPCDet's extra top layer (sparse_shape is nz + 1) holds no point: nothing goes there
+    near[:, -1] = False
+    assert torch.allclose(got.detach(), expected, atol=1e-4)
+    assert torch.count_nonzero(got.detach()[~near]) == 0 and torch.count_nonzero(got.detach()[near]) > 0
+    got.sum().backward()
+    assert shortcut.weight.grad is not None and torch.count_nonzero(shortcut.weight.grad) > 0
 
 
 def test_untrained_model_scores_a_voxel_by_its_visible_neighbours(realdata):
@@ -366,7 +368,7 @@ def test_the_shortcut_trains_at_its_own_learning_rate():
     model = OccupancyMAE(config)
     opt, sched = make_optimizer(model, config, total_steps=10)
     rest, short = opt.param_groups
-    assert short["params"] == [model.shortcut.conv.weight]
+    assert short["params"] == [model.shortcut.weight]
     assert len(rest["params"]) == len(list(model.parameters())) - 1
     for _ in range(4):
         opt.step()

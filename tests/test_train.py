@@ -185,6 +185,27 @@ def test_atomic_save_keeps_the_previous_file_when_writing_fails(tmp_path):
         load_checkpoint(path)
 
 
+def test_checkpoints_written_before_the_shortcut_load_as_they_were_built(tmp_path):
+    """A configuration without the decoder.shortcut / zero_init settings describes the paper's decoder; weights
+    that do not fit a configuration give an error naming the file."""
+    from occmae_core.checkpoint import model_checkpoint
+    from occmae_core.model.occmae import OccupancyMAE
+
+    old = OccupancyMAE(preset("realtime").merged({"decoder": {"shortcut": False, "zero_init": False}}))
+    ckpt = model_checkpoint(old)
+    for key in ("shortcut", "shortcut_init", "zero_init"):
+        del ckpt["config"]["decoder"][key]
+    del ckpt["config"]["train"]["shortcut_lr_scale"]
+    save_atomic(ckpt, tmp_path / "old.pth")
+    model, _ = load_model(tmp_path / "old.pth")
+    assert model.shortcut is None and not model.config.decoder.zero_init
+    assert all(torch.equal(v, old.state_dict()[k]) for k, v in model.state_dict().items())
+    ckpt["config"]["decoder"]["shortcut"] = True
+    save_atomic(ckpt, tmp_path / "mismatch.pth")
+    with pytest.raises(CheckpointError, match=r"mismatch\.pth: its weights do not fit its configuration"):
+        load_model(tmp_path / "mismatch.pth")
+
+
 def test_sigterm_saves_a_checkpoint_and_exits_cleanly(small_bag, tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",

@@ -57,7 +57,8 @@ class Prediction:
 
 class VisibleShortcut(nn.Module):
     """A learned 3 x 3 x 3 filter over the visible voxels at full resolution, one per masking band, whose output
-    is added to the decoder's logits on the visible voxels dilated by one (the dilation baseline's support).
+    is added to the decoder's logits on the visible voxels dilated by one (the dilation baseline's support); a
+    visible voxel is ``x_conv1``'s index set, which is the encoder's input.
 
     Why: the decoder sees the scene only through stride-8 features (3.2 m cells in the realtime preset) and cannot
     place a voxel next to a visible one before it has learned to encode sub-cell positions, which takes far more
@@ -71,24 +72,28 @@ class VisibleShortcut(nn.Module):
     def __init__(self, init: float, voxel: VoxelConfig, band_edges: tuple[float, ...]):
         super().__init__()
         self.voxel, self.band_edges = voxel, tuple(band_edges)
-        self.bands = len(self.band_edges) + 1
-        self.conv = spconv.SparseConv3d(self.bands, 1, 3, padding=1, bias=False)
-        nn.init.constant_(self.conv.weight, init)
+        # [band, dz, dy, dx]: what a visible voxel of that band at offset (dz-1, dy-1, dx-1) adds to a voxel
+        self.weight = nn.Parameter(torch.full((len(self.band_edges) + 1, 3, 3, 3), float(init)))
+        self.register_buffer("offsets", torch.cartesian_prod(*[torch.arange(-1, 2)] * 3), persistent=False)
 
-    def forward(self, visible: spconv.SparseConvTensor) -> spconv.SparseConvTensor:
-        """Sparse tensor on the visible voxels (e.g. the encoder's stride-1 ``x_conv1``; only its indices are
-        used) -> one logit offset per output voxel, the visible voxels dilated by one."""
-        band = band_index(horizontal_range(visible.indices, self.voxel), self.band_edges)
-        onehot = F.one_hot(band, self.bands).to(self.conv.weight.dtype)
-        return self.conv(visible.replace_feature(onehot))
-
-    def add_to(self, logits: torch.Tensor, visible: spconv.SparseConvTensor) -> torch.Tensor:
-        """``logits`` [B, nz, ny, nx] plus the shortcut, added in place at the output voxels only (a second
-        dense grid would double the memory of the kitti preset's 92 M-voxel output)."""
-        out = self(visible)
-        i = out.indices.long()
-        return logits.index_put_((i[:, 0], i[:, 1], i[:, 2], i[:, 3]), out.features[:, 0].to(logits.dtype),
-                                 accumulate=True)
+    def add_to(self, logits: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        """``logits`` [B, nz, ny, nx] plus the shortcut of the visible voxels ``coords`` ((M, 4) int (b, z, y, x)),
+        added in place: 27 scatter-adds per visible voxel, no second dense grid (the kitti preset's output has
+        92 M voxels) and no kernel map (spconv's SparseConv3d took 32 ms for this on a 15k-voxel scan, this 6 ms)."""
+        logits = logits.contiguous()  # a no-op for the decoder's output
+        band = band_index(horizontal_range(coords, self.voxel), self.band_edges)
+        values = self.weight.reshape(len(self.weight), 27)[band]  # (M, 27)
+        c = coords.long()
+        _, nz, ny, nx = logits.shape
+        z, y, x = (c[:, i, None] - self.offsets[None, :, i - 1] for i in (1, 2, 3))  # (M, 27) each
+        # the grid's top layer (OpenPCDet's sparse_shape is one higher than the range) holds no point: keep it out
+        height = min(nz, self.voxel.grid_size[2])
+        inside = (z >= 0) & (z < height) & (y >= 0) & (y < ny) & (x >= 0) & (x < nx)
+        flat = ((c[:, 0, None] * nz + z) * ny + y) * nx + x
+        # out-of-grid contributions become zeros added at index 0: no boolean indexing, which cost 2/3 of the time
+        logits.view(-1).index_add_(0, torch.where(inside, flat, 0).view(-1),
+                                   (values * inside).to(logits.dtype).view(-1))
+        return logits
 
 
 class OccupancyMAE(nn.Module):
@@ -138,7 +143,7 @@ class OccupancyMAE(nn.Module):
                ) -> torch.Tensor:
         """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`)."""
         logits = self.decoder(encoded)
-        return logits if self.shortcut is None else self.shortcut.add_to(logits, multi_scale["x_conv1"])
+        return logits if self.shortcut is None else self.shortcut.add_to(logits, multi_scale["x_conv1"].indices)
 
     def encode(self, voxels: Voxels) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
         return self.encoder(voxels.features, voxels.coords, voxels.batch_size)
