@@ -12,7 +12,6 @@ from typing import Any
 import torch
 
 from occmae_core.checkpoint import checkpoint_config, load_checkpoint, save_atomic
-from occmae_core.config import OccMAEConfig
 from occmae_core.model.encoder import VoxelBackBone8x
 
 PREFIX = "backbone_3d."
