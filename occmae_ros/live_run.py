@@ -24,6 +24,17 @@ def _stamp(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> str:
+    """SIGTERM ``proc`` (a text-mode Popen with stdout piped), SIGKILL it after ``timeout`` s; its output."""
+    proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
 def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | None = None,
         topic: str | None = None, timeout: float = 600.0, node_params: list[str] | None = None) -> dict:
     import rclpy
@@ -88,12 +99,7 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         node.destroy_publisher(warm)
     finally:
         ex.shutdown()
-        node_proc.terminate()
-        try:
-            log, _ = node_proc.communicate(timeout=20)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
-            log, _ = node_proc.communicate()
+        stop_process(node_proc)
     from occmae_core.sources import Bag
 
     with Bag(bag) as b:

@@ -23,6 +23,8 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_msgs.msg import Float32MultiArray  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
+from occmae_ros.live_run import stop_process  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
@@ -87,27 +89,17 @@ def start_node(*params: str) -> subprocess.Popen:
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def stop(proc: subprocess.Popen) -> str:
-    proc.terminate()
-    try:
-        out, _ = proc.communicate(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
 @pytest.fixture(scope="module")
 def node(ros):
     proc = start_node("threshold:=0.3")
     listener = Listener()
     ok = listener.wait(lambda: listener.count("diag") > 0, timeout=90)
     if not ok:
-        out = stop(proc)
+        out = stop_process(proc)
         pytest.fail(f"occupancy_node did not come up:\n{out[-3000:]}")
     yield proc, listener
     listener.close()
-    stop(proc)
+    stop_process(proc)
 
 
 def fields_of(msg: PointCloud2) -> list[str]:
@@ -264,7 +256,7 @@ def test_colcon_build_and_the_ros2_run_lookup(ros, tmp_path):
                                     for st in m.status), timeout=90), "the built executable never answered"
     finally:
         lst.close()
-        out = stop(proc)
+        out = stop_process(proc)
     assert "occupancy_node ready" in out
 
 
@@ -283,6 +275,6 @@ def test_incompatible_qos_is_logged_with_the_fix(ros):
         time.sleep(2.0)
         pub.publish(_good_cloud(100))
     finally:
-        out = stop(proc)
+        out = stop_process(proc)
         node.destroy_node()
     assert "incompatible QoS" in out and "RELIABILITY" in out and "input_qos" in out, out[-2000:]
