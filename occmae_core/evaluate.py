@@ -8,7 +8,6 @@ import torch
 import torch.nn.functional as F
 
 from occmae_core.config import VoxelConfig
-from occmae_core.masking import range_aware_mask
 from occmae_core.voxelize import Voxels
 
 if TYPE_CHECKING:
@@ -65,10 +64,7 @@ def masked_cases(model: "OccupancyMAE", points: list[torch.Tensor], origins: lis
     and the frame's position, so that every method is scored on the same visible voxels."""
     cases = []
     for i, (p, origin) in enumerate(zip(points, origins)):
-        vox = model.voxelizer()([p.to(model.device)], training=False)
-        hidden = range_aware_mask(vox.coords, model.config.voxel, model.config.masking,
-                                  torch.Generator().manual_seed(seed + i))
-        seen = vox.select(~hidden)
+        seen = model.visible_voxels([p.to(model.device)], False, torch.Generator().manual_seed(seed + i))
         cases.append((CompletionCase(model.dense(seen.coords, 1)[0], model.occupancy([p])[0], origin), seen))
     return cases
 

@@ -139,6 +139,18 @@ class OccupancyMAE(nn.Module):
                   for b, p in enumerate(points)]
         return self.dense(torch.cat(coords), len(points))
 
+    def visible_voxels(self, points: list[torch.Tensor], training: bool, generator: torch.Generator | None = None,
+                       ratios: tuple[float, ...] | None = None) -> Voxels:
+        """What the encoder sees: ``points`` voxelized (train or test cap; the generator shuffles only in
+        training) without the voxels range-aware masking hides (``ratios`` default: the configured ones; all
+        zeros: none hidden)."""
+        voxels = self.voxelizer()(points, training=training, generator=generator if training else None)
+        ratios = self.config.masking.ratios if ratios is None else tuple(ratios)
+        if not any(ratios):
+            return voxels
+        return voxels.select(~range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator,
+                                               ratios))
+
     def decode(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor]
                ) -> torch.Tensor:
         """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`)."""
@@ -168,9 +180,7 @@ class OccupancyMAE(nn.Module):
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
-        voxels = self.voxelizer()(points, training=True, generator=generator)
-        hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator)
-        seen = voxels.select(~hidden)
+        seen = self.visible_voxels(points, training=True, generator=generator)
         logits = self.decode(*self.encode(seen))
         target_points = points if extra_targets is None else [
             p if e is None else torch.cat([p[:, :3], torch.as_tensor(e, dtype=torch.float32)[:, :3]])
@@ -204,10 +214,7 @@ class OccupancyMAE(nn.Module):
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
-        voxels = self.voxelizer()(points, training=False)
-        if mask_ratios is not None and any(mask_ratios):
-            hidden = range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator, mask_ratios)
-            voxels = voxels.select(~hidden)
+        voxels = self.visible_voxels(points, False, generator, (0.0,) if mask_ratios is None else mask_ratios)
         encoded, multi = self.encode(voxels)
         return Prediction(self.decode(encoded, multi) if decode else None, encoded, multi, voxels)
 
