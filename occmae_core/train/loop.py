@@ -94,15 +94,14 @@ def make_optimizer(model: torch.nn.Module, config: OccMAEConfig, total_steps: in
     """OpenPCDet's adam_onecycle: decoupled weight decay, one cycle of lr (div 10, 40 % warm-up) and momentum
     (0.95 -> 0.85); the decoder's shortcut in its own group at ``train.shortcut_lr_scale`` times the lr."""
     t = config.train
-    short = [p for n, p in model.named_parameters() if "shortcut." in n]
-    rest = [p for n, p in model.named_parameters() if "shortcut." not in n]
-    groups = [{"params": rest, "lr": t.lr / 10}]
-    max_lr = [t.lr]
-    if short:
-        scale = t.shortcut_lr_scale
-        groups.append({"params": short, "lr": t.lr * scale / 10})
-        max_lr.append(t.lr * scale)
-    opt = torch.optim.AdamW(groups, lr=t.lr / 10, betas=(0.95, 0.99), weight_decay=t.weight_decay)
+    named = list(model.named_parameters())
+    groups = [([p for n, p in named if "shortcut." not in n], 1.0),
+              ([p for n, p in named if "shortcut." in n], t.shortcut_lr_scale)]
+    groups = [(params, scale) for params, scale in groups if params]
+    # OneCycleLR sets each group's starting lr to its max_lr / div_factor
+    opt = torch.optim.AdamW([{"params": params} for params, _ in groups], lr=t.lr / 10, betas=(0.95, 0.99),
+                            weight_decay=t.weight_decay)
+    max_lr = [t.lr * scale for _, scale in groups]
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=max_lr, total_steps=max(total_steps, 1), pct_start=0.4,
                                                 div_factor=10.0, cycle_momentum=True, base_momentum=0.85,
                                                 max_momentum=0.95)
