@@ -10,9 +10,11 @@ import numpy as np
 from occmae_core.sources.bags import Bag, BagReadError, TopicInfo, is_bag
 from occmae_core.sources.files import PointFileError, is_point_file, iter_point_files
 from occmae_core.sources.frame import Frame, FrameOrigin
+from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 
 __all__ = ["Bag", "BagReadError", "Frame", "FrameOrigin", "PointFileError", "SourceError", "TopicInfo",
-           "expand_sources", "iter_frames", "normalize_intensity", "scale_intensity"]
+           "KittiSequence", "expand_sources", "is_kitti_sequence", "iter_frames", "normalize_intensity",
+           "scale_intensity"]
 
 
 class SourceError(ValueError):
@@ -20,8 +22,9 @@ class SourceError(ValueError):
 
 
 def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
-    """Bags and point files named by ``paths``: files, bag folders, plain folders (their bags and point files,
-    sorted) and glob patterns. Raises :class:`SourceError` for a path that names none."""
+    """Bags, KITTI odometry sequence folders and point files named by ``paths``: files, bag folders, sequence
+    folders, plain folders (their bags, sequences and point files, sorted; a ``sequences/`` folder inside counts)
+    and glob patterns. Raises :class:`SourceError` for a path that names none."""
     out: list[Path] = []
     for raw in paths:
         s = str(raw)
@@ -31,15 +34,18 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
         for p in matches:
             if not p.exists():
                 raise SourceError(f"{p}: no such file or folder")
-            if is_bag(p) or (p.is_file() and is_point_file(p)):
+            if is_bag(p) or is_kitti_sequence(p) or (p.is_file() and is_point_file(p)):
                 out.append(p)
             elif p.is_dir():
-                inner = sorted(q for q in p.iterdir() if is_bag(q) or (q.is_file() and is_point_file(q)))
+                base = p / "sequences" if (p / "sequences").is_dir() else p
+                inner = sorted(q for q in base.iterdir()
+                               if is_bag(q) or is_kitti_sequence(q) or (q.is_file() and is_point_file(q)))
                 if not inner:
                     raise SourceError(f"{p}: the folder holds no bag or point cloud file")
                 out.extend(inner)
             else:
-                raise SourceError(f"{p}: not a bag (.mcap, .db3, .bag, rosbag2 folder) or point file (.bin, .pcd)")
+                raise SourceError(f"{p}: not a bag (.mcap, .db3, .bag, rosbag2 folder), KITTI sequence folder or "
+                                  "point file (.bin, .pcd)")
     return out
 
 
@@ -51,11 +57,16 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
         topic: the PointCloud2 topic for bags (None: each bag's only PointCloud2 topic).
         fields: bag channels to decode after x, y, z (None: all); point files always give all of theirs.
         drop_zeros: drop exact (0, 0, 0) points.
-        with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages.
+        with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages (KITTI
+            sequence folders always carry their poses).
     """
     files: list[Path] = []
     for p in expand_sources(paths):
-        if is_bag(p):
+        if is_kitti_sequence(p):
+            yield from iter_point_files(files)
+            files = []
+            yield from KittiSequence(p).frames()
+        elif is_bag(p):
             yield from iter_point_files(files)
             files = []
             with Bag(p) as bag:

@@ -29,6 +29,26 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix -> unit quaternion x, y, z, w (w >= 0), Shepperd's method (stable for any angle)."""
+    r = np.asarray(r, dtype=np.float64)
+    tr = np.trace(r)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
+    else:
+        i = int(np.argmax(np.diag(r)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + r[i, i] - r[j, j] - r[k, k])
+        q = [0.0, 0.0, 0.0, (r[k, j] - r[j, k]) / s]
+        q[i] = 0.25 * s
+        q[j] = (r[j, i] + r[i, j]) / s
+        q[k] = (r[k, i] + r[i, k]) / s
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, u: float) -> np.ndarray:
     """Spherical interpolation between unit quaternions (x, y, z, w), shortest path."""
     q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
@@ -52,34 +72,42 @@ def pose_matrix(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Edge:
-    """Transforms of one child frame in its parent, sorted by stamp."""
+    """Transforms of one child frame, sorted by stamp; each sample keeps the parent it was given in."""
 
-    parent: str
     static: bool
     stamps: list[int] = field(default_factory=list)
+    parents: list[str] = field(default_factory=list)
     translations: list[np.ndarray] = field(default_factory=list)
     rotations: list[np.ndarray] = field(default_factory=list)
 
-    def at(self, t: int, max_extrapolation_ns: int) -> np.ndarray:
-        if self.static or len(self.stamps) == 1:
-            if not self.static and abs(t - self.stamps[0]) > max_extrapolation_ns:
-                raise PoseLookupError(f"only one transform at {self.stamps[0]} ns, {t} ns is too far away")
-            return pose_matrix(self.translations[-1], self.rotations[-1])
+    def at(self, t: int, max_extrapolation_ns: int) -> tuple[str, np.ndarray]:
+        """(parent, 4 x 4 pose in it) at ``t`` ns. As tf2's TimeCache: between two samples of different parents
+        the earlier one holds (no interpolation across a re-parenting)."""
+        if self.static:
+            return self.parents[-1], pose_matrix(self.translations[-1], self.rotations[-1])
         i = bisect.bisect_left(self.stamps, t)
+        if i < len(self.stamps) and self.stamps[i] == t:
+            return self.parents[i], pose_matrix(self.translations[i], self.rotations[i])
         if i == 0 or i == len(self.stamps):
             j = 0 if i == 0 else len(self.stamps) - 1
             if abs(t - self.stamps[j]) > max_extrapolation_ns:
                 raise PoseLookupError(f"stamp {t} ns lies outside the recorded transforms "
                                       f"[{self.stamps[0]}, {self.stamps[-1]}] ns")
-            return pose_matrix(self.translations[j], self.rotations[j])
-        t0, t1 = self.stamps[i - 1], self.stamps[i]
-        u = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
-        trans = (1 - u) * self.translations[i - 1] + u * self.translations[i]
-        return pose_matrix(trans, slerp(self.rotations[i - 1], self.rotations[i], u))
+            return self.parents[j], pose_matrix(self.translations[j], self.rotations[j])
+        a, b = i - 1, i
+        if self.parents[a] != self.parents[b]:
+            return self.parents[a], pose_matrix(self.translations[a], self.rotations[a])
+        u = (t - self.stamps[a]) / (self.stamps[b] - self.stamps[a])
+        trans = (1 - u) * self.translations[a] + u * self.translations[b]
+        return self.parents[a], pose_matrix(trans, slerp(self.rotations[a], self.rotations[b], u))
 
 
 class PoseBuffer:
     """Every transform of a bag, queryable as the pose of a frame in its tree's root at a stamp.
+
+    Follows tf2 (ROS 2): a transform of a frame from /tf_static after dynamic ones of it (or the reverse)
+    replaces that frame's history, so the latest kind wins; a change of parent keeps the earlier history, each
+    sample with its own parent; static transforms hold at every stamp.
 
     Args:
         max_extrapolation_ns: how far beyond the first or last transform a lookup may hold the end pose.
@@ -94,25 +122,32 @@ class PoseBuffer:
         """Record ``child``'s pose in ``parent`` at ``stamp`` (ns); rotation is a quaternion x, y, z, w."""
         parent, child = parent.lstrip("/"), child.lstrip("/")
         edge = self._edges.get(child)
-        if edge is None or edge.parent != parent:
-            edge = self._edges[child] = _Edge(parent, static)
+        if edge is None or edge.static != static:
+            edge = self._edges[child] = _Edge(static)
+        trans = np.asarray(list(translation), dtype=np.float64)
+        rot = np.asarray(list(rotation), dtype=np.float64)
+        if static:  # tf2's StaticCache holds one transform: the newest
+            edge.stamps[:], edge.parents[:], edge.translations[:], edge.rotations[:] = [stamp], [parent], [trans], [rot]
+            return
         i = bisect.bisect_right(edge.stamps, stamp)
         edge.stamps.insert(i, stamp)
-        edge.translations.insert(i, np.asarray(list(translation), dtype=np.float64))
-        edge.rotations.insert(i, np.asarray(list(rotation), dtype=np.float64))
+        edge.parents.insert(i, parent)
+        edge.translations.insert(i, trans)
+        edge.rotations.insert(i, rot)
 
     @property
     def frames(self) -> set[str]:
         """Every frame named by a transform."""
-        return set(self._edges) | {e.parent for e in self._edges.values()}
+        return set(self._edges) | {p for e in self._edges.values() for p in e.parents}
 
-    def root(self, frame: str) -> str:
-        """The top of ``frame``'s tree."""
+    def root(self, frame: str, stamp: int | None = None) -> str:
+        """The top of ``frame``'s tree (at ``stamp``; default: by each frame's latest parent)."""
         frame = frame.lstrip("/")
         seen = set()
         while frame in self._edges and frame not in seen:
             seen.add(frame)
-            frame = self._edges[frame].parent
+            edge = self._edges[frame]
+            frame = edge.parents[-1] if stamp is None else edge.at(stamp, 1 << 62)[0]
         return frame
 
     def lookup(self, frame: str, stamp: int) -> np.ndarray:
@@ -127,12 +162,12 @@ class PoseBuffer:
             if frame in seen:
                 raise PoseLookupError(f"transform loop through frame {frame!r}")
             seen.add(frame)
-            edge = self._edges[frame]
             try:
-                pose = edge.at(stamp, self.max_extrapolation_ns) @ pose
+                parent, m = self._edges[frame].at(stamp, self.max_extrapolation_ns)
             except PoseLookupError as exc:
-                raise PoseLookupError(f"{edge.parent} -> {frame}: {exc}") from None
-            frame = edge.parent
+                raise PoseLookupError(f"{self._edges[frame].parents[-1]} -> {frame}: {exc}") from None
+            pose = m @ pose
+            frame = parent
         return pose
 
     def __len__(self) -> int:

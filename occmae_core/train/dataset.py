@@ -22,6 +22,7 @@ from occmae_core.features import point_features
 from occmae_core.sources import expand_sources
 from occmae_core.sources.bags import Bag, is_bag
 from occmae_core.sources.files import read_point_file
+from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 
 
 @dataclass
@@ -36,10 +37,13 @@ class Sample:
 
 
 def count_frames(paths: list[Path], topic: str | None) -> list[int]:
-    """Frames in each source (bags: the declared count of the cloud topic; files: 1)."""
+    """Frames in each source (bags: the declared count of the cloud topic; KITTI sequences: their scans;
+    files: 1)."""
     counts = []
     for p in paths:
-        if is_bag(p):
+        if is_kitti_sequence(p):
+            counts.append(len(KittiSequence(p)))
+        elif is_bag(p):
             with Bag(p) as bag:
                 counts.append(bag.pointcloud_topic(topic).count)
         else:
@@ -105,30 +109,43 @@ class FrameStream(IterableDataset):
     def _frames(self, shard: int, num_shards: int) -> Iterator[Sample]:
         """This shard's frames in source order, decoded (frames of other shards are skipped undecoded)."""
         g0 = 0
-        fields = list(self.config.features.extra)
         k = self.config.loss.target_frames
         for p in self.paths:
-            if is_bag(p):
-                with Bag(p) as bag:
-                    n = bag.pointcloud_topic(self.topic).count
-                    base = g0
-                    poses = _poses_for_targets(bag, k)
-                    mine = lambda i, b=base: (b + i) % num_shards == shard  # noqa: E731
-                    # with multi-frame targets, a frame is also read when one of the next k - 1 frames is ours
-                    needed = lambda i: any(mine(i + j) for j in range(k))  # noqa: E731
-                    history: list = []
-                    for f in bag.frames(self.topic, fields=fields, select=needed, poses=poses):
-                        i = f.origin.index
-                        history = [h for h in history if h.origin.index >= i - (k - 1)] + [f]
-                        if mine(i):
-                            yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin),
-                                         base + i, _fused_target(history[:-1], f) if k > 1 else None)
+            if is_bag(p) or is_kitti_sequence(p):
+                n = yield from self._sequence(p, g0, shard, num_shards, k)
                 g0 += n
             else:
                 if g0 % num_shards == shard:
                     f = read_point_file(p, g0)
                     yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), g0)
                 g0 += 1
+
+    def _sequence(self, path: Path, base: int, shard: int, num_shards: int, k: int):
+        """This shard's frames of one bag or KITTI sequence (global indices from ``base``); returns its length.
+        With multi-frame targets (k > 1) a frame is also read when one of the next k - 1 frames is ours."""
+        mine = lambda i: (base + i) % num_shards == shard  # noqa: E731
+        needed = lambda i: any(mine(i + j) for j in range(k))  # noqa: E731
+        history: list = []
+
+        def samples(frames):
+            nonlocal history
+            for f in frames:
+                i = f.origin.index
+                history = [h for h in history if h.origin.index >= i - (k - 1)] + [f]
+                if mine(i):
+                    yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), base + i,
+                                 _fused_target(history[:-1], f) if k > 1 else None)
+
+        if is_kitti_sequence(path):
+            seq = KittiSequence(path)
+            yield from samples(seq.frames(select=needed))
+            return len(seq)
+        with Bag(path) as bag:
+            n = bag.pointcloud_topic(self.topic).count
+            frames = bag.frames(self.topic, fields=list(self.config.features.extra), select=needed,
+                                poses=_poses_for_targets(bag, k))
+            yield from samples(frames)
+        return n
 
     def __iter__(self) -> Iterator[Sample]:
         info = get_worker_info()
