@@ -2,10 +2,11 @@
 
     python benchmarks/bench_completion.py [--epochs 3] [--seeds 0 1] [--variants paper shortcut default]
 
-Each variant pretrains the realtime preset for ``--epochs`` at batch 1 on 10 real KITTI scans (object and
-sequence 000000-000004) and is scored by ``occmae eval``'s code on the held-out object and sequence scans 000005:
+Each variant pretrains the realtime preset for ``--epochs`` at batch 1 on 36 real KITTI scans (the 6 object scans
+and KITTI odometry drives 00, 01, 03) and is scored by ``occmae eval``'s code on scans of two drives training
+never saw (odometry 02 scan 0 and 04 scan 5):
 masked-voxel F1 at the calibrated threshold and AP, overall and per band, next to the same model untrained and
-the dilation baseline. About 30 s per variant and seed on 2 cores.
+the dilation baseline. About 80 s per variant and seed on 2 cores.
 """
 from __future__ import annotations
 
@@ -39,9 +40,11 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    train = [REALDATA / f"kitti_{k}" / f"{i:06d}.bin" for i in range(5) for k in ("object", "sequence")]
-    held = [str(REALDATA / "kitti_object/000005.bin"), str(REALDATA / "kitti_sequence/000005.bin")]
-    if not all(f.is_file() for f in train):
+    train = sorted((REALDATA / "kitti_object").glob("*.bin")) + [REALDATA / "kitti_odometry" / "sequences" / s
+                                                                  for s in ("00", "01", "03")]
+    held = [str(REALDATA / f"kitti_odometry/sequences/{s}/velodyne/{i}.bin") for s, i in (("02", "000000"),
+                                                                                          ("04", "000005"))]
+    if len(train) != 9 or not all(f.exists() for f in train):
         sys.exit(f"the real KITTI scans are not under {REALDATA} (set OCCMAE_REALDATA)")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -58,7 +61,7 @@ def main() -> None:
                     rows.append([name if method == "model" else f"  {method}", seed,
                                  *[f"{c['f1']:.3f} / {c['ap']:.3f}" for c in cells]])
                 print(*rows[-1], flush=True)
-    print(f"\nmasked F1 / AP on the held-out scans after {args.epochs} epochs (batch 1, 10 scans)")
+    print(f"\nmasked F1 / AP on the held-out drives after {args.epochs} epochs (batch 1, 36 scans)")
     print(table(["variant", "seed", "overall", "0-30 m", "30-50 m", "> 50 m"], rows))
 
 

@@ -69,10 +69,23 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"{len(res['frames'])} frames, threshold {res['threshold']:.3f}")
     print("\n".join(rows))
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({k: res[k] for k in ("model", "untrained", "dilation", "true_occupancy") if k in res}, f,
-                      indent=2)
+        out = {k: res[k] for k in ("model", "untrained", "dilation", "true_occupancy") if k in res}
+        write_json(args.json, out, run_metadata(args.checkpoint, args.sources, len(res["frames"]), res["threshold"],
+                                                res["preset"]))
     return 0
+
+
+def run_metadata(checkpoint: str, sources: list[str], frames: int, threshold: float, preset: str) -> dict:
+    """What every JSON the tools write records beside its figures: enough to repeat the run."""
+    from occmae_core import __version__
+
+    return {"checkpoint": str(checkpoint), "sources": [str(s) for s in sources], "frames": int(frames),
+            "threshold": float(threshold), "preset": preset, "occmae_version": __version__}
+
+
+def write_json(path: str, results: dict, metadata: dict) -> None:
+    with open(path, "w") as f:
+        json.dump({**results, **metadata}, f, indent=2)
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -87,62 +100,101 @@ def _export(args: argparse.Namespace) -> int:
     return 0
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Adds "(default: X)" to an argument's help where X says something and the help does not state it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if ("default" in text or action.default is None or action.default is False
+                or action.default == argparse.SUPPRESS or not action.option_strings):
+            return text
+        return f"{text} (default: {action.default})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from occmae_core.simulate.lidar import SENSORS
 
-    p = argparse.ArgumentParser(prog="occmae", description="Occupancy-MAE for LiDAR recordings.")
+    fmt = _HelpFormatter
+    p = argparse.ArgumentParser(prog="occmae", description="Occupancy-MAE for LiDAR recordings: inspect, simulate, "
+                                "pretrain, evaluate and export. The node's default checkpoint is "
+                                "occmae_ros/checkpoints/realtime_sim.pth.", formatter_class=fmt)
     p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sources_help = ("bags (rosbag2 folders, .mcap, .db3, ROS 1 .bag), KITTI odometry sequence folders "
+                    "(velodyne/, poses.txt, calib.txt), .bin/.pcd files, folders of these, glob patterns")
+    topic_help = "PointCloud2 topic to read from bags (default: each bag's only PointCloud2 topic)"
 
-    q = sub.add_parser("info", help="topics, layouts and statistics of bags and point cloud files")
-    q.add_argument("paths", nargs="+", help="bags (folders, .mcap, .db3, .bag), .bin/.pcd files, folders, globs")
-    q.add_argument("--topic", help="only this PointCloud2 topic gets statistics")
-    q.add_argument("--json", action="store_true", help="print one JSON object")
+    q = sub.add_parser("info", help="topics, layouts and statistics of bags and point cloud files",
+                       description="Per topic: type and count; per PointCloud2 topic: fields, point_step, "
+                       "organized or not, points per frame, rate, xyz and intensity ranges.", formatter_class=fmt)
+    q.add_argument("paths", nargs="+", help=sources_help)
+    q.add_argument("--topic", help="only this PointCloud2 topic gets statistics (default: every one)")
+    q.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     q.set_defaults(func=_info)
 
-    q = sub.add_parser("simulate", help="write a simulated street drive as a rosbag2 MCAP")
-    q.add_argument("--sensor", choices=sorted(SENSORS), default="vlp16")
-    q.add_argument("--frames", type=int, default=10, help="sweeps at 10 Hz")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--topic", help="PointCloud2 topic (default: the sensor driver's)")
-    q.add_argument("--out", required=True, help="bag folder to create")
+    q = sub.add_parser("simulate", help="write a simulated street drive as a rosbag2 MCAP",
+                       description="A procedural street seen by a simulated LiDAR from a car at 10 Hz: PointCloud2 "
+                       "in the sensor driver's layout plus a label field, /tf and /tf_static.", formatter_class=fmt)
+    q.add_argument("--sensor", choices=sorted(SENSORS), default="vlp16", help="beam table and range of the sensor")
+    q.add_argument("--frames", type=int, default=10, help="sweeps to write, at 10 Hz")
+    q.add_argument("--seed", type=int, default=0, help="seed of the scene and the sensor noise")
+    q.add_argument("--topic", help="PointCloud2 topic (default: the sensor driver's, e.g. /velodyne_points)")
+    q.add_argument("--out", required=True, help="bag folder to create (must not exist)")
     q.set_defaults(func=_simulate)
 
     from occmae_core.config import PRESETS
 
-    q = sub.add_parser("pretrain", help="Occupancy-MAE pretraining on bags and point files")
-    q.add_argument("sources", nargs="+")
-    q.add_argument("--topic")
-    q.add_argument("--preset", choices=sorted(PRESETS), default="realtime")
-    q.add_argument("--config", help="YAML overrides on top of the preset")
-    q.add_argument("--epochs", type=int)
-    q.add_argument("--batch-size", type=int, help="frames per rank and micro-batch")
-    q.add_argument("--accumulate", type=int, default=1, help="micro-batches per step")
-    q.add_argument("--workers", type=int, default=0, help="data-loader worker processes")
-    q.add_argument("--shuffle-buffer", type=int, default=16)
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--checkpoint-every", type=int, default=0, help="steps between checkpoints (0: per epoch)")
-    q.add_argument("--device", default="auto")
-    q.add_argument("--no-augment", action="store_true")
-    q.add_argument("--out", required=True)
-    q.add_argument("--resume", action="store_true")
+    q = sub.add_parser("pretrain", help="Occupancy-MAE pretraining on bags and point files",
+                       description="Range-aware masking, VoxelBackBone8x, occupancy decoder, focal loss; AdamW "
+                       "one-cycle. Writes config.yaml, metrics.csv, last.pth, epoch_N.pth and final.pth under "
+                       "--out. Multi-process: torchrun --nproc-per-node N occmae pretrain ...", formatter_class=fmt)
+    q.add_argument("sources", nargs="+", help=sources_help)
+    q.add_argument("--topic", help=topic_help)
+    q.add_argument("--preset", choices=sorted(PRESETS), default="realtime", help="configuration preset")
+    q.add_argument("--config", help="YAML file of overrides on top of the preset (nested keys, e.g. loss: "
+                   "{target_frames: 3}); unknown keys are errors")
+    q.add_argument("--epochs", type=int, help="passes over the sources (default: the preset's train.epochs)")
+    q.add_argument("--batch-size", type=int, help="frames per rank and micro-batch (default: the preset's "
+                   "train.batch_size)")
+    q.add_argument("--accumulate", type=int, default=1, help="micro-batches per optimizer step")
+    q.add_argument("--workers", type=int, default=0, help="data-loader worker processes (0: read in the main one)")
+    q.add_argument("--shuffle-buffer", type=int, default=16, help="frames held for shuffling (memory: that many "
+                   "clouds)")
+    q.add_argument("--seed", type=int, default=0, help="seed of initialisation, shuffling, augmentation and masking")
+    q.add_argument("--checkpoint-every", type=int, default=0, help="steps between checkpoints to last.pth (0: at "
+                   "the end of each epoch only)")
+    q.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda or cuda:N")
+    q.add_argument("--no-augment", action="store_true", help="no flip, rotation or scaling of the frames")
+    q.add_argument("--out", required=True, help="run folder (created; --resume continues the run in it)")
+    q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")
     q.set_defaults(func=_pretrain)
 
-    q = sub.add_parser("eval", help="masked occupancy completion against the untrained model and dilation")
-    q.add_argument("checkpoint")
-    q.add_argument("sources", nargs="+")
-    q.add_argument("--topic")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--threshold", type=float)
-    q.add_argument("--json")
-    q.add_argument("--png", help="folder for bird's-eye pictures")
+    q = sub.add_parser("eval", help="masked occupancy completion against the untrained model and dilation",
+                       description="Masks each frame as pretraining does (seeded) and scores the occupancy of the "
+                       "voxels the encoder did not see: precision, recall, F1 at the threshold and average "
+                       "precision, overall and per range band (0-30, 30-50, 50+ m), for the checkpoint, the same "
+                       "model untrained, and dilation of the visible voxels. Example with the bundled checkpoint: "
+                       "occmae eval occmae_ros/checkpoints/realtime_sim.pth bags/sample_vlp16", formatter_class=fmt)
+    q.add_argument("checkpoint", help="occmae checkpoint (.pth), e.g. occmae_ros/checkpoints/realtime_sim.pth "
+                   "or RUN/final.pth")
+    q.add_argument("sources", nargs="+", help=sources_help)
+    q.add_argument("--topic", help=topic_help)
+    q.add_argument("--seed", type=int, default=0, help="seed of the masking draws (frame i uses seed + i)")
+    q.add_argument("--threshold", type=float, help="occupancy probability counted as occupied, 0..1 (default: the "
+                   "checkpoint's calibrated train.threshold)")
+    q.add_argument("--json", help="write the metrics, with the checkpoint, sources, frames, threshold, preset and "
+                   "occmae version, to this JSON file")
+    q.add_argument("--png", help="folder for one bird's-eye picture per frame")
     q.set_defaults(func=_eval)
 
-    q = sub.add_parser("export", help="the encoder as an OpenPCDet --pretrained_model file")
-    q.add_argument("checkpoint")
-    q.add_argument("--openpcdet", required=True, help="output .pth")
-    q.add_argument("--num-point-features", type=int)
-    q.add_argument("--force", action="store_true")
+    q = sub.add_parser("export", help="the encoder as an OpenPCDet --pretrained_model file",
+                       description="Writes {'model_state': {'backbone_3d.<key>': ...}} and prints, key by key, what "
+                       "a VoxelBackBone8x detector would load.", formatter_class=fmt)
+    q.add_argument("checkpoint", help="occmae checkpoint (.pth)")
+    q.add_argument("--openpcdet", required=True, help="output .pth for OpenPCDet's --pretrained_model")
+    q.add_argument("--num-point-features", type=int, help="point features of the detector (default: the "
+                   "checkpoint's); a mismatch is refused unless --force")
+    q.add_argument("--force", action="store_true", help="write even when the detector's input channels differ")
     q.set_defaults(func=_export)
     return p
 

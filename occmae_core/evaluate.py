@@ -161,7 +161,7 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     torch.manual_seed(seed)
     untrained = OccupancyMAE(config).eval()
     cases = masked_cases(model, points, origins, seed)
-    results: dict[str, Any] = {"frames": origins, "threshold": thr}
+    results: dict[str, Any] = {"frames": origins, "threshold": thr, "preset": config.name}
     scores_by = {}
     truth = true_cases(frames, [c for c, _ in cases], config.voxel)
     if truth is not None:

@@ -1,7 +1,8 @@
 """Online inference on one cloud at a time: what the ROS node computes, without ROS.
 
-points -> range filter -> predict (nothing masked) -> occupied voxels above a threshold, a bird's-eye occupancy
-grid over a height band, the stride-8 encoder voxels and, on request, the dense BEV feature map.
+points -> range filter -> predict (nothing masked) -> occupied voxels: the input's own voxels (observed: probability
+1) and every voxel the decoder puts at or above a threshold; a bird's-eye occupancy grid over a height band, the
+stride-8 encoder voxels and, on request, the dense BEV feature map.
 """
 from __future__ import annotations
 
@@ -12,7 +13,11 @@ import numpy as np
 import torch
 
 from occmae_core.model.occmae import OccupancyMAE
-from occmae_core.voxelize import voxel_centers
+from occmae_core.voxelize import occupied_coords, voxel_centers
+
+
+#: The logit given to the input's own voxels (sigmoid 1 in float32).
+OBSERVED_LOGIT = 40.0
 
 
 @dataclass
@@ -40,11 +45,14 @@ class OnlinePredictor:
         threshold: probability at or above which a voxel is published as occupied.
         min_range, max_range: horizontal range of the input points kept, metres.
         bev_z_min, bev_z_max: height band (sensor frame, m) projected into the occupancy grid.
+        keep_input: publish the input's own voxels as occupied (probability 1) whatever the decoder says of them:
+            a return is an observation, and the decoder's job online is what the sweep did not see.
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
-                 max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0):
+                 max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True):
         self.model = model.eval()
+        self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
         v = model.config.voxel
@@ -67,28 +75,45 @@ class OnlinePredictor:
         pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy)
         t2 = time.perf_counter()
         if want_occupancy:
-            xyz, p, grid = self._occupancy(pred.logits[0])
+            xyz, p, grid = self._occupancy(pred.logits[0], pts if self.keep_input else None)
         else:
             xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
         t3 = time.perf_counter()
         enc = pred.encoded
         bev = None
+        nz8, ny8, nx8 = self._stride8_shape()
         if want_bev_features:
-            dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
-            bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
-        feats, fxyz = enc.features.detach().numpy(), self._stride8_centres(enc.indices)
+            if enc is None:
+                bev = np.zeros((self.model.encoder.num_point_features * nz8, ny8, nx8), np.float32)
+            else:
+                dense = enc.dense()[0]  # [128, 2, ny/8, nx/8]
+                bev = dense.reshape(-1, dense.shape[-2], dense.shape[-1]).numpy()  # OpenPCDet HeightCompression
+        if enc is None:
+            feats = np.zeros((0, self.model.encoder.num_point_features), np.float32)
+            fxyz = np.zeros((0, 3), np.float32)
+        else:
+            feats, fxyz = enc.features.detach().numpy(), self._stride8_centres(enc.indices)
         t4 = time.perf_counter()
         timings = dict(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
                        features=(t4 - t3) * 1e3)
         return OnlineResult(xyz, p, grid, fxyz, feats, bev, len(pts), timings)
 
-    def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Occupied voxel centres, their probabilities, and the BEV grid from [41, ny, nx] logits. Sigmoid is
+    def _stride8_shape(self) -> tuple[int, int, int]:
+        nz, ny, nx = self.model.config.voxel.sparse_shape
+        return 2, ny // 8, nx // 8
+
+    def _occupancy(self, logits: torch.Tensor, observed: np.ndarray | None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Occupied voxel centres, their probabilities, and the BEV grid from [41, ny, nx] logits (modified in
+        place) and, when given, the (N, >= 3) ``observed`` points whose voxels count as certain. Sigmoid is
         monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid.
         The top layer (OpenPCDet's sparse shape is one voxel higher than the point-cloud range) is left out: it
         lies above the range, no point can fall there, and what the decoder says of it is an artefact."""
         nz = self.model.config.voxel.grid_size[2]
         logits = logits[:nz]
+        if observed is not None and len(observed):
+            c = occupied_coords(torch.from_numpy(observed[:, :3]), self.model.config.voxel).long()
+            logits[c[:, 0], c[:, 1], c[:, 2]] = OBSERVED_LOGIT
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         occ = torch.nonzero(logits >= t)
         xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)

@@ -72,6 +72,7 @@ class OccupancyNode(Node):
         p("max_range", 200.0, _describe("points farther than this (horizontal, m) are ignored", 0.0, 1000.0))
         p("bev_z_min", -1.5, _describe("bottom of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
         p("bev_z_max", 1.0, _describe("top of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
+        p("keep_input", True, _describe("publish the input's own voxels as occupied (probability 1)"))
         p("publish_occupancy", True, _describe("publish ~/occupancy"))
         p("publish_grid", True, _describe("publish ~/occupancy_grid"))
         p("publish_features", True, _describe("publish ~/features"))
@@ -136,7 +137,7 @@ class OccupancyNode(Node):
         get = lambda n: (overrides or {}).get(n, self.get_parameter(n).value)
         m = self.predictor.model
         self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
-                                         float(get("bev_z_min")), float(get("bev_z_max")))
+                                         float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")))
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale

@@ -35,6 +35,16 @@ class Mutation:
 
 
 M = Mutation
+ENCODER = ("tests/test_model.py::test_encoder_layers_are_openpcdets_stride_padding_and_stage_shapes",
+           "tests/test_model.py::test_encoder_state_dict_matches_openpcdet")
+MASKING = ("tests/test_model.py::test_masking_bands_use_horizontal_not_3d_distance", "tests/test_model.py::test_samples_are_masked_independently",
+           "tests/test_model.py::test_bands_are_metres_from_the_sensor_whatever_the_grid_origin")
+FOCAL = ("tests/test_model.py::test_focal_loss_equals_its_formula_by_hand", "tests/test_model.py::test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable",
+         "tests/test_model.py::test_focal_loss_counts_only_the_positives_the_weight_keeps")
+VOXELS = ("tests/test_model.py::test_voxelizer_equals_the_slow_reference_on_real_scans",
+          "tests/test_model.py::test_occupancy_target_is_never_truncated_by_the_cap")
+SHORTCUT = ("tests/test_model.py::test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels",
+            "tests/test_model.py::test_untrained_model_scores_a_voxel_by_its_visible_neighbours")
 MUTATIONS = [
     # --- poses and multi-frame targets
     M("fused target: rotation not transposed", "occmae_core/train/dataset.py",
@@ -61,6 +71,65 @@ MUTATIONS = [
     M("parent change drops history", "occmae_core/sources/poses.py",
       "        if self.parents[a] != self.parents[b]:\n            return self.parents[a],",
       "        if self.parents[a] != self.parents[b]:\n            return self.parents[b],", ("tests/test_poses.py",)),
+    # --- where outputs land
+    M("BEV grid transposed", "occmae_core/online.py",
+      "grid = np.round(band.numpy() * 100.0).astype(np.int8)", "grid = np.round(band.numpy().T * 100.0).astype(np.int8)",
+      ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
+    M("voxel centres at the corner", "occmae_core/voxelize.py",
+      "return (zyx.flip(1) + 0.5) * vs + lo", "return zyx.flip(1) * vs + lo",
+      ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
+    M("grid origin at the centre of cell (0, 0)", "occmae_core/online.py",
+      "return float(r[0]), float(r[1])", "return float(r[0]) + 0.2, float(r[1]) + 0.2",
+      ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
+    M("input voxels not kept online", "occmae_core/online.py",
+      "logits[c[:, 0], c[:, 1], c[:, 2]] = OBSERVED_LOGIT", "pass",
+      ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
+    M("empty cloud reaches spconv", "occmae_core/model/occmae.py", "if len(voxels.coords) == 0:", "if False:",
+      ("tests/test_model.py::test_predict_and_the_online_path_on_an_empty_or_out_of_range_cloud",
+       "tests/test_ros_node.py::test_an_empty_cloud_gets_empty_outputs")),
+    M("output header not the input's", "occmae_ros/occupancy_node.py", "        header = msg.header\n",
+      "        header = messages.header_of(0, msg.header.frame_id)\n",
+      ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
+    # --- evaluation
+    M("visible voxels scored too", "occmae_core/evaluate.py", "        cand = ~c.visible\n",
+      "        cand = torch.ones_like(c.visible)\n", ("tests/test_evaluate.py",)),
+    M("range-band labels reversed", "occmae_core/evaluate.py", "for k, (name, _, _) in enumerate(BANDS):",
+      "for k, (name, _, _) in enumerate(BANDS[::-1]):", ("tests/test_evaluate.py",)),
+    M("band grid from cell corners", "occmae_core/evaluate.py",
+      "x = (torch.arange(nx) + 0.5) * config.voxel_size[0]", "x = torch.arange(nx) * config.voxel_size[0]",
+      ("tests/test_evaluate.py",)),
+    M("F1 threshold inclusive edge", "occmae_core/evaluate.py", "        pred = ss >= threshold\n",
+      "        pred = ss > threshold + 0.15\n", ("tests/test_evaluate.py",)),
+    # --- encoder, masking, loss, augmentation
+    M("conv4 padding 1 instead of (0, 1, 1)", "occmae_core/model/encoder.py",
+      'padding=(0, 1, 1), indice_key="spconv4"', 'padding=1, indice_key="spconv4"', ENCODER),
+    M("conv_out stride (1, 1, 1)", "occmae_core/model/encoder.py", "stride=(2, 1, 1), padding=0",
+      "stride=(1, 1, 1), padding=0", ENCODER),
+    M("masking bands by 3-D distance", "occmae_core/masking.py", "return torch.hypot(c[:, 0], c[:, 1])",
+      "return torch.linalg.norm(c, dim=1)", MASKING),
+    M("masking: band edge inclusive on the left", "occmae_core/masking.py",
+      "return torch.bucketize(distance, edges, right=True)", "return torch.bucketize(distance, edges, right=False)", MASKING),
+    M("masking: samples share their draws", "occmae_core/masking.py",
+      "group = coords[:, 0].long() * len(ratios) + bands", "group = bands", MASKING),
+    M("focal loss: positives counted without the weight", "occmae_core/model/losses.py",
+      "        positives = targets * weight\n", "        positives = targets\n", FOCAL),
+    M("focal loss: alpha on the wrong class", "occmae_core/model/losses.py",
+      "alpha_t = alpha * targets + (1.0 - alpha) * (1.0 - targets)",
+      "alpha_t = (1.0 - alpha) * targets + alpha * (1.0 - targets)", FOCAL),
+    M("augment returns its input", "occmae_core/train/dataset.py",
+      "return (apply(points), *(apply(t) for t in also)) if also else apply(points)",
+      "return (points, *also) if also else points", ("tests/test_train.py::test_augmentation_draws_flips_rotations_and_scales_over_the_documented_ranges",)),
+    M("augment: rotation range halved", "occmae_core/train/dataset.py",
+      "a = rng.uniform(-math.pi / 4, math.pi / 4)", "a = rng.uniform(-math.pi / 8, math.pi / 8)",
+      ("tests/test_train.py::test_augmentation_draws_flips_rotations_and_scales_over_the_documented_ranges",)),
+    M("augment: z not scaled", "occmae_core/train/dataset.py", "pts[:, :3] *= scale", "pts[:, :2] *= scale",
+      ("tests/test_train.py::test_augmentation_draws_flips_rotations_and_scales_over_the_documented_ranges",)),
+    # --- voxels and the shortcut
+    M("occupancy target: y and x swapped", "occmae_core/voxelize.py",
+      "return torch.stack([z, rem // nx, rem % nx], dim=1).int()", "return torch.stack([z, rem % nx, rem // nx], dim=1).int()", VOXELS),
+    M("shortcut offsets mirrored", "occmae_core/model/occmae.py",
+      "z, y, x = (c[:, i, None] - self.offsets[None, :, i - 1] for i in (1, 2, 3))",
+      "z, y, x = (c[:, i, None] + self.offsets[None, :, i - 1] for i in (1, 2, 3))", SHORTCUT),
 ]
 
 

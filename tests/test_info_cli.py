@@ -80,3 +80,22 @@ def test_sample_bag_matches_its_documented_command(tmp_path):
     out = tmp_path / "sample_vlp16"
     assert run("simulate", "--sensor", "vlp16", "--frames", "12", "--seed", "7", "--out", str(out)).returncode == 0
     assert (out / "sample_vlp16.mcap").read_bytes() == (root / "bags/sample_vlp16/sample_vlp16.mcap").read_bytes()
+
+
+def test_every_argument_of_every_subcommand_has_help():
+    """Each positional and option of each subcommand explains itself (help text of some length)."""
+    import argparse
+
+    from occmae_core.cli import build_parser
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(subs.choices) >= {"info", "simulate", "pretrain", "eval", "export"}
+    for name, sub in subs.choices.items():
+        assert sub.description, name
+        for action in sub._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help and len(action.help) >= 12, (name, action.dest, action.help)
+    text = subs.choices["eval"].format_help()
+    assert "default: the checkpoint's calibrated" in text and "(default: 0)" in text

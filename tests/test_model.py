@@ -406,3 +406,110 @@ def test_cpu_sparse_convolution_is_exact_on_several_threads(realdata):
                 assert torch.allclose(out.features, ref[:, i[:, 1], i[:, 2], i[:, 3]].T, atol=1e-4)
     finally:
         torch.set_num_threads(threads)
+
+
+# ------------------------------------------------------------------ checked against definitions, by hand
+#: OpenPCDet's VoxelBackBone8x (pcdet/models/backbones_3d/spconv_backbone.py): (module, submanifold, kernel,
+#: stride, padding, indice_key). Submanifold blocks are built without a padding argument (spconv's default 0).
+OPENPCDET_LAYERS = [
+    ("conv_input.0", True, (3, 3, 3), (1, 1, 1), (1, 1, 1), "subm1"),
+    ("conv1.0.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm1"),
+    ("conv2.0.0", False, (3, 3, 3), (2, 2, 2), (1, 1, 1), "spconv2"),
+    ("conv2.1.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm2"),
+    ("conv2.2.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm2"),
+    ("conv3.0.0", False, (3, 3, 3), (2, 2, 2), (1, 1, 1), "spconv3"),
+    ("conv3.1.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm3"),
+    ("conv3.2.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm3"),
+    ("conv4.0.0", False, (3, 3, 3), (2, 2, 2), (0, 1, 1), "spconv4"),
+    ("conv4.1.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm4"),
+    ("conv4.2.0", True, (3, 3, 3), (1, 1, 1), (0, 0, 0), "subm4"),
+    ("conv_out.0", False, (3, 1, 1), (2, 1, 1), (0, 0, 0), "spconv_down2"),
+]
+
+
+def test_encoder_layers_are_openpcdets_stride_padding_and_stage_shapes():
+    enc = VoxelBackBone8x(4, preset("kitti").voxel.sparse_shape)
+    modules = dict(enc.named_modules())
+    for name, subm, kernel, stride, padding, key in OPENPCDET_LAYERS:
+        conv = modules[name]
+        got = (bool(conv.subm), tuple(conv.kernel_size), tuple(conv.stride), tuple(conv.padding),
+               tuple(conv.dilation), conv.indice_key)
+        assert got == (subm, kernel, stride, padding, (1, 1, 1), key), name
+        assert conv.bias is None, name
+        bn = modules[name[:-1] + "1"]
+        assert (bn.eps, bn.momentum) == (1e-3, 0.01), name
+    # stage shapes from the convolution arithmetic out = (in + 2 pad - kernel) // stride + 1, by hand:
+    # KITTI [41, 1600, 1408] -> [21, 800, 704] -> [11, 400, 352] -> [5, 200, 176] -> [2, 200, 176]
+    g = torch.Generator().manual_seed(0)
+    for name, want in (("kitti", [[41, 1600, 1408], [21, 800, 704], [11, 400, 352], [5, 200, 176], [2, 200, 176]]),
+                       ("realtime", [[41, 256, 256], [21, 128, 128], [11, 64, 64], [5, 32, 32], [2, 32, 32]])):
+        shape = preset(name).voxel.sparse_shape
+        enc = VoxelBackBone8x(4, shape).eval()
+        coords = torch.stack([torch.zeros(300, dtype=torch.int64)] +
+                             [torch.randint(0, n - 1, (300,), generator=g) for n in shape], 1).unique(dim=0).int()
+        out, multi = enc(torch.rand(len(coords), 4, generator=g), coords, 1)
+        got = [list(multi[k].spatial_shape) for k in ("x_conv1", "x_conv2", "x_conv3", "x_conv4")]
+        assert got + [list(out.spatial_shape)] == want, name
+        assert out.features.shape[1] == 128 and multi["x_conv4"].features.shape[1] == 64
+
+
+def test_masking_bands_use_horizontal_not_3d_distance():
+    from occmae_core.config import MaskingConfig, VoxelConfig
+
+    vc = VoxelConfig((-60.0, -60.0, -20.0, 60.0, 60.0, 20.0), (1.0, 1.0, 1.0))
+    # voxel centres (x, y, z) in metres: index = centre - min - 0.5
+    centres = np.array([[26.5, 0.5, 17.5],    # horizontal 26.5 m (band 0); 3-D 31.8 m would say band 1
+                        [-0.5, 29.5, -18.5],  # horizontal 29.5 m (band 0); 3-D 34.8 m
+                        [40.5, -20.5, 19.5],  # horizontal 45.4 m (band 1); 3-D 49.6 m
+                        [30.5, 0.5, 0.5],     # horizontal 30.5 m (band 1)
+                        [-49.5, -10.5, 15.5]])  # horizontal 50.6 m (band 2)
+    idx = (centres - np.array([-60.0, -60.0, -20.0]) - 0.5).astype(int)
+    coords = torch.tensor(np.c_[np.zeros(len(idx), int), idx[:, ::-1]], dtype=torch.int32)
+    np.testing.assert_allclose(horizontal_range(coords, vc).numpy(), np.hypot(centres[:, 0], centres[:, 1]),
+                               rtol=1e-6)
+    assert band_index(horizontal_range(coords, vc), (30.0, 50.0)).tolist() == [0, 0, 1, 1, 2]
+    # the bands are [0, 30), [30, 50), [50, inf) m, in masking as in evaluation's band names
+    edges = torch.tensor([0.0, 29.999, 30.0, 49.999, 50.0, 1e4])
+    assert band_index(edges, (30.0, 50.0)).tolist() == [0, 0, 1, 1, 2, 2]
+    from occmae_core.evaluate import BANDS
+
+    assert [(lo, hi) for _, lo, hi in BANDS] == [(0.0, 30.0), (30.0, 50.0), (50.0, float("inf"))]
+    for ratios, want in (((1.0, 0.0, 0.0), [True, True, False, False, False]),
+                         ((0.0, 1.0, 0.0), [False, False, True, True, False]),
+                         ((0.0, 0.0, 1.0), [False, False, False, False, True])):
+        mask = range_aware_mask(coords, vc, MaskingConfig((30.0, 50.0), ratios), torch.Generator().manual_seed(0))
+        assert mask.tolist() == want, ratios
+
+
+def test_focal_loss_counts_only_the_positives_the_weight_keeps():
+    logits = torch.tensor([1.5, -0.5, 0.3, -2.0, 0.7])
+    targets = torch.tensor([1.0, 1.0, 0.0, 0.0, 1.0])
+    weight = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0])  # drops two of the three positives
+    alpha, gamma = 0.25, 2.0
+    kept = 0.0
+    for x, y, w in zip(logits.tolist(), targets.tolist(), weight.tolist()):
+        p = 1 / (1 + math.exp(-x))
+        p_t, a_t = (p, alpha) if y else (1 - p, 1 - alpha)
+        kept += w * -a_t * (1 - p_t) ** gamma * math.log(p_t)
+    # normalised by the one positive that stays supervised, not by all three
+    assert focal_loss(logits, targets, alpha, gamma, weight).item() == pytest.approx(kept / 1.0, rel=1e-6)
+    half = torch.tensor([0.5, 0.0, 1.0, 1.0, 0.5])
+    part = sum(w * -a * (1 - pt) ** gamma * math.log(pt) for w, a, pt in (
+        (0.5, alpha, 1 / (1 + math.exp(-1.5))), (1.0, 1 - alpha, 1 - 1 / (1 + math.exp(-0.3))),
+        (1.0, 1 - alpha, 1 - 1 / (1 + math.exp(2.0))), (0.5, alpha, 1 / (1 + math.exp(-0.7)))))
+    assert focal_loss(logits, targets, alpha, gamma, half).item() == pytest.approx(part / 1.0, rel=1e-6)
+
+
+def test_predict_and_the_online_path_on_an_empty_or_out_of_range_cloud():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OnlinePredictor
+
+    model = OccupancyMAE(preset("realtime")).eval()
+    for pts in (np.zeros((0, 4), np.float32), np.array([[80.0, 80.0, 0.0, 0.1], [0.0, 0.0, 50.0, 0.2]], np.float32)):
+        pred = model.predict([torch.from_numpy(pts)])
+        assert pred.encoded is None and not (torch.sigmoid(pred.logits) > 1e-6).any()
+        res = OnlinePredictor(model, threshold=0.5).process(pts, want_bev_features=True)
+        assert res.occupied_xyz.shape == (0, 3) and res.probabilities.shape == (0,)
+        assert res.features.shape == (0, 128) and res.feature_xyz.shape == (0, 3)
+        assert res.bev_features.shape == (256, 32, 32) and not res.bev_features.any()
+        assert res.grid.shape == (256, 256) and res.grid.max() == 0

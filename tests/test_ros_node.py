@@ -198,6 +198,83 @@ def test_bad_clouds_are_rejected_and_good_ones_answered(node):
     assert proc.poll() is None  # still alive
 
 
+def _walls_cloud(stamp_ns: int) -> tuple[PointCloud2, np.ndarray]:
+    """Two walls, not symmetric in x and y: A at x = 10.1 m for y in [2, 6] m, B at y = -15.3 m for x in
+    [3, 5] m, both from z = -1.0 to 0.5 m, points every 5 cm. Returns the cloud and its (N, 3) points."""
+    from occmae_core.pointcloud2 import encode
+    from occmae_ros.messages import header_of, to_ros_cloud
+
+    s = np.arange(0.0, 1.0001, 0.0125)
+    zz = np.arange(-1.0, 0.5001, 0.05)
+    a = np.array([(10.1, 2.0 + 4.0 * u, z) for u in s for z in zz])
+    b = np.array([(3.0 + 2.0 * u, -15.3, z) for u in s for z in zz])
+    xyz = np.concatenate([a, b]).astype(np.float32)
+    cols = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": np.full(len(xyz), 0.5, np.float32)}
+    return to_ros_cloud(encode(cols), header_of(stamp_ns, "wall_frame")), xyz
+
+
+def test_outputs_land_where_the_walls_are_in_metres(node):
+    """The published voxels and grid cells of a known scene, computed here from metres and the realtime grid
+    (origin -51.2 m, 0.4 x 0.4 x 0.2 m voxels), not from the node's code."""
+    proc, lst = node
+    cloud, xyz = _walls_cloud(7_000_000_000)
+    n0, g0 = lst.count("occupancy"), lst.count("grid")
+    lst.pub.publish(cloud)
+    assert lst.wait(lambda: lst.count("occupancy") > n0 and lst.count("grid") > g0, timeout=30)
+    with lst.lock:
+        occ = next(m for m in lst.got["occupancy"][n0:] if m.header.stamp.sec == 7)
+        grid = next(m for m in lst.got["grid"][g0:] if m.header.stamp.sec == 7)
+    assert occ.header.frame_id == grid.header.frame_id == "wall_frame"
+    # every input voxel's centre is published: wall A's points at x = 10.1 fall in the voxel [10.0, 10.4)
+    lo, vs = np.array([-51.2, -51.2, -5.0]), np.array([0.4, 0.4, 0.2])
+    want = {tuple(np.round(lo + (np.floor((p - lo) / vs) + 0.5) * vs, 3)) for p in xyz.astype(np.float64)}
+    got = xyz_of(occ).astype(np.float64)
+    published = {tuple(np.round(p, 3)) for p in got}
+    assert want <= published, sorted(want - published)[:5]
+    assert (10.2, 2.2, -0.9) in want and (3.0, -15.4, 0.1) in want  # the centres, by hand
+    # every published point is a voxel centre (a corner would sit half a voxel off in x, y and z)
+    frac = (got - lo) / vs - 0.5
+    np.testing.assert_allclose(frac, np.round(frac), atol=1e-3)
+    # the grid: row iy, column ix, origin at the corner of cell (0, 0); wall cells are certain (observed)
+    assert (grid.info.origin.position.x, grid.info.origin.position.y) == pytest.approx((-51.2, -51.2))
+    cells = np.array(grid.data, dtype=np.int8).reshape(grid.info.height, grid.info.width)
+    ix = lambda x: int(np.floor((x + 51.2) / 0.4))  # noqa: E731
+    for x, y in ((10.1, 2.1), (10.1, 5.9), (3.1, -15.3), (4.9, -15.3)):
+        assert cells[ix(y), ix(x)] == 100, (x, y)
+    # the same cells transposed lie 10 m and more from both walls: nothing is certain there
+    for x, y in ((2.1, 10.1), (5.9, 10.1), (-15.3, 3.1), (-15.3, 4.9)):
+        assert cells[ix(y), ix(x)] < 100, (x, y)
+
+
+def test_an_empty_cloud_gets_empty_outputs(node):
+    """A covered or blinded sensor sends clouds without points: the node answers them with empty outputs
+    instead of rejecting them (spconv cannot convolve nothing)."""
+    from occmae_core.pointcloud2 import encode
+    from occmae_ros.messages import header_of, to_ros_cloud
+
+    proc, lst = node
+    time.sleep(1.2)
+    rejected0 = int(lst.diag_value("rejected") or 0)
+    empty = np.zeros(0, np.float32)
+    far = np.full(5, 300.0, np.float32)  # every point beyond the node's max_range (200 m)
+    for stamp, (x, y) in ((8, (empty, empty)), (9, (far, far))):
+        cloud = to_ros_cloud(encode({"x": x, "y": y, "z": np.zeros_like(x), "intensity": np.zeros_like(x)}),
+                             header_of(stamp * 1_000_000_000, "lidar"))
+        n0, g0, f0 = lst.count("occupancy"), lst.count("grid"), lst.count("features")
+        lst.pub.publish(cloud)
+        assert lst.wait(lambda: lst.count("occupancy") > n0 and lst.count("grid") > g0 and lst.count("features") > f0,
+                        timeout=30), stamp
+        with lst.lock:
+            occ = next(m for m in lst.got["occupancy"][n0:] if m.header.stamp.sec == stamp)
+            grid = next(m for m in lst.got["grid"][g0:] if m.header.stamp.sec == stamp)
+            feats = next(m for m in lst.got["features"][f0:] if m.header.stamp.sec == stamp)
+        assert occ.width * occ.height == 0 and feats.width * feats.height == 0
+        assert fields_of(occ) == ["x", "y", "z", "probability"]
+        assert max(grid.data) < 50 and len(grid.data) == 256 * 256
+    time.sleep(1.2)
+    assert int(lst.diag_value("rejected") or 0) == rejected0
+
+
 def test_raising_the_threshold_publishes_fewer_voxels(node):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters

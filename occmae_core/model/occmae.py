@@ -26,6 +26,10 @@ from occmae_core.model.losses import focal_loss
 from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
 
 
+#: The logit :meth:`OccupancyMAE.predict` gives every voxel of a batch without a single voxel in range.
+EMPTY_LOGIT = -30.0
+
+
 @dataclass
 class TrainOutput:
     """loss: scalar; logits: [B, 41, ny, nx]; target, visible, masked: bool grids of the same shape (masked =
@@ -42,10 +46,11 @@ class TrainOutput:
 @dataclass
 class Prediction:
     """logits: [B, 41, ny, nx] occupancy logits; encoded: the stride-8 sparse tensor (128 channels);
-    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input."""
+    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input. A batch without any voxel in
+    range has ``encoded`` None, no multi-scale features, and every logit at ``EMPTY_LOGIT``."""
 
     logits: torch.Tensor | None
-    encoded: spconv.SparseConvTensor
+    encoded: spconv.SparseConvTensor | None
     multi_scale: dict[str, spconv.SparseConvTensor]
     voxels: Voxels
 
@@ -215,6 +220,9 @@ class OccupancyMAE(nn.Module):
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
         voxels = self.visible_voxels(points, False, generator, (0.0,) if mask_ratios is None else mask_ratios)
+        if len(voxels.coords) == 0:  # nothing in range (a covered or blinded sensor): nothing occupied, no features
+            logits = torch.full(self.grid_shape(len(points)), EMPTY_LOGIT, device=self.device) if decode else None
+            return Prediction(logits, None, {}, voxels)
         encoded, multi = self.encode(voxels)
         return Prediction(self.decode(encoded, multi) if decode else None, encoded, multi, voxels)
 

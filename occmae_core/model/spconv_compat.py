@@ -11,10 +11,28 @@
    channel count, even with distinct indices. On one thread it is exact, and faster than ``torch.index_add_``
    (0.43 against 1.6 ms for 40k x 16 rows), so it runs with torch's thread count set to 1 for the call. The
    gather and the pair generation are exact on any number of threads.
+3. Two notices that spconv's calls into torch 2.13 raise on every run, filtered here by their exact text and
+   source and nothing else: torch's "is_fx_tracing will return true for both ..." log record (spconv's modules
+   ask ``is_fx_tracing``), and spconv.pytorch.core's "Using a non-tuple sequence for multidimensional indexing"
+   deprecation (its ``dense()`` indexes with a list; torch still reads it as before).
 """
 from __future__ import annotations
 
+import logging
+import warnings
+
 import torch
+
+warnings.filterwarnings("ignore", message="Using a non-tuple sequence for multidimensional indexing",
+                        category=UserWarning, module=r"spconv\.pytorch\.core")
+
+
+class _DropFxTracingNotice(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("is_fx_tracing will return true for both")
+
+
+logging.getLogger("torch.fx._symbolic_trace").addFilter(_DropFxTracingNotice())
 
 
 def _current_stream() -> int:

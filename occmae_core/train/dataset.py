@@ -57,8 +57,16 @@ def shard_sizes(total: int, num_shards: int) -> list[int]:
 
 
 def steps_per_epoch(total: int, num_shards: int, batch_size: int) -> int:
-    """Steps every shard can fill with whole batches (all ranks must take the same number of steps)."""
-    return min(shard_sizes(total, num_shards)) // batch_size
+    """Steps of an epoch: every shard must have a (possibly partial) batch at every step, because all ranks take
+    the same number of steps; the smallest shard's last batch may be partial."""
+    return min(math.ceil(n / batch_size) for n in shard_sizes(total, num_shards))
+
+
+def frames_left_out(total: int, num_shards: int, batch_size: int) -> int:
+    """Frames an epoch does not train on: those of larger shards beyond the steps the smallest shard can fill
+    (0 on one shard, where the last batch is trained on even when partial)."""
+    steps = steps_per_epoch(total, num_shards, batch_size)
+    return sum(max(0, n - steps * batch_size) for n in shard_sizes(total, num_shards))
 
 
 def augment(points: torch.Tensor, rng: np.random.Generator, *also: torch.Tensor | None) -> torch.Tensor:

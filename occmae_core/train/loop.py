@@ -27,7 +27,7 @@ from occmae_core.config import OccMAEConfig
 from occmae_core.evaluate import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
 from occmae_core.sources import expand_sources
-from occmae_core.train.dataset import FrameStream, collate, count_frames, steps_per_epoch
+from occmae_core.train.dataset import FrameStream, collate, count_frames, frames_left_out, steps_per_epoch
 
 log = logging.getLogger(__name__)
 
@@ -120,19 +120,28 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
     out = Path(opts.out_dir)
-    if rank == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "config.yaml").write_text(config.to_yaml())
     epochs = opts.epochs or config.train.epochs
     batch = opts.batch_size or config.train.batch_size
+    # the run's own values, so that config.yaml and every checkpoint say what ran
+    config = config.merged({"train": {"epochs": epochs, "batch_size": batch}})
     shards = world * opts.accumulate
     sources = [str(p) for p in expand_sources(opts.sources)]
     total = sum(count_frames([Path(s) for s in sources], opts.topic))
+    if total < shards:
+        raise ValueError(f"{total} frames cannot give each of the {shards} ranks x accumulation slots one frame; "
+                         "use fewer ranks or --accumulate")
     per_epoch = steps_per_epoch(total, shards, batch)
-    if per_epoch == 0:
-        raise ValueError(f"{total} frames cannot fill one global batch of {shards} x {batch} frames; "
-                         "lower --batch-size")
+    left_out = frames_left_out(total, shards, batch)
+    if left_out and rank == 0:
+        msg = (f"each epoch trains on {total - left_out} of {total} frames: every one of the {shards} ranks x "
+               f"accumulation slots must take the same {per_epoch} steps of at most {batch} frames, and the "
+               f"smallest shard fills only those")
+        log.warning(msg)
+        print(msg)
     total_steps = epochs * per_epoch
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.yaml").write_text(config.to_yaml())
 
     torch.manual_seed(opts.seed)
     model = OccupancyMAE(config).to(device)
@@ -187,8 +196,10 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
                 net.train()
                 opt.zero_grad(set_to_none=True)
                 logged: dict[str, float] = {}
+                frames = 0
                 for a, loader in enumerate(loaders):
                     samples = next(loader)
+                    frames += len(samples)
                     shard = rank * opts.accumulate + a
                     gen = torch.Generator().manual_seed(_seed_of(opts.seed, epoch, step, shard))
                     sync = nullcontext() if (not distributed or a == opts.accumulate - 1) else net.no_sync()
@@ -206,10 +217,10 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
                 scaler.update()
                 sched.step()
                 global_step += 1
-                fps = shards * batch / (time.perf_counter() - t0)
+                fps = world * frames / (time.perf_counter() - t0)
                 if rank == 0:
                     row = {"global_step": global_step, "epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
-                           "grad_norm": grad_norm, "frames_per_s": fps, **logged}
+                           "grad_norm": grad_norm, "frames": frames, "frames_per_s": fps, **logged}
                     _append_csv(metrics_csv, row)
                     if writer is not None:
                         for k, v in row.items():
