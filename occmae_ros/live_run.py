@@ -24,13 +24,24 @@ def _stamp(msg) -> int:
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
-def stop_process(proc: subprocess.Popen, timeout: float = 20.0) -> str:
-    """SIGTERM ``proc`` (a text-mode Popen with stdout piped), SIGKILL it after ``timeout`` s; its output."""
-    proc.terminate()
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = False) -> str:
+    """SIGTERM ``proc`` (a text-mode Popen with stdout piped), SIGKILL it after ``timeout`` s; its output.
+
+    ``group``: SIGINT to ``proc``'s process group instead (a ``ros2 run`` started with ``start_new_session``:
+    SIGTERM to the ``ros2`` process alone would leave the node it started running)."""
+    import signal
+
+    if group:
+        os.killpg(proc.pid, signal.SIGINT)
+    else:
+        proc.terminate()
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.kill()
+        if group:
+            os.killpg(proc.pid, signal.SIGKILL)
+        else:
+            proc.kill()
         out, _ = proc.communicate()
     return out
 

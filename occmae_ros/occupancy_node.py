@@ -44,6 +44,12 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
                         durability=QoSDurabilityPolicy.VOLATILE)
 
 
+#: Every parameter the node declares, in declaration order.
+PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "bev_z_min",
+                   "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
+                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "threshold")
+
+
 def default_checkpoint() -> str:
     """The bundled checkpoint (realtime preset, trained on simulator bags; see README)."""
     return str(resources.files("occmae_ros") / "checkpoints" / "realtime_sim.pth")

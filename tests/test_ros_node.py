@@ -301,18 +301,26 @@ def test_raising_the_threshold_publishes_fewer_voxels(node):
     assert not fut.result().results[0].successful and "start-up only" in fut.result().results[0].reason
 
 
-def test_colcon_build_and_the_ros2_run_lookup(ros, tmp_path):
+@pytest.fixture(scope="module")
+def colcon_install(tmp_path_factory) -> Path:
+    """The package built by colcon as a ROS workspace would build it; returns the install prefix of occmae_ros."""
     colcon = BIN / "colcon"
     if not colcon.exists():
         pytest.skip("colcon is not installed in this environment")
+    tmp_path = tmp_path_factory.mktemp("colcon")
     src = tmp_path / "src" / "occmae_ros"
     shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "install", "log", "*.egg-info",
-                                                              "__pycache__", ".pytest_cache", ".hypothesis", "bags"))
+                                                              "__pycache__", ".pytest_cache", ".hypothesis", "bags",
+                                                              "out"))
     res = subprocess.run([str(colcon), "build", "--base-paths", str(tmp_path / "src"), "--build-base",
                           str(tmp_path / "build"), "--install-base", str(tmp_path / "install")],
                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
-    env = dict(os.environ, AMENT_PREFIX_PATH=f"{tmp_path / 'install' / 'occmae_ros'}:{sys.prefix}")
+    return tmp_path / "install" / "occmae_ros"
+
+
+def test_colcon_build_and_the_ros2_run_lookup(ros, colcon_install):
+    env = dict(os.environ, AMENT_PREFIX_PATH=f"{colcon_install}:{sys.prefix}")
     # what `ros2 run occmae_ros occupancy_node` does: the ament index, then lib/<package>/<executable>
     lookup = subprocess.run([sys.executable, "-c", (
         "import os, sys; from ament_index_python.packages import get_package_prefix;"
@@ -321,7 +329,7 @@ def test_colcon_build_and_the_ros2_run_lookup(ros, tmp_path):
         env=env, capture_output=True, text=True, timeout=60)
     assert lookup.returncode == 0, lookup.stderr
     exe = lookup.stdout.strip()
-    share = tmp_path / "install" / "occmae_ros" / "share" / "occmae_ros"
+    share = colcon_install / "share" / "occmae_ros"
     assert (share / "package.xml").exists() and (share / "config" / "occupancy_node.yaml").exists()
     assert (share / "launch" / "occupancy.launch.py").exists()
     proc = subprocess.Popen([exe, "--ros-args", "-r", "__node:=built_node", "--params-file",
@@ -355,3 +363,84 @@ def test_incompatible_qos_is_logged_with_the_fix(ros):
         out = stop_process(proc)
         node.destroy_node()
     assert "incompatible QoS" in out and "RELIABILITY" in out and "input_qos" in out, out[-2000:]
+
+
+WHEELS = ROOT.parent / "shared" / "wheels" / "ros2cli"
+
+
+@pytest.fixture(scope="module")
+def ros2cli(tmp_path_factory) -> Path:
+    """The real ``ros2`` command line (ros2cli wheels, not on PyPI) installed beside this environment, never into
+    it: a folder put on PYTHONPATH. Skips where the wheels are absent (a user's clone)."""
+    wheels = sorted(Path(os.environ.get("OCCMAE_ROS2CLI_WHEELS", WHEELS)).glob("*.whl"))
+    if not wheels:
+        pytest.skip(f"the ros2cli wheels are not at {WHEELS} (set OCCMAE_ROS2CLI_WHEELS)")
+    target = tmp_path_factory.mktemp("ros2cli")
+    res = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
+                          *map(str, wheels), "psutil", "argcomplete"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return target
+
+
+def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2cli):
+    """What a user types: ``ros2 run occmae_ros occupancy_node``; then ``ros2 param describe`` shows every
+    parameter's description (and range where it has one), and ``ros2 topic echo --once`` receives each output."""
+    env = dict(os.environ, AMENT_PREFIX_PATH=f"{colcon_install}:{sys.prefix}", PYTHONPATH=str(ros2cli),
+               PATH=f"{ros2cli / 'bin'}:{os.environ['PATH']}")
+    ros2 = [sys.executable, str(ros2cli / "bin" / "ros2")]
+    proc = subprocess.Popen(ros2 + ["run", "occmae_ros", "occupancy_node", "--ros-args", "-r", "__node:=cli_node",
+                                    "-r", "points:=/cli_points", "-p", "publish_bev_features:=true",
+                                    "-p", "publish_markers:=true"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)  # ros2 run forwards SIGINT; signal the whole group
+    pub_node = rclpy.create_node(f"cli_test_{os.getpid()}")
+    pub = pub_node.create_publisher(PointCloud2, "/cli_points", RELIABLE)
+    try:
+        end = time.time() + 90
+        while time.time() < end and pub_node.count_subscribers("/cli_points") == 0:
+            time.sleep(0.2)
+        assert pub_node.count_subscribers("/cli_points") > 0, "ros2 run never brought the node up"
+        from occmae_ros.occupancy_node import PARAMETER_NAMES
+
+        res = subprocess.run(ros2 + ["param", "describe", "--no-daemon", "--spin-time", "5", "/cli_node",
+                              *PARAMETER_NAMES], env=env,
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, res.stderr[-2000:]
+        blocks = res.stdout.split("Parameter name: ")[1:]
+        assert sorted(b.splitlines()[0].strip() for b in blocks) == sorted(PARAMETER_NAMES)
+        for b in blocks:
+            assert "Description: " in b and len(b.split("Description: ")[1].splitlines()[0]) > 8, b
+        threshold = next(b for b in blocks if b.startswith("threshold"))
+        assert "Min value: 0.0" in threshold and "Max value: 1.0" in threshold, threshold
+        # topic: (type, echo options, what its answer must hold); the type is given, so no discovery race
+        topics = {"/cli_node/occupancy": ("sensor_msgs/msg/PointCloud2", ["--field", "fields"],
+                                          "name='probability', offset=12"),
+                  "/cli_node/occupancy_grid": ("nav_msgs/msg/OccupancyGrid", ["--field", "info"], "resolution: 0.4"),
+                  "/cli_node/features": ("sensor_msgs/msg/PointCloud2", ["--field", "point_step"], "524"),
+                  "/cli_node/bev_features": ("std_msgs/msg/Float32MultiArray", ["--field", "layout"], "label: C"),
+                  "/cli_node/occupancy_markers": ("visualization_msgs/msg/MarkerArray", ["--no-arr"],
+                                                  "visualization_msgs/msg/Marker, length: 2"),
+                  "/cli_node/processing_time_ms": ("std_msgs/msg/Float32", [], "data: ")}
+        echoes = {t: subprocess.Popen(ros2 + ["topic", "echo", "--once", "--no-daemon", *opts, t, typ], env=env,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                  for t, (typ, opts, _) in topics.items()}
+        outputs = {}
+        end = time.time() + 120
+        seed = 0
+        while time.time() < end and len(outputs) < len(echoes):
+            pub.publish(_good_cloud(5000, seed=100 + seed))
+            seed += 1
+            time.sleep(1.0)
+            for t, e in echoes.items():
+                if t not in outputs and e.poll() is not None:
+                    outputs[t] = e.stdout.read()
+        for e in echoes.values():
+            if e.poll() is None:
+                e.kill()
+        assert set(outputs) == set(topics), sorted(set(topics) - set(outputs))
+        for t, (_, _, marker) in topics.items():
+            assert marker in outputs[t], (t, outputs[t][-500:])
+    finally:
+        pub_node.destroy_node()
+        out = stop_process(proc, group=True)
+    assert "occupancy_node ready" in out
