@@ -170,7 +170,8 @@ def test_checkpoints_are_weights_only_and_self_describing(small_bag, tmp_path):
     assert ckpt["spconv_weight_layout"] == "KRSC" and ckpt["config"]["name"] == "realtime"
     model, _ = load_model(path)
     assert not model.training and 0.0 < model.config.train.threshold < 1.0  # calibrated at the end of the run
-    assert model.config.merged({"train": {"threshold": 0.5}}) == preset("realtime")
+    assert model.config.train.epochs == 1  # what ran, not the preset's 3
+    assert model.config.merged({"train": {"threshold": 0.5, "epochs": 3}}) == preset("realtime")
     assert list((out / "tensorboard").glob("events.out.tfevents.*"))
 
 

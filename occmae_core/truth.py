@@ -1,0 +1,158 @@
+"""Ground truth for the online task: what a drive's neighbouring sweeps say is occupied, free or unknown.
+
+For frame t of a drive with poses, the sweeps t-k .. t+k are moved into frame t (``inv(T_t) @ T_j``):
+
+- **occupied**: a voxel holding a return of frame t itself, or returns of at least ``min_sweeps`` other sweeps of
+  the window. Moving objects smear across a window; a smear voxel seen by one other sweep only is not counted
+  (and a later ray through it makes it known free), while a parked car seen by every sweep is.
+- **free**: a voxel that a ray of a window sweep crosses on its way from that sweep's sensor origin to its return,
+  and that is not occupied.
+- **unknown**: the rest: no ray reached it. Scoring and the online loss leave it out, as SemanticKITTI's scene
+  completion leaves out its invalid voxels.
+
+Ray traversal is exact and vectorized: one ray per lattice cell holding returns (OctoMap's discretized insertion);
+in voxel units, every voxel a ray enters after its first is entered through one integer plane x = k, y = k or
+z = k, so the crossings of each axis are enumerated for all rays at once (the steps of Amanatides and Woo's walk,
+without the per-ray loop) and the entered voxels set in one flat bitmap.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from occmae_core.config import VoxelConfig
+from occmae_core.voxelize import occupied_coords
+
+
+@dataclass
+class OccupancyTruth:
+    """Bool grids [nz, ny, nx] (the range's layers, without OpenPCDet's extra top layer): ``occupied`` and
+    ``free`` are disjoint; ``known`` is their union. ``sweeps``: how many sweeps the window held."""
+
+    occupied: torch.Tensor
+    free: torch.Tensor
+    sweeps: int
+
+    @property
+    def known(self) -> torch.Tensor:
+        return self.occupied | self.free
+
+
+def _grid_shape(voxel: VoxelConfig) -> tuple[int, int, int]:
+    nx, ny, nz = voxel.grid_size
+    return nz, ny, nx
+
+
+def voxel_hits(points: np.ndarray | torch.Tensor, voxel: VoxelConfig) -> torch.Tensor:
+    """Bool grid [nz, ny, nx] of the voxels holding at least one of (N, >= 3) ``points`` (metres)."""
+    grid = torch.zeros(_grid_shape(voxel), dtype=torch.bool)
+    c = occupied_coords(torch.as_tensor(points)[:, :3], voxel).long()
+    grid[c[:, 0], c[:, 1], c[:, 2]] = True
+    return grid
+
+
+def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = 8_000_000
+                   ) -> torch.Tensor:
+    """Bool grid [nz, ny, nx] of the voxels crossed by the rays from ``origin`` (3,) to each of (N, 3) ``points``,
+    the returns' own voxels included (callers remove what is occupied).
+
+    One ray per lattice cell holding returns (:func:`end_points`), clipped to the grid's box first, so rays that
+    start or end outside still mark what they cross; ``chunk_samples`` bounds the crossings held at once.
+    """
+    shape = _grid_shape(voxel)
+    nz, ny, nx = shape
+    grid = torch.zeros(nz * ny * nx, dtype=torch.bool)
+    if len(points) == 0:
+        return grid.view(shape)
+    lo = torch.tensor(voxel.point_cloud_range[:3], dtype=torch.float64)
+    vs = torch.tensor(voxel.voxel_size, dtype=torch.float64)
+    size = torch.tensor([nx, ny, nz], dtype=torch.float64)
+    # voxel units (every voxel a unit cube), float64 so that plane crossings are exact to far below a voxel
+    o = (torch.as_tensor(np.asarray(origin, dtype=np.float64)) - lo) / vs
+    ends = end_points(torch.as_tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32)),
+                      lo.float(), vs.float()).double()
+    d = (ends - lo) / vs - o
+    length = torch.linalg.norm(d, dim=1)
+    keep = length > 1e-9
+    d, length = d[keep], length[keep]
+    u = d / length[:, None]
+    # clip each segment [0, length] to the grid's box [0, size) (slab method)
+    inv = torch.where(u.abs() > 1e-12, 1.0 / u, torch.full_like(u, 1e12))
+    t0, t1 = (0.0 - o) * inv, (size - o) * inv
+    t_in = torch.minimum(t0, t1).amax(dim=1).clamp(min=0.0)
+    t_out = torch.minimum(torch.maximum(t0, t1).amin(dim=1), length)
+    ok = t_out > t_in
+    u, t_in, t_out = u[ok], t_in[ok], t_out[ok]
+    p_in = o + u * t_in[:, None]
+    p_out = o + u * (t_out[:, None] - 1e-9)
+    bound = torch.tensor([nx, ny, nz])
+
+    def mark(idx: torch.Tensor) -> None:
+        idx = torch.minimum(torch.maximum(idx, torch.zeros_like(bound)), bound - 1)  # rounding at the box faces
+        grid[(idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0]] = True
+
+    mark(torch.floor(p_in).long())  # the voxel each ray starts in
+    # every other voxel is entered through one integer plane x = k, y = k or z = k: enumerate the crossings
+    first_cell = torch.floor(p_in)
+    crossings = (torch.floor(p_out) - first_cell).abs().long()  # (R, 3) planes crossed per axis
+    for a in range(3):
+        n = crossings[:, a]
+        rays = torch.nonzero(n > 0).squeeze(1)
+        if len(rays) == 0:
+            continue
+        n = n[rays]
+        total = int(n.sum())
+        for lo_i in range(0, len(rays), max(1, len(rays) * chunk_samples // max(total, 1))):
+            r = rays[lo_i:lo_i + max(1, len(rays) * chunk_samples // max(total, 1))]
+            c = crossings[r, a]
+            ray = torch.repeat_interleave(r, c)
+            first = torch.cumsum(c, 0) - c
+            k = torch.arange(int(c.sum())) - torch.repeat_interleave(first, c)  # 0 .. c - 1
+            forward = u[ray, a] > 0
+            plane = torch.where(forward, first_cell[ray, a] + 1 + k, first_cell[ray, a] - k)
+            t = (plane - o[a]) / u[ray, a]
+            idx = torch.floor(o + u[ray] * t[:, None]).long()
+            idx[:, a] = torch.where(forward, plane, plane - 1).long()  # the cell beyond the plane, exactly
+            mark(idx)
+    return grid.view(shape)
+
+
+def end_points(points: torch.Tensor, lo: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
+    """(M, 3) one ray end per voxel lattice cell holding returns (inside the grid or not): the mean of its returns.
+
+    OctoMap's discretized insertion: 120k returns of a 64-beam sweep end in about 20k cells, and rays to the
+    same cell cross nearly the same voxels, so one ray per cell carves the same free space 6-7 times faster.
+    """
+    idx = torch.floor((points - lo) / vs).long() + 4096  # lattice cells, also beyond the grid (up to 800 m)
+    key = (idx[:, 0] * 8192 + idx[:, 1]) * 8192 + idx[:, 2]
+    cells, group = torch.unique(key, return_inverse=True)
+    sums = torch.zeros(len(cells), 3).index_add_(0, group, points)
+    n = torch.bincount(group, minlength=len(cells)).clamp(min=1).to(points.dtype)
+    return sums / n[:, None]
+
+
+def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_sweeps: int = 2) -> OccupancyTruth:
+    """The ground truth of ``frames[t]`` from ``frames[t - window .. t + window]`` (those that exist), each with a
+    ``pose`` (4 x 4, the sensor in a common fixed frame) and ``xyz`` (N, 3) in its own sensor frame."""
+    if frames[t].pose is None:
+        raise ValueError(f"{frames[t].origin}: no pose; the online ground truth needs the drive's poses")
+    inv_t = np.linalg.inv(frames[t].pose)
+    shape = _grid_shape(voxel)
+    own = voxel_hits(frames[t].xyz, voxel)
+    others = torch.zeros(shape, dtype=torch.int16)
+    crossed = torch.zeros(shape, dtype=torch.bool)
+    used = 0
+    for j in range(max(0, t - window), min(len(frames), t + window + 1)):
+        f = frames[j]
+        if f.pose is None:
+            raise ValueError(f"{f.origin}: no pose; the online ground truth needs the drive's poses")
+        m = inv_t @ f.pose
+        pts = (f.xyz.astype(np.float64) @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        if j != t:
+            others += voxel_hits(pts, voxel).to(torch.int16)
+        crossed |= ray_free_space(m[:3, 3], pts, voxel)
+        used += 1
+    occupied = own | (others >= min_sweeps)
+    return OccupancyTruth(occupied, crossed & ~occupied, used)

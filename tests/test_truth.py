@@ -1,0 +1,124 @@
+"""The online ground truth, checked by geometry: rays in metres on asymmetric cases, an exact voxel walk, and
+a synthetic drive with a moving object; then a real drive."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from occmae_core.config import VoxelConfig
+from occmae_core.sources.frame import Frame, FrameOrigin
+from occmae_core.truth import fused_truth, ray_free_space, voxel_hits
+
+#: 1 m voxels over x -10..10, y -5..15, z -2..2 (not symmetric: the y axis is offset)
+GRID = VoxelConfig((-10.0, -5.0, -2.0, 10.0, 15.0, 2.0), (1.0, 1.0, 1.0))
+
+
+def idx(x: float, y: float, z: float) -> tuple[int, int, int]:
+    """(z, y, x) grid index of the voxel holding the point (x, y, z) metres."""
+    return int(np.floor(z + 2)), int(np.floor(y + 5)), int(np.floor(x + 10))
+
+
+def test_a_ray_marks_the_voxels_it_crosses_in_metres():
+    free = ray_free_space(np.array([0.5, 0.5, 0.5]), np.array([[4.6, 0.5, 0.5]], np.float32), GRID)
+    want = {idx(x + 0.5, 0.5, 0.5) for x in range(0, 5)}  # x voxels [0,1) .. [4,5): the return's own included
+    assert {tuple(i) for i in torch.nonzero(free).tolist()} == want
+    # a diagonal ray in the x-y plane, from (0.5, 0.5) to (2.5, 1.5): the voxels a straight line crosses
+    free = ray_free_space(np.array([0.5, 0.5, 0.5]), np.array([[2.5, 1.5, 0.5]], np.float32), GRID)
+    got = {(i[2] - 10, i[1] - 5) for i in torch.nonzero(free).tolist()}  # (x, y) voxel corners in metres
+    assert got == {(0, 0), (1, 0), (1, 1), (2, 1)}
+    # from (0.5, 0.5) to (3.5, 2.5) the line clips voxel (1, 0) for only 0.3 voxel: an exact walk still has it
+    free = ray_free_space(np.array([0.5, 0.5, 0.5]), np.array([[3.5, 2.5, 0.5]], np.float32), GRID)
+    got = {(i[2] - 10, i[1] - 5) for i in torch.nonzero(free).tolist()}
+    assert got == {(0, 0), (1, 0), (1, 1), (2, 1), (2, 2), (3, 2)}
+
+
+def test_rays_from_outside_the_grid_are_clipped_not_dropped():
+    # from x = -30 m (outside) to x = -8.5 m: only the grid's voxels -10..-8 are marked
+    free = ray_free_space(np.array([-30.0, 0.5, 0.5]), np.array([[-8.5, 0.5, 0.5]], np.float32), GRID)
+    assert {tuple(i) for i in torch.nonzero(free).tolist()} == {idx(-9.5, 0.5, 0.5), idx(-8.5, 0.5, 0.5)}
+
+
+def exact_walk(o: np.ndarray, e: np.ndarray, voxel: VoxelConfig) -> set[tuple[int, int, int]]:
+    """Voxels of the segment o -> e (metres, both inside the grid), by sampling 2000 times per voxel length."""
+    lo, vs = np.array(voxel.point_cloud_range[:3]), np.array(voxel.voxel_size)
+    n = int(np.linalg.norm((e - o) / vs) * 2000) + 2
+    p = o + (e - o) * np.linspace(0, 1, n)[:, None]
+    i = np.floor((p - lo) / vs).astype(int)
+    return {(c[2], c[1], c[0]) for c in i}
+
+
+def test_traversal_equals_an_exact_voxel_walk():
+    rng = np.random.default_rng(0)
+    grid = VoxelConfig((-20.0, -20.0, -3.0, 20.0, 20.0, 3.0), (0.4, 0.4, 0.2))
+    exact, got = set(), set()
+    o = np.array([0.13, -0.07, 0.31])
+    ends = np.c_[rng.uniform(-19, 19, (200, 2)), rng.uniform(-2.9, 2.9, 200)].astype(np.float32)
+    for e in ends:
+        exact |= exact_walk(o, e.astype(np.float64), grid)
+        got |= {tuple(i) for i in torch.nonzero(ray_free_space(o, e[None], grid)).tolist()}
+    # the reference samples 2000 times per voxel length and can itself miss clips thinner than that
+    assert len(got - exact) <= 0.002 * len(exact) and len(exact - got) <= 0.002 * len(exact), \
+        (len(got - exact), len(exact - got), len(exact))
+
+
+def frame(i: int, xyz: np.ndarray, pose: np.ndarray) -> Frame:
+    pts = np.c_[xyz, np.zeros(len(xyz))].astype(np.float32)
+    return Frame(pts, ("x", "y", "z", "intensity"), i, i, "lidar", FrameOrigin("synthetic", "", i), pose=pose)
+
+
+def translation(x: float, y: float) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = (x, y, 0.0)
+    return m
+
+
+def test_fused_truth_of_a_synthetic_drive_with_a_moving_object():
+    """The sensor drives +2 m in x per sweep; a wall at world x = 8.5 m is static; a pedestrian stands at world
+    (3.5, 6.5) in sweep 1 only and at (3.5, 9.5) in sweep 2 only; sweep 0 sees a post at world (-4.5, 2.5)."""
+    wall = np.array([(8.5, y, z) for y in np.arange(-1.5, 4.0, 1.0) for z in (-0.5, 0.5)])
+    poses = [translation(2.0 * i, 0.0) for i in range(3)]
+    seen = {0: [wall, [(-4.5, 2.5, 0.5)]], 1: [wall, [(3.5, 6.5, 0.5)]], 2: [wall, [(3.5, 9.5, 0.5)]]}
+    frames = []
+    for i in range(3):
+        world = np.concatenate([np.asarray(p, float).reshape(-1, 3) for p in seen[i]])
+        frames.append(frame(i, world - poses[i][:3, 3], poses[i]))  # each sweep in its own sensor frame
+    truth = fused_truth(frames, 1, GRID, window=1, min_sweeps=2)
+    at = lambda x, y, z: idx(x - 2.0, y, z)  # noqa: E731  (world metres -> frame 1, whose sensor is at x = 2)
+    assert truth.sweeps == 3
+    assert truth.occupied[at(8.5, 1.5, 0.5)] and truth.occupied[at(8.5, -1.5, -0.5)]  # the wall: every sweep
+    assert truth.occupied[at(3.5, 6.5, 0.5)]  # the pedestrian in frame 1 itself always counts
+    assert not truth.occupied[at(3.5, 9.5, 0.5)]  # where only sweep 2 saw it: one sweep is not enough
+    assert not truth.occupied[at(-4.5, 2.5, 0.5)]  # the post: sweep 0 only
+    # free: what the rays crossed; the ray of sweep 2 to (3.5, 9.5) crosses (3.5, 7.5)-ish, sweep 0's ray to the
+    # post crosses world (-2.5, 1.5)
+    assert truth.free[at(-2.5, 1.5, 0.5)]
+    assert truth.free[at(6.5, 0.5, 0.5)]  # in front of the wall
+    assert not truth.free[at(9.5, 0.5, 0.5)] and not truth.occupied[at(9.5, 0.5, 0.5)]  # behind it: unknown
+    assert not (truth.free & truth.occupied).any()
+    # with min_sweeps 1, the smear counts
+    assert fused_truth(frames, 1, GRID, window=1, min_sweeps=1).occupied[at(3.5, 9.5, 0.5)]
+    # frame 1 alone, window 0: its own voxels and its own rays only
+    alone = fused_truth(frames, 1, GRID, window=0)
+    assert alone.sweeps == 1 and torch.equal(alone.occupied, voxel_hits(frames[1].xyz, GRID))
+
+
+def test_fused_truth_needs_poses():
+    frames = [frame(0, np.zeros((3, 3)), None)]
+    with pytest.raises(ValueError, match=r"synthetic\[0\]: no pose"):
+        fused_truth(frames, 0, GRID)
+
+
+def test_real_drive_truth_adds_structure_the_sweep_did_not_see(realdata):
+    from occmae_core.config import preset
+    from occmae_core.sources import KittiSequence
+
+    seq = KittiSequence(realdata / "kitti_odometry" / "sequences" / "00")
+    frames = [seq.frame(i) for i in range(10)]
+    voxel = preset("realtime").voxel
+    truth = fused_truth(frames, 4, voxel, window=5)
+    own = voxel_hits(frames[4].xyz, voxel)
+    assert torch.equal(truth.occupied & own, own)  # frame 4's own voxels always count
+    assert truth.occupied.sum() > 1.3 * own.sum()  # the other sweeps add what this one did not see
+    assert truth.free.sum() > 5 * truth.occupied.sum()
+    assert 0.02 < float(truth.known.float().mean()) < 0.5  # most of the grid is unknown (above, behind, far)
