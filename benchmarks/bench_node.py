@@ -4,7 +4,9 @@
 
 A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
 plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets). It never leaves the temporary
-folder (KITTI licence). Presets other than realtime run with untrained weights: latency does not depend on them.
+folder (KITTI licence). The realtime preset runs the bundled checkpoint; other presets run untrained weights. The
+model stage's time does not depend on the weights, but building and publishing ``~/occupancy`` does: its size is
+the number of voxels the weights put above the threshold, so rows with other weights are not comparable there.
 Goal for the realtime preset on 2 CPU cores: p50 <= 100 ms, p99 <= 150 ms, no growing backlog.
 """
 from __future__ import annotations

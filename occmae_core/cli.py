@@ -52,8 +52,33 @@ def _pretrain(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_online(args: argparse.Namespace) -> int:
+    from occmae_core.evaluate_online import METHODS, evaluate_online
+
+    res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
+                          args.png, args.poses)
+    print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, ground truth from +-{args.window} sweeps "
+          f"(other sweeps need {args.min_sweeps} to agree); known voxels only")
+    for name in METHODS:
+        for band, m in [("overall", res[name]["overall"])] + list(res[name]["bands"].items()):
+            print(f"{name:9s} {band:8s} IoU {m['iou']:.3f}  P {m['precision']:.3f}  R {m['recall']:.3f}  "
+                  f"F1 {m['f1']:.3f}  published/true {m['count_ratio']:.2f}  ({m['true_voxels']} true voxels)")
+        print(f"{name:9s} ECE {res[name]['ece']:.3f}")
+    if args.json:
+        out = {m: {"overall": res[m]["overall"], "bands": res[m]["bands"], "ece": res[m]["ece"],
+                   "reliability": res[m]["reliability"]} for m in METHODS}
+        out["per_source"] = res["per_source"]
+        out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"])
+        write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
+                                                res["preset"]))
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from occmae_core.evaluate import evaluate_checkpoint
+
+    if args.online:
+        return _eval_online(args)
 
     res = evaluate_checkpoint(args.checkpoint, args.sources, args.topic, args.seed, args.png, args.threshold)
     rows = []
@@ -86,6 +111,15 @@ def run_metadata(checkpoint: str, sources: list[str], frames: int, threshold: fl
 def write_json(path: str, results: dict, metadata: dict) -> None:
     with open(path, "w") as f:
         json.dump({**results, **metadata}, f, indent=2)
+
+
+def _train_online(args: argparse.Namespace) -> int:
+    from occmae_core.train.online import train_online
+
+    path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window, args.min_sweeps,
+                        args.dropout, args.seed, args.topic, args.poses)
+    print(f"checkpoint: {path}")
+    return 0
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -169,11 +203,31 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")
     q.set_defaults(func=_pretrain)
 
+    q = sub.add_parser("train-online", help="train a pretrained checkpoint's decoder for what the node publishes",
+                       description="Second stage after pretrain: the encoder stays frozen; the decoder learns the "
+                       "whole sweep (with point dropout) -> multi-sweep occupancy of drives with poses, cross-entropy "
+                       "over known voxels; the node's threshold is then set IoU-optimal on these drives. Writes "
+                       "--out/online.pth.", formatter_class=fmt)
+    q.add_argument("checkpoint", help="a pretrained occmae checkpoint (.pth)")
+    q.add_argument("sources", nargs="+", help="drives with poses: " + sources_help)
+    q.add_argument("--topic", help=topic_help)
+    q.add_argument("--out", required=True, help="folder for online.pth and config.yaml")
+    q.add_argument("--epochs", type=int, default=4, help="passes over the frames")
+    q.add_argument("--lr", type=float, default=1e-3, help="starting learning rate (cosine decay to 0)")
+    q.add_argument("--window", type=int, default=5, help="ground truth of frame t from sweeps t - window .. t + window")
+    q.add_argument("--min-sweeps", type=int, default=2, help="other sweeps that must agree on an occupied voxel")
+    q.add_argument("--dropout", type=float, default=0.3, help="largest share of input points dropped per step")
+    q.add_argument("--seed", type=int, default=0, help="seed of order and dropout")
+    q.add_argument("--poses", choices=("given", "estimate"), default="given", help="the drives' own poses, or "
+                   "KISS-ICP estimates")
+    q.set_defaults(func=_train_online)
+
     q = sub.add_parser("eval", help="masked occupancy completion against the untrained model and dilation",
                        description="Masks each frame as pretraining does (seeded) and scores the occupancy of the "
                        "voxels the encoder did not see: precision, recall, F1 at the threshold and average "
                        "precision, overall and per range band (0-30, 30-50, 50+ m), for the checkpoint, the same "
-                       "model untrained, and dilation of the visible voxels. Example with the bundled checkpoint: "
+                       "model untrained, and dilation of the visible voxels; --online scores the node's output "
+                       "instead. Example with the bundled checkpoint: "
                        "occmae eval occmae_ros/checkpoints/realtime_sim.pth bags/sample_vlp16", formatter_class=fmt)
     q.add_argument("checkpoint", help="occmae checkpoint (.pth), e.g. occmae_ros/checkpoints/realtime_sim.pth "
                    "or RUN/final.pth")
@@ -184,7 +238,18 @@ def build_parser() -> argparse.ArgumentParser:
                    "checkpoint's calibrated train.threshold)")
     q.add_argument("--json", help="write the metrics, with the checkpoint, sources, frames, threshold, preset and "
                    "occmae version, to this JSON file")
-    q.add_argument("--png", help="folder for one bird's-eye picture per frame")
+    q.add_argument("--png", help="folder for one bird's-eye picture per frame (and, with --online, the "
+                   "reliability diagram)")
+    q.add_argument("--online", action="store_true", help="score what the node publishes (its inference path: "
+                   "unmasked input, the input's voxels kept, the node's threshold) against multi-sweep ground truth "
+                   "of drives with poses, beside the input voxels and their dilation: precision, recall, F1, IoU, "
+                   "published/true count and calibration (ECE) over known voxels")
+    q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
+                   "t - window .. t + window")
+    q.add_argument("--min-sweeps", type=int, default=2, help="with --online: sweeps other than frame t that must "
+                   "hit a voxel for it to count as occupied (moving objects smear)")
+    q.add_argument("--poses", choices=("given", "estimate"), default="given", help="with --online: the drive's "
+                   "own poses (/tf, Odometry, KITTI poses.txt), or estimate them with KISS-ICP")
     q.set_defaults(func=_eval)
 
     q = sub.add_parser("export", help="the encoder as an OpenPCDet --pretrained_model file",

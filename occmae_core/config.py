@@ -110,7 +110,9 @@ class LossConfig:
 @dataclass
 class TrainConfig:
     """Reference optimiser settings (Adam one-cycle) and loop defaults; threshold: occupancy probability above
-    which a voxel counts as occupied (pretraining replaces it with the masked-F1-optimal one); shortcut_lr_scale:
+    which a voxel counts as occupied (pretraining replaces it with the masked-F1-optimal one); online_threshold:
+    the node's threshold, IoU-optimal on the online task of the training drives (set by the online stage);
+    shortcut_lr_scale:
     the decoder shortcut's learning rate relative to ``lr`` (27 weights per band that Adam moves by about the
     learning rate per step: at ``lr`` itself, 0.1 logit in a 30-step run)."""
 
@@ -121,6 +123,13 @@ class TrainConfig:
     batch_size: int = 4
     threshold: float = 0.5
     shortcut_lr_scale: float = 100.0
+    online_threshold: float | None = None
+
+    @property
+    def node_threshold(self) -> float:
+        """What the node publishes as occupied by default: ``online_threshold`` (calibrated on the online task
+        against multi-sweep ground truth) where the checkpoint has one, else the masked-voxel ``threshold``."""
+        return self.threshold if self.online_threshold is None else self.online_threshold
 
 
 @dataclass

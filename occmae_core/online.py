@@ -69,13 +69,12 @@ class OnlinePredictor:
         """``points``: (N, C) float32 in the model's feature order (x, y, z first). ``want_occupancy=False``
         skips the decoder (features only): the occupancy fields of the result are then empty."""
         t0 = time.perf_counter()
-        r = np.hypot(points[:, 0], points[:, 1])
-        pts = points[(r >= self.min_range) & (r <= self.max_range)]
+        pts = self.in_range(points)
         t1 = time.perf_counter()
         pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy)
         t2 = time.perf_counter()
         if want_occupancy:
-            xyz, p, grid = self._occupancy(pred.logits[0], pts if self.keep_input else None)
+            xyz, p, grid = self._occupancy(self._final_logits(pred.logits[0], pts))
         else:
             xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
         t3 = time.perf_counter()
@@ -102,18 +101,31 @@ class OnlinePredictor:
         nz, ny, nx = self.model.config.voxel.sparse_shape
         return 2, ny // 8, nx // 8
 
-    def _occupancy(self, logits: torch.Tensor, observed: np.ndarray | None
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Occupied voxel centres, their probabilities, and the BEV grid from [41, ny, nx] logits (modified in
-        place) and, when given, the (N, >= 3) ``observed`` points whose voxels count as certain. Sigmoid is
-        monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid.
-        The top layer (OpenPCDet's sparse shape is one voxel higher than the point-cloud range) is left out: it
-        lies above the range, no point can fall there, and what the decoder says of it is an artefact."""
-        nz = self.model.config.voxel.grid_size[2]
-        logits = logits[:nz]
-        if observed is not None and len(observed):
-            c = occupied_coords(torch.from_numpy(observed[:, :3]), self.model.config.voxel).long()
+    def in_range(self, points: np.ndarray) -> np.ndarray:
+        """The points within [min_range, max_range] horizontally."""
+        r = np.hypot(points[:, 0], points[:, 1])
+        return points[(r >= self.min_range) & (r <= self.max_range)]
+
+    def occupancy_logits(self, points: np.ndarray) -> torch.Tensor:
+        """[nz, ny, nx] logits of what :meth:`process` publishes (the input's voxels at ``OBSERVED_LOGIT`` when
+        ``keep_input``); a voxel is published where its logit is at least ``logit(threshold)``."""
+        pts = self.in_range(points)
+        return self._final_logits(self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))]).logits[0], pts)
+
+    def _final_logits(self, logits: torch.Tensor, pts: np.ndarray) -> torch.Tensor:
+        """The range's layers of [41, ny, nx] ``logits`` (modified in place), the input's own voxels set to
+        certain when ``keep_input``. The top layer (OpenPCDet's sparse shape is one voxel higher than the
+        point-cloud range) is left out: no point can fall there, and what the decoder says of it is an artefact."""
+        logits = logits[:self.model.config.voxel.grid_size[2]]
+        if self.keep_input and len(pts):
+            c = occupied_coords(torch.from_numpy(pts[:, :3]), self.model.config.voxel).long()
             logits[c[:, 0], c[:, 1], c[:, 2]] = OBSERVED_LOGIT
+        return logits
+
+    def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Occupied voxel centres, their probabilities, and the BEV grid from [nz, ny, nx] final logits. Sigmoid
+        is monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid."""
+        nz = logits.shape[0]
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         occ = torch.nonzero(logits >= t)
         xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)

@@ -54,3 +54,107 @@ def completion_png(visible: torch.Tensor, target: torch.Tensor, predicted: torch
     path.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(path)
     return path
+
+
+# ---------------------------------------------------------------------- the online task (matplotlib)
+#: error-map colours: distinct in hue and lightness, so that a prediction never reads as a miss
+TRUE_POSITIVE, FALSE_POSITIVE, MISSED = "#2ca02c", "#ff7f0e", "#1f4fff"
+FREE, UNKNOWN = "#f4f4f4", "#bdbdbd"
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _metres(ax, extent: tuple[float, float, float, float]) -> None:
+    """Axis labels, the sensor at the origin, a 10 m scale bar."""
+    ax.set_xlabel("x (m, sensor frame)")
+    ax.set_ylabel("y (m)")
+    ax.plot([0], [0], marker="^", color="black", markersize=9, markeredgecolor="white", zorder=5)
+    ax.annotate("sensor", (0, 0), xytext=(4, -10), textcoords="offset points", fontsize=7)
+    x0, x1, y0, y1 = extent
+    bx, by = x0 + 0.05 * (x1 - x0), y0 + 0.05 * (y1 - y0)
+    ax.plot([bx, bx + 10], [by, by], color="black", linewidth=3)
+    ax.text(bx + 5, by + 0.015 * (y1 - y0), "10 m", ha="center", va="bottom", fontsize=7)
+
+
+def online_png(prob: torch.Tensor, published: torch.Tensor, truth, voxel, path: str | Path, title: str = "",
+               scores: dict | None = None) -> Path:
+    """Two bird's-eye panels of one frame: the published probability (max over height, colour bar) and the error
+    map over known space (true positive, false positive, missed, free, unknown; legend). ``prob`` and
+    ``published`` are [nz, ny, nx]; ``truth`` an :class:`~occmae_core.truth.OccupancyTruth`; ``scores``: that
+    frame's metrics per method, printed in the header."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    plt = _figure()
+    r = voxel.point_cloud_range
+    extent = (r[0], r[3], r[1], r[4])
+    known = truth.known
+    pub = (published & known).any(0).numpy()
+    occ = truth.occupied.any(0).numpy()
+    seen = known.any(0).numpy()
+    err = np.zeros(occ.shape, np.int8)  # 0 unknown, 1 free, 2 tp, 3 fp, 4 missed
+    err[seen] = 1
+    err[pub & occ] = 2
+    err[pub & ~occ] = 3
+    err[~pub & occ] = 4
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.4), constrained_layout=True)
+    im = axes[0].imshow(prob.amax(0).numpy(), origin="lower", extent=extent, cmap="magma", vmin=0, vmax=1)
+    fig.colorbar(im, ax=axes[0], shrink=0.8, label="occupancy probability (max over height)")
+    axes[0].set_title("published probability")
+    cmap = ListedColormap([UNKNOWN, FREE, TRUE_POSITIVE, FALSE_POSITIVE, MISSED])
+    axes[1].imshow(err, origin="lower", extent=extent, cmap=cmap, vmin=-0.5, vmax=4.5, interpolation="nearest")
+    axes[1].set_title("published against the multi-sweep truth (known space)")
+    axes[1].legend(handles=[Patch(color=c, label=n) for c, n in ((TRUE_POSITIVE, "true positive"),
+                                                               (FALSE_POSITIVE, "false positive"),
+                                                               (MISSED, "missed"), (FREE, "known free"),
+                                                               (UNKNOWN, "unknown"))],
+                   loc="upper right", fontsize=7, framealpha=0.9)
+    for ax in axes:
+        _metres(ax, extent)
+    head = title
+    if scores:
+        head += "\n" + "   ".join(f"{m}: IoU {s['iou']:.3f} P {s['precision']:.3f} R {s['recall']:.3f} "
+                                   f"count {s['count_ratio']:.2f}" for m, s in scores.items())
+    fig.suptitle(head, fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def reliability_png(tables: dict[str, list[dict]], path: str | Path, title: str = "") -> Path:
+    """Reliability diagram: fraction occupied against mean probability per bin, one line per method, with the
+    diagonal of perfect calibration and the voxel count per bin."""
+    plt = _figure()
+    fig, (ax, hist) = plt.subplots(2, 1, figsize=(6, 7), gridspec_kw={"height_ratios": [3, 1]},
+                                   constrained_layout=True)
+    ax.plot([0, 1], [0, 1], color="grey", linestyle="--", label="perfectly calibrated")
+    for name, rows in tables.items():
+        pts = [(r["mean_probability"], r["fraction_occupied"]) for r in rows if r["voxels"]]
+        if pts:
+            ax.plot(*zip(*pts), marker="o", label=name)
+    ax.set_xlabel("mean predicted probability in the bin")
+    ax.set_ylabel("fraction truly occupied")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    model = tables.get("model") or next(iter(tables.values()))
+    hist.bar([i / len(model) + 0.05 for i in range(len(model))], [max(r["voxels"], 1) for r in model], width=0.09,
+             log=True, color="#555555")
+    hist.set_xlim(0, 1)
+    hist.set_xlabel("probability bin (model)")
+    hist.set_ylabel("voxels")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

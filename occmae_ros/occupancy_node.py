@@ -93,7 +93,7 @@ class OccupancyNode(Node):
         self.checkpoint = str(self.get_parameter("checkpoint").value)
         model, _ = load_model(self.checkpoint, self.device)
         # default: the threshold the checkpoint was calibrated with at the end of its pretraining
-        p("threshold", float(model.config.train.threshold),
+        p("threshold", float(model.config.train.node_threshold),
           _describe("occupancy probability published as occupied (default: the checkpoint's)", 0.0, 1.0))
         self.channels = model.config.features.channels
         self.intensity_auto = True

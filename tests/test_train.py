@@ -438,3 +438,37 @@ def test_a_run_records_the_options_it_ran_with_and_trains_the_last_partial_batch
     assert preset("realtime").train.epochs == 3  # so the file does not merely repeat the preset
     ckpt = load_checkpoint(run / "final.pth")
     assert (ckpt["config"]["train"]["epochs"], ckpt["config"]["train"]["batch_size"]) == (1, 4)
+
+
+def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
+    """pretrain -> train-online -> eval --online on a simulated drive with /tf: the JSON has the issue's layout,
+    the node's default threshold becomes the online one, and the pictures are written."""
+    run = tmp_path / "run"
+    pretrain(preset("realtime"), PretrainOptions(sources=[str(sim_bag)], out_dir=run, batch_size=2, epochs=1,
+                                                 progress=False, device="cpu"))
+    res = subprocess.run(OCCMAE + ["train-online", str(run / "final.pth"), str(sim_bag), "--out", str(tmp_path / "on"),
+                                   "--epochs", "1", "--window", "1"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ckpt = load_checkpoint(tmp_path / "on" / "online.pth")
+    thr = ckpt["config"]["train"]["online_threshold"]
+    assert 0.0 < thr < 1.0 and ckpt["online"]["window"] == 1 and ckpt["online"]["frames"] == 5
+    model, _ = load_model(tmp_path / "on" / "online.pth")
+    assert model.config.train.node_threshold == thr != model.config.train.threshold
+    out = tmp_path / "e.json"
+    res = subprocess.run(OCCMAE + ["eval", "--online", str(tmp_path / "on" / "online.pth"), str(sim_bag), "--window",
+                                   "1", "--json", str(out), "--png", str(tmp_path / "png")],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert data["threshold"] == thr and data["frames"] == 5 and data["sources"] == [str(sim_bag)]
+    assert data["checkpoint"] == str(tmp_path / "on" / "online.pth") and 0.0 <= data["ece"] <= 1.0
+    for method in ("model", "input", "dilation"):
+        block = data[method]
+        assert {"precision", "recall", "f1", "iou", "count_ratio"} <= set(block["overall"])
+        assert set(block["bands"]) == {"0-30", "30-50", "50-inf"}
+    # the input's own voxels are occupied in the truth by definition: its precision is 1 wherever it has voxels
+    assert data["input"]["overall"]["precision"] == 1.0
+    # dilation publishes more than the input, the input less than the truth
+    assert data["dilation"]["overall"]["count_ratio"] > 1.0 > data["input"]["overall"]["count_ratio"]
+    assert sorted(p.name for p in (tmp_path / "png").glob("*.png"))[-1] == "reliability.png"
+    assert len(list((tmp_path / "png").glob("frame_*.png"))) == 5

@@ -1,0 +1,204 @@
+"""``occmae eval --online``: what the node publishes, scored against the multi-sweep ground truth of real drives.
+
+The node's own inference path (:class:`~occmae_core.online.OnlinePredictor`: unmasked input, the input's voxels
+kept, the node's threshold) runs on every frame of drives with poses; :func:`~occmae_core.truth.fused_truth` gives
+each frame's occupied, free and unknown voxels. Over known voxels only, overall and per range band: precision,
+recall, F1, IoU (SemanticKITTI completion style: counts summed over all frames, then the ratios), and the ratio of
+published to truly occupied voxels; calibration as the expected calibration error over 10 equal bins. Baselines in
+the same run: the input voxels alone, and their 3 x 3 x 3 dilation.
+
+Calibration is measured where the answer is not trivial: known voxels within two voxels of an input voxel (the
+same support for every method). Over all known voxels, the millions of far, free, near-zero voxels make any
+model look calibrated.
+"""
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from occmae_core.evaluate import BANDS, band_grid
+from occmae_core.truth import OccupancyTruth, fused_truth, voxel_hits
+
+log = logging.getLogger(__name__)
+METHODS = ("model", "input", "dilation")
+ECE_BINS = 10
+
+
+@dataclass
+class Counts:
+    """Voxel counts over known space: true positives, false positives, missed."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+
+    def add(self, pred: torch.Tensor, truth: torch.Tensor) -> None:
+        self.tp += int((pred & truth).sum())
+        self.fp += int((pred & ~truth).sum())
+        self.fn += int((~pred & truth).sum())
+
+    def metrics(self) -> dict[str, float]:
+        tp, fp, fn = self.tp, self.fp, self.fn
+        p = tp / max(tp + fp, 1)
+        r = tp / max(tp + fn, 1)
+        return {"precision": p, "recall": r, "f1": 2 * p * r / max(p + r, 1e-12), "iou": tp / max(tp + fp + fn, 1),
+                "count_ratio": (tp + fp) / max(tp + fn, 1), "true_voxels": tp + fn, "published": tp + fp}
+
+
+@dataclass
+class Scores:
+    """Counts overall and per band, and the calibration histogram, accumulated over frames."""
+
+    overall: Counts = field(default_factory=Counts)
+    bands: dict[str, Counts] = field(default_factory=lambda: {name: Counts() for name, _, _ in BANDS})
+    prob_sum: np.ndarray = field(default_factory=lambda: np.zeros(ECE_BINS))
+    hits: np.ndarray = field(default_factory=lambda: np.zeros(ECE_BINS))
+    n: np.ndarray = field(default_factory=lambda: np.zeros(ECE_BINS))
+
+    def add(self, prob: torch.Tensor, threshold: float, truth: OccupancyTruth, bands: torch.Tensor,
+            support: torch.Tensor) -> dict[str, float]:
+        """Score one frame's [nz, ny, nx] probabilities; returns that frame's overall metrics."""
+        known = truth.known
+        pred = (prob >= threshold) & known
+        occ = truth.occupied
+        frame = Counts()
+        frame.add(pred[known], occ[known])
+        self.overall.tp += frame.tp
+        self.overall.fp += frame.fp
+        self.overall.fn += frame.fn
+        for k, (name, _, _) in enumerate(BANDS):
+            sel = known & (bands == k)
+            self.bands[name].add(pred[sel], occ[sel])
+        sel = support & known
+        p, y = prob[sel].double().numpy(), occ[sel].numpy()
+        b = np.minimum((p * ECE_BINS).astype(int), ECE_BINS - 1)
+        self.prob_sum += np.bincount(b, weights=p, minlength=ECE_BINS)
+        self.hits += np.bincount(b, weights=y.astype(float), minlength=ECE_BINS)
+        self.n += np.bincount(b, minlength=ECE_BINS)
+        return frame.metrics()
+
+    def ece(self) -> float:
+        """Sum over bins of (share of voxels) x |mean probability - fraction occupied|."""
+        ok = self.n > 0
+        gap = np.abs(self.prob_sum[ok] / self.n[ok] - self.hits[ok] / self.n[ok])
+        return float((self.n[ok] / max(self.n.sum(), 1) * gap).sum())
+
+    def reliability(self) -> list[dict[str, float]]:
+        return [{"bin": f"{i / ECE_BINS:.1f}-{(i + 1) / ECE_BINS:.1f}", "voxels": int(self.n[i]),
+                 "mean_probability": float(self.prob_sum[i] / self.n[i]) if self.n[i] else None,
+                 "fraction_occupied": float(self.hits[i] / self.n[i]) if self.n[i] else None}
+                for i in range(ECE_BINS)]
+
+    def result(self) -> dict[str, Any]:
+        return {"overall": self.overall.metrics(), "bands": {k: c.metrics() for k, c in self.bands.items()},
+                "ece": self.ece(), "reliability": self.reliability()}
+
+
+def dilate(grid: torch.Tensor, radius: int = 1) -> torch.Tensor:
+    """[nz, ny, nx] bool dilated by a (2 radius + 1)^3 cube."""
+    k = 2 * radius + 1
+    return F.max_pool3d(grid.float()[None, None], k, stride=1, padding=radius)[0, 0] > 0
+
+
+def drives(sources: list[str], topic: str | None, fields: list[str], poses: str) -> dict[str, list]:
+    """Frames with poses, grouped by the source they came from (a drive each), in order."""
+    from occmae_core.sources import iter_frames
+
+    groups: dict[str, list] = defaultdict(list)
+    for f in iter_frames(sources, topic, fields=fields, with_poses=poses == "given"):
+        groups[f.origin.path].append(f)
+    if poses == "estimate":
+        from occmae_core.sources.odometry import estimate_poses
+
+        for path, frames in groups.items():
+            for f, pose in zip(frames, estimate_poses(frames)):
+                f.pose = pose
+    for path, frames in groups.items():
+        missing = [f for f in frames if f.pose is None]
+        if missing:
+            raise ValueError(f"{path}: {len(missing)} of {len(frames)} frames have no pose (the online ground truth "
+                             "needs /tf, Odometry or KITTI poses.txt); give --poses estimate to estimate them with "
+                             "KISS-ICP")
+    return dict(groups)
+
+
+def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = None, window: int = 5,
+                    min_sweeps: int = 2, threshold: float | None = None, png_dir: str | None = None,
+                    poses: str = "given", progress: bool = True) -> dict[str, Any]:
+    """``occmae eval --online``. Returns ``{"model" | "input" | "dilation": {"overall", "bands", "ece",
+    "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "window", "min_sweeps"}``."""
+    from occmae_core.checkpoint import load_model
+    from occmae_core.features import point_features
+    from occmae_core.online import OnlinePredictor
+
+    model, _ = load_model(checkpoint)
+    config = model.config
+    thr = config.train.node_threshold if threshold is None else threshold
+    predictor = OnlinePredictor(model, threshold=thr)
+    voxel = config.voxel
+    groups = drives(sources, topic, list(config.features.extra), poses)
+    nx, ny, nz = voxel.grid_size
+    bands = band_grid(voxel, (nz, ny, nx))
+    total = {m: Scores() for m in METHODS}
+    per_source: dict[str, dict[str, Scores]] = {}
+    frames_done = 0
+    bar = tqdm(total=sum(len(v) for v in groups.values()), desc="eval --online", unit="frame", disable=not progress)
+    for path, frames in groups.items():
+        per_source[path] = {m: Scores() for m in METHODS}
+        for t, f in enumerate(frames):
+            truth = fused_truth(frames, t, voxel, window, min_sweeps)
+            pts = predictor.in_range(point_features(f, config.features))
+            observed = voxel_hits(pts, voxel)
+            support = dilate(observed, 2)
+            with torch.no_grad():
+                probs = {"model": torch.sigmoid(predictor.occupancy_logits(pts)).cpu(),
+                         "input": observed.float(), "dilation": dilate(observed).float()}
+            frame_scores = {}
+            for m in METHODS:
+                frame_scores[m] = total[m].add(probs[m], thr, truth, bands, support)
+                per_source[path][m].add(probs[m], thr, truth, bands, support)
+            if png_dir is not None:
+                from occmae_core.render import online_png
+
+                online_png(probs["model"], probs["model"] >= thr, truth, voxel,
+                           Path(png_dir) / f"frame_{frames_done:04d}.png",
+                           title=f"{f.origin}  ckpt {Path(checkpoint).name}  thr {thr:.3f}",
+                           scores=frame_scores)
+            frames_done += 1
+            bar.update(1)
+    bar.close()
+    results: dict[str, Any] = {m: total[m].result() for m in METHODS}
+    results["per_source"] = {p: {m: s.result() for m, s in d.items()} for p, d in per_source.items()}
+    results.update(ece=results["model"]["ece"], frames=frames_done, threshold=thr, window=window,
+                   min_sweeps=min_sweeps, preset=config.name)
+    if png_dir is not None:
+        from occmae_core.render import reliability_png
+
+        reliability_png({m: total[m].reliability() for m in METHODS}, Path(png_dir) / "reliability.png",
+                        title=f"{Path(checkpoint).name}: reliability over known voxels near the input "
+                              f"(ECE model {results['model']['ece']:.3f})")
+    return results
+
+
+def best_iou_threshold(prob_grids: list[torch.Tensor], truths: list[OccupancyTruth], bins: int = 200) -> float:
+    """The probability threshold (to 1/``bins``) with the highest IoU over the known voxels of all frames."""
+    pos = torch.zeros(bins, dtype=torch.float64)
+    neg = torch.zeros(bins, dtype=torch.float64)
+    for p, t in zip(prob_grids, truths):
+        k = t.known
+        idx = (p[k].float().clamp(0, 1 - 1e-7) * bins).long()
+        occ = t.occupied[k]
+        pos += torch.bincount(idx[occ], minlength=bins).double()
+        neg += torch.bincount(idx[~occ], minlength=bins).double()
+    tp = pos.flip(0).cumsum(0).flip(0)
+    fp = neg.flip(0).cumsum(0).flip(0)
+    iou = tp / (tp + fp + (pos.sum() - tp)).clamp(min=1)
+    return float(torch.argmax(iou)) / bins

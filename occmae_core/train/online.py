@@ -1,0 +1,124 @@
+"""The online objective: a second stage after masked pretraining that trains the decoder for what the node does.
+
+The node encodes the whole sweep (nothing masked) and publishes the input's own voxels plus the decoder's
+completion. Masked pretraining never shows the decoder an unmasked sweep, so run online its "fill in what was
+hidden" fires everywhere (3-10x the true count on real drives). This stage keeps the masked-pretrained encoder
+frozen (its BatchNorm statistics too) and trains the decoder and its shortcut on:
+
+    input   the whole sweep, with light point dropout (a random 0-``dropout`` share of the points removed), so
+            that filling gaps is learned where the truth is known
+    target  the multi-sweep ground truth (:func:`~occmae_core.truth.fused_truth`): occupied and known free
+    loss    binary cross-entropy, mean over the known voxels that are not input voxels (those are published as
+            observed whatever the decoder says; unknown voxels are left out). Plain cross-entropy, not focal:
+            its minimum is the calibrated probability, which is what a planner reads.
+
+At the end the node's threshold (``train.online_threshold``) is set IoU-optimal on the training drives.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
+from occmae_core.evaluate_online import best_iou_threshold, drives
+from occmae_core.features import point_features
+from occmae_core.truth import fused_truth, voxel_hits
+
+log = logging.getLogger(__name__)
+
+
+def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float) -> torch.Tensor:
+    if dropout <= 0:
+        return points
+    share = rng.uniform(0.0, dropout)
+    keep = torch.from_numpy(rng.random(len(points)) >= share)
+    return points[keep]
+
+
+def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epochs: int = 4, lr: float = 1e-3,
+                 window: int = 5, min_sweeps: int = 2, dropout: float = 0.3, seed: int = 0, topic: str | None = None,
+                 poses: str = "given", progress: bool = True) -> Path:
+    """Train ``checkpoint``'s decoder for the online task on ``sources`` (drives with poses); writes
+    ``out_dir/online.pth`` (atomically) and returns its path."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    model, ckpt = load_model(checkpoint)
+    config = model.config
+    voxel = config.voxel
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = drives(sources, topic, list(config.features.extra), poses)
+    samples = []
+    t0 = time.perf_counter()
+    for path, frames in tqdm(groups.items(), desc="ground truth", unit="drive", disable=not progress):
+        for t, f in enumerate(frames):
+            truth = fused_truth(frames, t, voxel, window, min_sweeps)
+            samples.append((torch.from_numpy(point_features(f, config.features)), truth, str(f.origin)))
+    log.info("ground truth of %d frames in %.1f s", len(samples), time.perf_counter() - t0)
+    if not samples:
+        raise ValueError(f"no frames in {sources}")
+    for p in model.encoder.parameters():
+        p.requires_grad_(False)
+    params = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    steps = epochs * len(samples)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(steps, 1))
+    nz = voxel.grid_size[2]
+    bar = tqdm(total=steps, desc="online stage", unit="step", disable=not progress)
+    for epoch in range(epochs):
+        for i in rng.permutation(len(samples)):
+            points, truth, origin = samples[i]
+            pts = _drop_points(points, rng, dropout)
+            model.train()
+            model.encoder.eval()  # frozen: BatchNorm keeps the pretrained statistics
+            with torch.no_grad():
+                voxels = model.visible_voxels([pts], training=False, ratios=(0.0,))
+                if len(voxels.coords) == 0:
+                    continue
+                encoded, multi = model.encode(voxels)
+            logits = model.decode(encoded, multi)[0, :nz]
+            observed = voxel_hits(pts, voxel)
+            weight = (truth.known & ~observed).float()
+            loss = (F.binary_cross_entropy_with_logits(logits, truth.occupied.float(), reduction="none") * weight
+                    ).sum() / weight.sum().clamp(min=1.0)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"online stage: loss {float(loss)} at epoch {epoch}, frame {origin}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.train.grad_clip)
+            opt.step()
+            sched.step()
+            bar.set_postfix(loss=f"{float(loss):.4f}")
+            bar.update(1)
+    bar.close()
+    model.eval()
+    threshold = calibrate_online_threshold(model, samples)
+    model.config = config.merged({"train": {"online_threshold": threshold}})
+    log.info("online threshold %.3f (IoU-optimal on %d training frames)", threshold, len(samples))
+    path = out / "online.pth"
+    save_atomic(model_checkpoint(model, online={"init": str(checkpoint), "sources": [str(s) for s in sources],
+                                                "epochs": epochs, "lr": lr, "window": window,
+                                                "min_sweeps": min_sweeps, "dropout": dropout, "seed": seed,
+                                                "frames": len(samples)},
+                                 sources=ckpt.get("sources")), path)
+    (out / "config.yaml").write_text(model.config.to_yaml())
+    return path
+
+
+@torch.no_grad()
+def calibrate_online_threshold(model, samples: list) -> float:
+    """IoU-optimal threshold of the node's output (input voxels kept) over the known voxels of ``samples``."""
+    from occmae_core.online import OnlinePredictor
+
+    predictor = OnlinePredictor(model)
+    probs, truths = [], []
+    for points, truth, _ in samples:
+        probs.append(torch.sigmoid(predictor.occupancy_logits(points.numpy())))
+        truths.append(truth)
+    return best_iou_threshold(probs, truths)
