@@ -7,6 +7,8 @@ load through :func:`load_model`.
 from __future__ import annotations
 
 import os
+import pickle
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -65,6 +67,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's message advises retrying with weights_only=False, which would run the file's code: never repeat it
+        wanted = re.search(r"GLOBAL ([\w.]+)", str(exc))
+        if wanted is None:  # not a request for code: a damaged or foreign file (torch's reason, not its advice)
+            reason = next((ln.strip() for ln in str(exc).splitlines()[1:] if ln.strip() and "WeightsUnpickler" not in ln
+                           and "documentation" not in ln), "unreadable pickle")
+            raise CheckpointError(f"{path}: not a readable checkpoint ({reason})") from None
+        raise CheckpointError(
+            f"{path}: refused: the file asks to call {wanted.group(1) if wanted else 'code that is not plain data'} "
+            "when loaded. occmae loads checkpoints as data only (tensors, numbers, strings) and never runs code "
+            "from a file; re-create the checkpoint with occmae") from None
     except Exception as exc:  # torch raises assorted errors for truncated or foreign files
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:

@@ -13,7 +13,7 @@ from occmae_core.sources import BagReadError, PointFileError, SourceError
 
 #: Errors that mean "this input is bad", reported as one line without a traceback.
 INPUT_ERRORS = (BagReadError, PointFileError, SourceError, PointCloudLayoutError, CheckpointError, FileExistsError,
-                FileNotFoundError, ValueError)
+                FileNotFoundError, ValueError, FloatingPointError)
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -35,14 +35,14 @@ def _simulate(args: argparse.Namespace) -> int:
 def _pretrain(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from occmae_core.config import preset
+    from occmae_core.config import OccMAEConfig, preset
     from occmae_core.train.loop import PretrainOptions, pretrain
 
     config = preset(args.preset)
     if args.config:
-        import yaml
-
-        config = config.merged(yaml.safe_load(Path(args.config).read_text()) or {})
+        config = config.merged(OccMAEConfig.read_overrides(args.config))
+    if args.on_nan:
+        config = config.merged({"train": {"on_nan": args.on_nan}})
     opts = PretrainOptions(sources=args.sources, out_dir=Path(args.out), topic=args.topic, epochs=args.epochs,
                            batch_size=args.batch_size, accumulate=args.accumulate, workers=args.workers,
                            shuffle_buffer=args.shuffle_buffer, seed=args.seed, checkpoint_every=args.checkpoint_every,
@@ -64,10 +64,16 @@ def _eval_online(args: argparse.Namespace) -> int:
             print(f"{name:9s} {band:8s} IoU {m['iou']:.3f}  P {m['precision']:.3f}  R {m['recall']:.3f}  "
                   f"F1 {m['f1']:.3f}  published/true {m['count_ratio']:.2f}  ({m['true_voxels']} true voxels)")
         print(f"{name:9s} ECE {res[name]['ece']:.3f}")
+    for name in METHODS if "true_scene" in res else ():
+        m = res["true_scene"][name]["overall"]
+        print(f"{name:9s} against the simulated scene's true occupancy: IoU {m['iou']:.3f}  P {m['precision']:.3f}  "
+              f"R {m['recall']:.3f}")
     if args.json:
         out = {m: {"overall": res[m]["overall"], "bands": res[m]["bands"], "ece": res[m]["ece"],
                    "reliability": res[m]["reliability"]} for m in METHODS}
         out["per_source"] = res["per_source"]
+        if "true_scene" in res:
+            out["true_scene"] = res["true_scene"]
         out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"])
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
                                                 res["preset"]))
@@ -199,13 +205,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "the end of each epoch only)")
     q.add_argument("--device", default="auto", help="auto (cuda when available), cpu, cuda or cuda:N")
     q.add_argument("--no-augment", action="store_true", help="no flip, rotation or scaling of the frames")
+    q.add_argument("--on-nan", choices=("stop", "skip"), help="on a non-finite loss: stop (naming the step and "
+                   "frames, the last good weights saved) or skip that step (default: the config's train.on_nan, stop)")
     q.add_argument("--out", required=True, help="run folder (created; --resume continues the run in it)")
     q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")
     q.set_defaults(func=_pretrain)
 
     q = sub.add_parser("train-online", help="train a pretrained checkpoint's decoder for what the node publishes",
                        description="Second stage after pretrain: the encoder stays frozen; the decoder learns the "
-                       "whole sweep (with point dropout) -> multi-sweep occupancy of drives with poses, cross-entropy "
+                       "whole sweep -> multi-sweep occupancy of drives with poses, cross-entropy "
                        "over known voxels; the node's threshold is then set IoU-optimal on these drives. Writes "
                        "--out/online.pth.", formatter_class=fmt)
     q.add_argument("checkpoint", help="a pretrained occmae checkpoint (.pth)")
@@ -216,7 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--lr", type=float, default=1e-3, help="starting learning rate (cosine decay to 0)")
     q.add_argument("--window", type=int, default=5, help="ground truth of frame t from sweeps t - window .. t + window")
     q.add_argument("--min-sweeps", type=int, default=2, help="other sweeps that must agree on an occupied voxel")
-    q.add_argument("--dropout", type=float, default=0.3, help="largest share of input points dropped per step")
+    q.add_argument("--dropout", type=float, default=0.0, help="largest share of input points dropped per step (0: "
+                   "none; dropout teaches that the neighbours of returns are occupied, which unmasked input never "
+                   "shows)")
     q.add_argument("--seed", type=int, default=0, help="seed of order and dropout")
     q.add_argument("--poses", choices=("given", "estimate"), default="given", help="the drives' own poses, or "
                    "KISS-ICP estimates")

@@ -112,7 +112,8 @@ class TrainConfig:
     """Reference optimiser settings (Adam one-cycle) and loop defaults; threshold: occupancy probability above
     which a voxel counts as occupied (pretraining replaces it with the masked-F1-optimal one); online_threshold:
     the node's threshold, IoU-optimal on the online task of the training drives (set by the online stage);
-    shortcut_lr_scale:
+    on_nan: a non-finite loss "stop"s the run (the last good weights saved, the step and frames named) or
+    "skip"s that step (no update; counted and reported); shortcut_lr_scale:
     the decoder shortcut's learning rate relative to ``lr`` (27 weights per band that Adam moves by about the
     learning rate per step: at ``lr`` itself, 0.1 logit in a 30-step run)."""
 
@@ -124,6 +125,7 @@ class TrainConfig:
     threshold: float = 0.5
     shortcut_lr_scale: float = 100.0
     online_threshold: float | None = None
+    on_nan: str = "stop"
 
     @property
     def node_threshold(self) -> float:
@@ -172,6 +174,8 @@ class OccMAEConfig:
             raise ConfigError(f"decoder.prior_probability {self.decoder.prior_probability} must lie in (0, 1)")
         if self.loss.target_frames < 1:
             raise ConfigError(f"loss.target_frames {self.loss.target_frames} must be at least 1")
+        if self.train.on_nan not in ("stop", "skip"):
+            raise ConfigError(f"train.on_nan {self.train.on_nan!r}; choose stop or skip")
         if self.train.shortcut_lr_scale <= 0:
             raise ConfigError(f"train.shortcut_lr_scale {self.train.shortcut_lr_scale} must be positive")
         if self.decoder.kind != "dense":
@@ -216,11 +220,18 @@ class OccMAEConfig:
     @classmethod
     def from_yaml(cls, path: str | Path) -> "OccMAEConfig":
         """Read a YAML file written by :meth:`to_yaml` (or a partial one: missing keys take defaults)."""
+        return cls.from_dict(cls.read_overrides(path))
+
+    @staticmethod
+    def read_overrides(path: str | Path) -> dict[str, Any]:
+        """The nested mapping of a YAML file, read with the safe loader (no tags that build Python objects)."""
         try:
             data = yaml.safe_load(Path(path).read_text()) or {}
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-        return cls.from_dict(data)
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a configuration is a mapping of sections; got {type(data).__name__}")
+        return data
 
     def merged(self, overrides: dict[str, Any]) -> "OccMAEConfig":
         """A copy with ``overrides`` (a nested dict, as in a --config YAML) applied on top."""
@@ -250,11 +261,32 @@ def _build(cls: type, data: dict[str, Any], where: str) -> Any:
         sub = f.default_factory if f.default_factory is not dataclasses.MISSING else None  # type: ignore[misc]
         if dataclasses.is_dataclass(sub):
             kwargs[name] = _build(sub, value or {}, f"{where}{name}.")
-        elif isinstance(value, list):
-            kwargs[name] = tuple(value)
         else:
-            kwargs[name] = value
+            _check_type(f"{where}{name}", str(f.type), value)
+            kwargs[name] = tuple(value) if isinstance(value, list) else value
     return cls(**kwargs)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_type(key: str, annotation: str, value: Any) -> None:
+    """ConfigError naming ``key`` unless ``value`` fits the field's annotation (the dataclass's own text)."""
+    options = [a.strip() for a in annotation.split("|")]
+    for a in options:
+        if a == "None" and value is None:
+            return
+        if a.startswith("tuple") and isinstance(value, (list, tuple)):
+            inner = a[a.index("[") + 1:-1]
+            elem = _is_number if "float" in inner or "int" in inner else (lambda v: isinstance(v, str))
+            fixed = [x.strip() for x in inner.split(",")]
+            if all(elem(v) for v in value) and ("..." in inner or len(value) == len(fixed)):
+                return
+        if (a == "float" and _is_number(value)) or (a == "int" and isinstance(value, int) and not isinstance(value, bool)) \
+                or (a == "bool" and isinstance(value, bool)) or (a == "str" and isinstance(value, str)):
+            return
+    raise ConfigError(f"configuration key {key!r} must be {annotation}; got {value!r} ({type(value).__name__})")
 
 
 # ---------------------------------------------------------------------- presets

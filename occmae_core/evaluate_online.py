@@ -134,7 +134,8 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
                     min_sweeps: int = 2, threshold: float | None = None, png_dir: str | None = None,
                     poses: str = "given", progress: bool = True) -> dict[str, Any]:
     """``occmae eval --online``. Returns ``{"model" | "input" | "dilation": {"overall", "bands", "ece",
-    "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "window", "min_sweeps"}``."""
+    "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "window", "min_sweeps"}``, and
+    for simulated drives ``"true_scene"``: the same methods against the scene's true occupancy."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.online import OnlinePredictor
@@ -151,8 +152,12 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     per_source: dict[str, dict[str, Scores]] = {}
     frames_done = 0
     bar = tqdm(total=sum(len(v) for v in groups.values()), desc="eval --online", unit="frame", disable=not progress)
+    from occmae_core.simulate import simulation_of
+
+    exact = {m: Scores() for m in METHODS}  # simulated drives only: against the scene's true occupancy
     for path, frames in groups.items():
         per_source[path] = {m: Scores() for m in METHODS}
+        sim = simulation_of(path)
         for t, f in enumerate(frames):
             truth = fused_truth(frames, t, voxel, window, min_sweeps)
             pts = predictor.in_range(point_features(f, config.features))
@@ -165,6 +170,10 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
             for m in METHODS:
                 frame_scores[m] = total[m].add(probs[m], thr, truth, bands, support)
                 per_source[path][m].add(probs[m], thr, truth, bands, support)
+            if sim is not None:
+                scene = scene_truth(sim, f.origin.index, voxel)
+                for m in METHODS:
+                    exact[m].add(probs[m], thr, scene, bands, support)
             if png_dir is not None:
                 from occmae_core.render import online_png
 
@@ -177,6 +186,8 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     bar.close()
     results: dict[str, Any] = {m: total[m].result() for m in METHODS}
     results["per_source"] = {p: {m: s.result() for m, s in d.items()} for p, d in per_source.items()}
+    if any(e.overall.tp + e.overall.fn for e in exact.values()):
+        results["true_scene"] = {m: exact[m].result() for m in METHODS}
     results.update(ece=results["model"]["ece"], frames=frames_done, threshold=thr, window=window,
                    min_sweeps=min_sweeps, preset=config.name)
     if png_dir is not None:
@@ -186,6 +197,16 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
                         title=f"{Path(checkpoint).name}: reliability over known voxels near the input "
                               f"(ECE model {results['model']['ece']:.3f})")
     return results
+
+
+def scene_truth(sim, index: int, voxel) -> OccupancyTruth:
+    """The simulated scene's own truth at sweep ``index``: every surface voxel occupied, all else free (an exact
+    judge: it also holds what no sweep saw, so its recall is lower than against the multi-sweep truth)."""
+    nx, ny, nz = voxel.grid_size
+    occ = torch.zeros((nz, ny, nx), dtype=torch.bool)
+    c = torch.from_numpy(sim.true_occupancy(index, voxel.point_cloud_range, voxel.voxel_size)).long()
+    occ[c[:, 0], c[:, 1], c[:, 2]] = True
+    return OccupancyTruth(occ, ~occ, 1)
 
 
 def best_iou_threshold(prob_grids: list[torch.Tensor], truths: list[OccupancyTruth], bins: int = 200) -> float:

@@ -158,3 +158,34 @@ def reliability_png(tables: dict[str, list[dict]], path: str | Path, title: str 
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def grid_png(cells: np.ndarray, origin_xy: tuple[float, float], resolution: float, path: str | Path,
+             points_xyz: np.ndarray | None = None, title: str = "") -> Path:
+    """The node's ``~/occupancy_grid`` as a picture: (ny, nx) int8 cells (0..100 probability, -1 unknown) over
+    metres, a colour bar, unknown cells hatched grey, the input points of that frame, the sensor and a scale bar."""
+    from matplotlib.patches import Patch
+
+    plt = _figure()
+    ny, nx = cells.shape
+    extent = (origin_xy[0], origin_xy[0] + nx * resolution, origin_xy[1], origin_xy[1] + ny * resolution)
+    prob = np.ma.masked_less(cells.astype(np.float32), 0) / 100.0
+    fig, ax = plt.subplots(figsize=(8.2, 7), constrained_layout=True)
+    ax.set_facecolor(UNKNOWN)
+    im = ax.imshow(prob, origin="lower", extent=extent, cmap="magma", vmin=0, vmax=1, interpolation="nearest")
+    fig.colorbar(im, ax=ax, shrink=0.85, label="occupancy probability over the height band")
+    handles = [Patch(color=UNKNOWN, label="unknown (outside min/max range)")]
+    if points_xyz is not None and len(points_xyz):
+        step = max(1, len(points_xyz) // 20000)
+        ax.scatter(points_xyz[::step, 0], points_xyz[::step, 1], s=0.3, color="#00c8ff", alpha=0.6, linewidths=0)
+        handles.append(Patch(color="#00c8ff", label="input points of this frame"))
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    _metres(ax, extent)
+    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.9)
+    ax.set_title(title, fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path

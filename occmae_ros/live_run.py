@@ -132,36 +132,26 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                "latency_ms_p50": pct(50), "latency_ms_p99": pct(99), "latency_ms_max": max(lat) if lat else float("nan"),
                "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"), "rate": rate}
     if png and grid is not None:
-        summary["png"] = str(render_grid_png(grid, points, png))
+        summary["png"] = str(render_grid_png(grid, points, png, checkpoint))
     return summary
 
 
-def render_grid_png(grid, points, path: str) -> Path:
-    """The last ~/occupancy_grid (grey: 0..100, dark blue: unknown) with the bag's last cloud on top (orange)."""
-    from PIL import Image, ImageDraw
+def render_grid_png(grid, points, path: str, checkpoint: str | None = None) -> Path:
+    """The last ~/occupancy_grid with that frame's input points, in metres (see occmae_core.render.grid_png)."""
+    from occmae_core.checkpoint import load_checkpoint
+    from occmae_core.render import grid_png
+    from occmae_ros.occupancy_node import default_checkpoint
 
-    w, h = grid.info.width, grid.info.height
-    cells = np.array(grid.data, dtype=np.int8).reshape(h, w)
-    img = np.zeros((h, w, 3), np.uint8)
-    known = cells >= 0
-    v = (cells.clip(0, 100) * 2.55).astype(np.uint8)
-    img[known] = np.stack([v, v, v], axis=-1)[known]
-    img[~known] = (10, 20, 50)
-    if points is not None:
-        xyz = points.xyz
-        ix = ((xyz[:, 0] - grid.info.origin.position.x) / grid.info.resolution).astype(int)
-        iy = ((xyz[:, 1] - grid.info.origin.position.y) / grid.info.resolution).astype(int)
-        ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        img[iy[ok], ix[ok]] = (255, 140, 0)
-    scale = max(1, 768 // max(w, h))
-    pic = Image.fromarray(img[::-1]).resize((w * scale, h * scale), Image.NEAREST)
-    canvas = Image.new("RGB", (pic.width, pic.height + 20), (0, 0, 0))
-    canvas.paste(pic, (0, 20))
-    ImageDraw.Draw(canvas).text((4, 4), "occupancy grid (grey = probability, blue = unknown), input points orange",
-                                fill=(255, 255, 255))
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    canvas.save(path)
-    return Path(path)
+    ckpt = checkpoint or default_checkpoint()
+    train = load_checkpoint(ckpt)["config"]["train"]
+    thr = train.get("online_threshold") or train["threshold"]
+    cells = np.array(grid.data, dtype=np.int8).reshape(grid.info.height, grid.info.width)
+    stamp = f"{grid.header.stamp.sec}.{grid.header.stamp.nanosec:09d}"
+    title = (f"~/occupancy_grid of the last answered frame (stamp {stamp}, frame {grid.header.frame_id!r})\n"
+             f"checkpoint {Path(ckpt).name}, threshold {thr:.3f}; {int((cells >= 100 * thr).sum())} cells at or "
+             "above it")
+    return grid_png(cells, (grid.info.origin.position.x, grid.info.origin.position.y), grid.info.resolution, path,
+                    None if points is None else points.xyz, title)
 
 
 def main(argv=None) -> int:

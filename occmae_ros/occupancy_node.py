@@ -29,7 +29,7 @@ from visualization_msgs.msg import MarkerArray
 
 from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
-from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
 from occmae_core.sources import scale_intensity
 from occmae_ros import messages
 
@@ -187,6 +187,18 @@ class OccupancyNode(Node):
                                             event_callbacks=events)
 
     def _on_cloud(self, msg: PointCloud2) -> None:
+        # the layout is checked here, without decoding (every size, the fields the model needs): a malformed
+        # cloud must never displace a valid one that waits for the worker
+        try:
+            self._check_layout(msg)
+        except (PointCloudLayoutError, ValueError, OverflowError) as exc:
+            with self._lock:
+                self.received += 1
+                self.rejected += 1
+                self._last_rejection = str(exc)
+            self.get_logger().warning(f"rejected cloud (stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}, "
+                                      f"frame {msg.header.frame_id!r}): {exc}", throttle_duration_sec=1.0)
+            return
         with self._lock:
             self.received += 1
             self._in_stamps.append(time.monotonic())
@@ -194,6 +206,16 @@ class OccupancyNode(Node):
                 self.dropped += 1
             self._pending = msg
         self._wake.set()
+
+    def _check_layout(self, msg: PointCloud2) -> None:
+        """Raise PointCloudLayoutError unless ``msg``'s sizes are consistent and it has the model's fields."""
+        structured_view(msg)
+        names = [f.name for f in msg.fields]
+        want = [self.intensity_field if c == "intensity" else c for c in self.channels]
+        missing = [w for w in want if w not in names]
+        if missing:
+            raise PointCloudLayoutError(f"cloud has no field {missing[0]!r} (fields: {', '.join(names)}); the model "
+                                        f"needs {', '.join(self.channels)} (set intensity_field to rename intensity)")
 
     def run_worker(self) -> None:
         """Process clouds until :meth:`stop_worker` or ROS shutdown (call from the main thread)."""
@@ -288,14 +310,22 @@ class OccupancyNode(Node):
         self._wake.set()
 
 
+def _spin(executor) -> None:
+    """The executor's loop; a shutdown by signal (SIGINT, or SIGTERM from docker stop / systemd) ends it quietly."""
+    try:
+        executor.spin()
+    except (rclpy.executors.ExternalShutdownException, KeyboardInterrupt):
+        pass
+
+
 def main(args=None) -> None:
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
     node = None
     executor = rclpy.executors.SingleThreadedExecutor()
     try:
         node = OccupancyNode()
         executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, name="occmae-executor", daemon=True)
+        spinner = threading.Thread(target=_spin, args=(executor,), name="occmae-executor", daemon=True)
         spinner.start()
         node.run_worker()
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):

@@ -187,3 +187,40 @@ def test_multi_frame_targets_on_a_real_turning_drive(drive01, tmp_path):
             assert median_gap(fused[start:start + n], frame9) < 0.2, (source, j)
             start += n
         assert torch.equal(samples[9].points, torch.from_numpy(drive01.frame(9).points))
+
+
+@pytest.mark.parametrize("drive, per_frame_cm, end_cm", [("00", 4.0, 15.0), ("01", 7.0, 15.0), ("04", 7.0, 20.0)])
+def test_kiss_icp_estimates_real_poses_within_centimetres(realdata, drive, per_frame_cm, end_cm):
+    """--poses estimate on a drive read without its poses, against the real ones (measured: 1.9 / 4.6 / 4.5 cm per
+    frame and 9 / 9 / 14 cm after 10 scans for 00 / 01 / 04)."""
+    from occmae_core.sources import KittiSequence
+    from occmae_core.sources.odometry import estimate_poses
+
+    seq = KittiSequence(realdata / "kitti_odometry" / "sequences" / drive)
+    frames = [seq.frame(i) for i in range(10)]
+    est = estimate_poses(frames)
+    real = [np.linalg.inv(frames[0].pose) @ f.pose for f in frames]  # the estimate starts at the first scan
+    step = [np.linalg.norm((np.linalg.inv(est[i - 1]) @ est[i])[:3, 3] - (np.linalg.inv(real[i - 1]) @ real[i])[:3, 3])
+            for i in range(1, 10)]
+    assert 100 * np.mean(step) < per_frame_cm, step
+    assert 100 * np.linalg.norm(est[-1][:3, 3] - real[-1][:3, 3]) < end_cm
+    assert abs(yaw_of(est[-1]) - yaw_of(real[-1])) < 0.5  # degrees, over the 24-degree turn of 01 too
+
+
+def test_a_source_without_poses_names_the_fix(sim_bag, tmp_path):
+    from occmae_core.evaluate_online import drives
+    from occmae_core.pointcloud2 import encode
+    from occmae_core.sources import iter_frames
+    from occmae_core.sources.writer import BagWriter
+
+    bare = tmp_path / "bare"
+    with BagWriter(bare) as w:  # the simulated drive's clouds without /tf
+        for f in iter_frames([sim_bag], fields=["intensity"]):
+            w.write_cloud("/points", encode({c: f.points[:, k].copy() for k, c in enumerate(f.channels)}), f.stamp_ns,
+                          "velodyne")
+    with pytest.raises(ValueError, match=r"bare.*5 of 5 frames have no pose.*--poses estimate"):
+        drives([str(bare)], None, ["intensity"], "given")
+    groups = drives([str(bare)], None, ["intensity"], "estimate")
+    poses = next(iter(groups.values()))
+    assert len(poses) == 5 and all(f.pose is not None for f in poses)
+    np.testing.assert_allclose(poses[0].pose, np.eye(4), atol=1e-9)

@@ -275,6 +275,47 @@ def test_an_empty_cloud_gets_empty_outputs(node):
     assert int(lst.diag_value("rejected") or 0) == rejected0
 
 
+def test_malformed_clouds_never_displace_a_waiting_valid_one(node):
+    """Two valid clouds back to back (the second waits while the first is processed), then a burst of malformed
+    ones: those are rejected in the callback, so the waiting valid cloud is still answered."""
+    proc, lst = node
+    time.sleep(1.2)
+    rejected0 = int(lst.diag_value("rejected") or 0)
+    first, second = _good_cloud(60000, seed=501), _good_cloud(60000, seed=502)
+    first.header.stamp.sec, second.header.stamp.sec = 501, 502
+    n0 = lst.count("occupancy")
+    lst.pub.publish(first)
+    time.sleep(0.02)
+    lst.pub.publish(second)
+    bad = [m for _, m in _bad_clouds()] + [m for _, m in _bad_clouds()][:2]  # 8 messages: within the depth 10
+    for m in bad:  # of the publisher's and the node's KEEP_LAST history, so DDS itself drops none
+        lst.pub.publish(m)
+    assert lst.wait(lambda: any(m.header.stamp.sec == 502 for m in list(lst.got["occupancy"])[n0:]), timeout=30), \
+        [m.header.stamp.sec for m in list(lst.got["occupancy"])[n0:]]
+    assert lst.wait(lambda: int(lst.diag_value("rejected") or 0) >= rejected0 + len(bad), timeout=10)
+    assert proc.poll() is None
+
+
+def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros):
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        proc = subprocess.Popen([str(BIN / "occupancy_node"), "--ros-args", "-r", "__node:=term_node", "-r",
+                                 "points:=/term_points"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        node = rclpy.create_node(f"term_test_{os.getpid()}")
+        try:
+            end = time.time() + 90
+            while time.time() < end and "term_node" not in node.get_node_names():
+                time.sleep(0.2)
+            time.sleep(1.0)
+            proc.send_signal(sig)
+            out, _ = proc.communicate(timeout=30)
+        finally:
+            node.destroy_node()
+        assert proc.returncode in (0, -sig, 128 + sig), (sig, proc.returncode, out[-2000:])
+        assert "Traceback" not in out and "ExternalShutdownException" not in out, out[-3000:]
+
+
 def test_raising_the_threshold_publishes_fewer_voxels(node):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters

@@ -470,5 +470,74 @@ def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
     assert data["input"]["overall"]["precision"] == 1.0
     # dilation publishes more than the input, the input less than the truth
     assert data["dilation"]["overall"]["count_ratio"] > 1.0 > data["input"]["overall"]["count_ratio"]
+    # a simulated drive: also judged against the scene's true occupancy, which holds more than any sweep saw
+    scene = data["true_scene"]
+    assert scene["input"]["overall"]["true_voxels"] > 2 * data["input"]["overall"]["true_voxels"]
+    assert scene["input"]["overall"]["precision"] > 0.8  # returns lie on the true surfaces
     assert sorted(p.name for p in (tmp_path / "png").glob("*.png"))[-1] == "reliability.png"
     assert len(list((tmp_path / "png").glob("frame_*.png"))) == 5
+
+
+class _RunsCode:
+    """A pickle that would run a shell command if loaded with weights_only=False."""
+
+    def __reduce__(self):
+        return (os.system, ("echo this should never run",))
+
+
+def test_a_crafted_checkpoint_is_refused_with_occmaes_own_message(tmp_path):
+    path = tmp_path / "crafted.pth"
+    torch.save({"format": 1, "model": _RunsCode()}, path)
+    with pytest.raises(CheckpointError) as err:
+        load_model(path)
+    text = str(err.value)
+    assert "crafted.pth" in text and "system" in text and "never runs code" in text
+    assert "weights_only" not in text and "trusted source" not in text  # never torch's advice to disable the check
+    res = subprocess.run(OCCMAE + ["export", str(path), "--openpcdet", str(tmp_path / "x.pth")], capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 2 and "never runs code" in res.stderr and "weights_only" not in res.stderr
+
+
+def test_yaml_configs_load_safely_and_name_unknown_keys_and_wrong_types(tmp_path):
+    from occmae_core.config import ConfigError, OccMAEConfig
+
+    cases = {"train:\n  epochs: three\n": r"'train.epochs' must be int; got 'three'",
+             "voxel:\n  voxel_size: [0.4, 0.4]\n": r"'voxel.voxel_size' must be tuple\[float, float, float\]",
+             "loss:\n  alpah: 0.3\n": r"unknown configuration key 'loss.alpah'",
+             "masking:\n  ratios: [0.9, high, 0.5]\n": r"'masking.ratios' must be tuple\[float, \.\.\.\]",
+             "decoder: !!python/object/apply:os.system ['echo no']\n": r"not valid YAML"}
+    for text, message in cases.items():
+        path = tmp_path / "c.yaml"
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            OccMAEConfig.from_yaml(path)
+
+
+def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
+    """A diverging run (learning rate 1e8) reaches a non-finite loss within a few steps: it stops naming the step
+    and frames with the last good weights saved, or with --on-nan skip leaves those steps out and still ends; a
+    scan with a NaN intensity is cleaned at the source instead (the point dropped, with a warning)."""
+    import re
+
+    rng = np.random.default_rng(0)
+    src = tmp_path / "scans"
+    src.mkdir()
+    for i in range(6):
+        pts = np.c_[rng.uniform(-30, 30, (3000, 2)), rng.uniform(-2, 1, 3000), rng.uniform(0, 1, 3000)]
+        if i == 2:
+            pts[17, 3] = np.nan
+        pts.astype(np.float32).tofile(src / f"{i:06d}.bin")
+    (tmp_path / "diverge.yaml").write_text("train:\n  lr: 1.0e+8\n")
+    args = ["pretrain", str(src), "--epochs", "1", "--batch-size", "1", "--no-augment", "--config",
+            str(tmp_path / "diverge.yaml")]
+    res = subprocess.run(OCCMAE + args + ["--out", str(tmp_path / "stop")], capture_output=True, text=True, timeout=600)
+    assert "000002.bin[2]: 1 points with a non-finite intensity dropped" in res.stderr
+    assert res.returncode == 2, res.stderr[-2000:]
+    found = re.search(r"non-finite loss (nan|inf) at epoch 1, step (\d) \(global step \d\), frames \S+\.bin",
+                      res.stderr)
+    assert found, res.stderr[-2000:]
+    saved = load_checkpoint(tmp_path / "stop" / "last.pth")
+    assert saved["step_in_epoch"] == int(found.group(2)) - 1
+    res = subprocess.run(OCCMAE + args + ["--on-nan", "skip", "--out", str(tmp_path / "skip")], capture_output=True,
+                         text=True, timeout=600)
+    assert re.search(r"skipped \d step\(s\) with a non-finite loss", res.stdout), res.stdout[-2000:] + res.stderr[-2000:]

@@ -94,6 +94,7 @@ def test_fused_truth_of_a_synthetic_drive_with_a_moving_object():
     # post crosses world (-2.5, 1.5)
     assert truth.free[at(-2.5, 1.5, 0.5)]
     assert truth.free[at(6.5, 0.5, 0.5)]  # in front of the wall
+    assert truth.free[at(1.5, -0.5, 0.5)]  # behind frame 1's sensor: only sweep 0's rays, from 2 m back, cross it
     assert not truth.free[at(9.5, 0.5, 0.5)] and not truth.occupied[at(9.5, 0.5, 0.5)]  # behind it: unknown
     assert not (truth.free & truth.occupied).any()
     # with min_sweeps 1, the smear counts

@@ -74,7 +74,7 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
                 if with_poses:
                     from occmae_core.sources.poses import read_poses
 
-                    poses = read_poses(bag)
+                    poses = read_poses(bag) or None  # a bag without any transform: frames without poses
                 yield from bag.frames(topic, fields=fields, drop_zeros=drop_zeros, poses=poses)
         else:
             files.append(p)

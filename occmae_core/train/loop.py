@@ -182,6 +182,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     bar = tqdm(total=total_steps, initial=global_step, desc="pretrain", unit="step",
                disable=not opts.progress or rank != 0)
     stopped = None
+    skipped: list[str] = []
     with _Stop() as stop:
         for epoch in range(start_epoch, epochs):
             skip = start_step * batch if epoch == start_epoch else 0
@@ -197,6 +198,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
                 opt.zero_grad(set_to_none=True)
                 logged: dict[str, float] = {}
                 frames = 0
+                bad: str | None = None
                 for a, loader in enumerate(loaders):
                     samples = next(loader)
                     frames += len(samples)
@@ -208,9 +210,25 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
                         res = net([s.points.to(device) for s in samples], gen,
                                   extra if any(e is not None for e in extra) else None)
                         loss = res.loss / opts.accumulate
+                    if not torch.isfinite(res.loss):  # before backward: the weights are still the last good ones
+                        bad = (f"loss {float(res.loss)} at epoch {epoch + 1}, step {step + 1} (global step "
+                               f"{global_step + 1}), frames {', '.join(s.origin for s in samples)}")
+                        break
                     scaler.scale(loss).backward()
                     for k, v in res.metrics.items():
                         logged[k] = logged.get(k, 0.0) + v / opts.accumulate
+                if bad is not None:
+                    if config.train.on_nan == "stop":
+                        save(last, epoch, step)
+                        raise FloatingPointError(f"non-finite {bad}; the last good weights are in {last} "
+                                                 "(train.on_nan: skip leaves such steps out)")
+                    skipped.append(bad)
+                    log.warning("skipped a step with a non-finite %s", bad)
+                    opt.zero_grad(set_to_none=True)
+                    sched.step()
+                    global_step += 1
+                    bar.update(1)
+                    continue
                 scaler.unscale_(opt)
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip))
                 scaler.step(opt)
@@ -242,6 +260,10 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     bar.close()
     if writer is not None:
         writer.close()
+    if skipped and rank == 0:
+        print(f"skipped {len(skipped)} step(s) with a non-finite loss (train.on_nan: skip):")
+        for line in skipped:
+            print(f"  {line}")
     if stopped is not None:
         name = signal.Signals(stopped).name
         log.warning("%s: checkpoint saved to %s; continue with --resume", name, last)

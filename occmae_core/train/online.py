@@ -3,10 +3,12 @@
 The node encodes the whole sweep (nothing masked) and publishes the input's own voxels plus the decoder's
 completion. Masked pretraining never shows the decoder an unmasked sweep, so run online its "fill in what was
 hidden" fires everywhere (3-10x the true count on real drives). This stage keeps the masked-pretrained encoder
-frozen (its BatchNorm statistics too) and trains the decoder and its shortcut on:
+frozen (its BatchNorm statistics too) and trains the decoder and its shortcut (at ``train.shortcut_lr_scale``
+times the learning rate, as in pretraining) on:
 
-    input   the whole sweep, with light point dropout (a random 0-``dropout`` share of the points removed), so
-            that filling gaps is learned where the truth is known
+    input   the whole sweep; optionally a random 0-``dropout`` share of its points removed (default none:
+            measured on held-out real drives, dropout 0.3 changed IoU by 0.001, and it teaches that the
+            neighbours of returns are occupied, which an unmasked sweep never shows)
     target  the multi-sweep ground truth (:func:`~occmae_core.truth.fused_truth`): occupied and known free
     loss    binary cross-entropy, mean over the known voxels that are not input voxels (those are published as
             observed whatever the decoder says; unknown voxels are left out). Plain cross-entropy, not focal:
@@ -42,7 +44,7 @@ def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float)
 
 
 def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epochs: int = 4, lr: float = 1e-3,
-                 window: int = 5, min_sweeps: int = 2, dropout: float = 0.3, seed: int = 0, topic: str | None = None,
+                 window: int = 5, min_sweeps: int = 2, dropout: float = 0.0, seed: int = 0, topic: str | None = None,
                  poses: str = "given", progress: bool = True) -> Path:
     """Train ``checkpoint``'s decoder for the online task on ``sources`` (drives with poses); writes
     ``out_dir/online.pth`` (atomically) and returns its path."""
@@ -66,7 +68,13 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     for p in model.encoder.parameters():
         p.requires_grad_(False)
     params = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=0.01)
+    # the shortcut's 27 weights per band start at 2 logits per visible neighbour: at the decoder's rate Adam moves
+    # them by about lr per step, far too little to undo "every neighbour of a return is occupied" (pretraining's
+    # reason for train.shortcut_lr_scale, used here too)
+    shortcut = [p for n, p in model.named_parameters() if n.startswith("shortcut.")]
+    rest = [p for n, p in model.named_parameters() if n.startswith("decoder.")]
+    opt = torch.optim.AdamW([{"params": rest, "lr": lr},
+                             {"params": shortcut, "lr": lr * config.train.shortcut_lr_scale}], weight_decay=0.01)
     steps = epochs * len(samples)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(steps, 1))
     nz = voxel.grid_size[2]
