@@ -84,7 +84,8 @@ def main() -> None:
                              f"{m['overall']['iou']:.3f} / {i['overall']['iou']:.3f} / {d['overall']['iou']:.3f}",
                              *[f"{m['bands'][b]['iou']:.3f} / {i['bands'][b]['iou']:.3f}"
                                + ("" if m["bands"][b]["true_voxels"] >= 1000 else " (<1k)") for b in BANDS],
-                             f"{m['overall']['count_ratio']:.2f}", f"{m['ece']:.3f}", f"{res['threshold']:.3f}", *cells])
+                             f"{m['overall']['count_ratio']:.2f}", f"{m['ece']:.3f}", f"{res['threshold']:.3f}",
+                             *cells])
                 if "true_scene" in res:
                     ts = res["true_scene"]
                     summary.append(f"{name} on the simulated drive against the scene's true occupancy: IoU model "

@@ -283,8 +283,9 @@ def _check_type(key: str, annotation: str, value: Any) -> None:
             fixed = [x.strip() for x in inner.split(",")]
             if all(elem(v) for v in value) and ("..." in inner or len(value) == len(fixed)):
                 return
-        if (a == "float" and _is_number(value)) or (a == "int" and isinstance(value, int) and not isinstance(value, bool)) \
-                or (a == "bool" and isinstance(value, bool)) or (a == "str" and isinstance(value, str)):
+        integer = isinstance(value, int) and not isinstance(value, bool)
+        if (a == "float" and _is_number(value)) or (a == "int" and integer) or (a == "bool" and isinstance(value, bool)) \
+                or (a == "str" and isinstance(value, str)):
             return
     raise ConfigError(f"configuration key {key!r} must be {annotation}; got {value!r} ({type(value).__name__})")
 

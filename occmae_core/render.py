@@ -71,16 +71,30 @@ def _figure():
     return plt
 
 
+def _save(plt, fig, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def _metres(ax, extent: tuple[float, float, float, float]) -> None:
-    """Axis labels, the sensor at the origin, a 10 m scale bar."""
+    """Axis labels, the sensor at the origin, a 10 m scale bar (white outlined in black: legible on any colour)."""
+    from matplotlib import patheffects
+
     ax.set_xlabel("x (m, sensor frame)")
     ax.set_ylabel("y (m)")
     ax.plot([0], [0], marker="^", color="black", markersize=9, markeredgecolor="white", zorder=5)
-    ax.annotate("sensor", (0, 0), xytext=(4, -10), textcoords="offset points", fontsize=7)
+    outline = [patheffects.withStroke(linewidth=3, foreground="black")]
+    ax.annotate("sensor", (0, 0), xytext=(4, -10), textcoords="offset points", fontsize=7, color="white",
+                path_effects=outline)
     x0, x1, y0, y1 = extent
     bx, by = x0 + 0.05 * (x1 - x0), y0 + 0.05 * (y1 - y0)
-    ax.plot([bx, bx + 10], [by, by], color="black", linewidth=3)
-    ax.text(bx + 5, by + 0.015 * (y1 - y0), "10 m", ha="center", va="bottom", fontsize=7)
+    ax.plot([bx, bx + 10], [by, by], color="white", linewidth=3,
+            path_effects=[patheffects.withStroke(linewidth=5, foreground="black")])
+    ax.text(bx + 5, by + 0.015 * (y1 - y0), "10 m", ha="center", va="bottom", fontsize=8, color="white",
+            path_effects=outline)
 
 
 def online_png(prob: torch.Tensor, published: torch.Tensor, truth, voxel, path: str | Path, title: str = "",
@@ -123,11 +137,7 @@ def online_png(prob: torch.Tensor, published: torch.Tensor, truth, voxel, path: 
         head += "\n" + "   ".join(f"{m}: IoU {s['iou']:.3f} P {s['precision']:.3f} R {s['recall']:.3f} "
                                    f"count {s['count_ratio']:.2f}" for m, s in scores.items())
     fig.suptitle(head, fontsize=9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def reliability_png(tables: dict[str, list[dict]], path: str | Path, title: str = "") -> Path:
@@ -153,11 +163,7 @@ def reliability_png(tables: dict[str, list[dict]], path: str | Path, title: str 
     hist.set_xlim(0, 1)
     hist.set_xlabel("probability bin (model)")
     hist.set_ylabel("voxels")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def grid_png(cells: np.ndarray, origin_xy: tuple[float, float], resolution: float, path: str | Path,
@@ -184,8 +190,4 @@ def grid_png(cells: np.ndarray, origin_xy: tuple[float, float], resolution: floa
     _metres(ax, extent)
     ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.9)
     ax.set_title(title, fontsize=9)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

@@ -210,12 +210,18 @@ class OccupancyNode(Node):
     def _check_layout(self, msg: PointCloud2) -> None:
         """Raise PointCloudLayoutError unless ``msg``'s sizes are consistent and it has the model's fields."""
         structured_view(msg)
+        self._model_fields(msg)
+
+    def _model_fields(self, msg: PointCloud2) -> list[str]:
+        """The cloud's field names for the model's channels (intensity renamed); PointCloudLayoutError naming a
+        missing one."""
         names = [f.name for f in msg.fields]
         want = [self.intensity_field if c == "intensity" else c for c in self.channels]
         missing = [w for w in want if w not in names]
         if missing:
             raise PointCloudLayoutError(f"cloud has no field {missing[0]!r} (fields: {', '.join(names)}); the model "
                                         f"needs {', '.join(self.channels)} (set intensity_field to rename intensity)")
+        return want
 
     def run_worker(self) -> None:
         """Process clouds until :meth:`stop_worker` or ROS shutdown (call from the main thread)."""
@@ -240,13 +246,7 @@ class OccupancyNode(Node):
                 self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
 
     def _features(self, msg: PointCloud2) -> np.ndarray:
-        names = [f.name for f in msg.fields]
-        want = [self.intensity_field if c == "intensity" else c for c in self.channels]
-        missing = [w for w in want if w not in names]
-        if missing:
-            raise PointCloudLayoutError(f"cloud has no field {missing[0]!r} (fields: {', '.join(names)}); the model "
-                                        f"needs {', '.join(self.channels)} (set intensity_field to rename intensity)")
-        pts = decode(msg, want).points
+        pts = decode(msg, self._model_fields(msg)).points
         if "intensity" in self.channels:
             scale_intensity(pts[:, self.channels.index("intensity")],
                             "auto" if self.intensity_scale is None else self.intensity_scale)

@@ -96,13 +96,14 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
             loss = (F.binary_cross_entropy_with_logits(logits, truth.occupied.float(), reduction="none") * weight
                     ).sum() / weight.sum().clamp(min=1.0)
             if not torch.isfinite(loss):
-                raise FloatingPointError(f"online stage: loss {float(loss)} at epoch {epoch}, frame {origin}")
+                raise FloatingPointError(f"online stage: loss {float(loss.detach())} at epoch {epoch + 1}, "
+                                         f"frame {origin}")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, config.train.grad_clip)
             opt.step()
             sched.step()
-            bar.set_postfix(loss=f"{float(loss):.4f}")
+            bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
             bar.update(1)
     bar.close()
     model.eval()
