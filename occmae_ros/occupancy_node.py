@@ -321,6 +321,7 @@ def _spin(executor) -> None:
 def main(args=None) -> None:
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
     node = None
+    spinner = None
     executor = rclpy.executors.SingleThreadedExecutor()
     try:
         node = OccupancyNode()
@@ -331,9 +332,13 @@ def main(args=None) -> None:
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
         pass
     finally:
-        executor.shutdown()
+        # the executor thread must have left spin() before the node is destroyed under it (else a segfault)
         if node is not None:
             node.stop_worker()
+        executor.shutdown(timeout_sec=2.0)
+        if spinner is not None:
+            spinner.join(timeout=5.0)
+        if node is not None:
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
