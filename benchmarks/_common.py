@@ -29,3 +29,18 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
     line = lambda r: "  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths)))
     return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
+
+
+def kitti_drives():
+    """(name, KittiSequence, its frames) for every KITTI odometry drive under $OCCMAE_REALDATA; exits naming the
+    folder when it is absent."""
+    import sys
+
+    from occmae_core.sources import KittiSequence
+
+    seqs = REALDATA / "kitti_odometry" / "sequences"
+    if not seqs.is_dir():
+        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
+    for drive in sorted(p.name for p in seqs.iterdir()):
+        seq = KittiSequence(seqs / drive)
+        yield drive, seq, [seq.frame(i) for i in range(len(seq))]

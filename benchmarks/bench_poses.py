@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import kitti_drives, table  # noqa: E402
 
-from occmae_core.sources import KittiSequence  # noqa: E402
 from occmae_core.sources.odometry import estimate_poses  # noqa: E402
 
 
@@ -26,13 +25,8 @@ def yaw(m: np.ndarray) -> float:
 
 
 def main() -> None:
-    seqs = REALDATA / "kitti_odometry" / "sequences"
-    if not seqs.is_dir():
-        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
     rows = []
-    for drive in sorted(p.name for p in seqs.iterdir()):
-        seq = KittiSequence(seqs / drive)
-        frames = [seq.frame(i) for i in range(len(seq))]
+    for drive, seq, frames in kitti_drives():
         t0 = time.perf_counter()
         est = estimate_poses(frames)
         secs = time.perf_counter() - t0

@@ -20,17 +20,17 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import kitti_drives, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.sources import KittiSequence  # noqa: E402
 from occmae_core.truth import fused_truth, ray_free_space, voxel_hits  # noqa: E402
 
 MOVING = np.arange(252, 260)
 
 
-def moving_voxels(seq: KittiSequence, frames: list, t: int, window: int, voxel) -> torch.Tensor:
-    """Voxels of frame t's grid holding a point labelled moving in any sweep of the window."""
+def moving_voxels(seq, frames: list, t: int, window: int, voxel) -> torch.Tensor:
+    """Voxels of frame t's grid holding a point labelled moving in any sweep of the window (``seq``: a
+    KittiSequence, for its labels)."""
     inv_t = np.linalg.inv(frames[t].pose)
     grid = torch.zeros(voxel_hits(np.zeros((0, 3), np.float32), voxel).shape, dtype=torch.bool)
     for j in range(max(0, t - window), min(len(frames), t + window + 1)):
@@ -51,13 +51,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     voxel = preset("realtime").voxel
-    seqs = REALDATA / "kitti_odometry" / "sequences"
-    if not seqs.is_dir():
-        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
     rows = []
-    for drive in sorted(p.name for p in seqs.iterdir()):
-        seq = KittiSequence(seqs / drive)
-        frames = [seq.frame(i) for i in range(len(seq))]
+    for drive, seq, frames in kitti_drives():
         t = min(4, len(frames) - 1)
         times = []
         for _ in range(args.repeats):
