@@ -75,10 +75,15 @@ def score_grid(model: "OccupancyMAE", seen: Voxels) -> torch.Tensor:
         return torch.sigmoid(model.decode(*model.encode(seen)))[0]
 
 
+def dilate(grid: torch.Tensor, radius: int = 1) -> torch.Tensor:
+    """[nz, ny, nx] bool dilated by a (2 radius + 1)^3 cube."""
+    k = 2 * radius + 1
+    return F.max_pool3d(grid.float()[None, None], k, stride=1, padding=radius)[0, 0] > 0
+
+
 def dilation_grid(case: CompletionCase) -> torch.Tensor:
     """Non-learned baseline: the visible voxels dilated by one voxel (3 x 3 x 3), as 0/1 scores."""
-    v = case.visible.float()[None, None]
-    return F.max_pool3d(v, 3, stride=1, padding=1)[0, 0]
+    return dilate(case.visible).float()
 
 
 def band_grid(config: VoxelConfig, shape: tuple[int, int, int]) -> torch.Tensor:
@@ -184,9 +189,10 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     return results
 
 
-def best_f1_threshold(scores: list[torch.Tensor], labels: list[torch.Tensor], bins: int = 1000) -> float:
-    """The probability threshold (to 1/``bins``) that maximises F1 over the pooled elements; histograms, so it
-    costs one pass however many voxels there are."""
+def threshold_counts(scores: list[torch.Tensor], labels: list[torch.Tensor], bins: int
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(tp, fp, fn) per threshold k / ``bins`` (score >= threshold is positive) over the pooled flat ``scores``
+    (probabilities) and bool ``labels``; histograms, so one pass however many voxels there are."""
     pos = torch.zeros(bins, dtype=torch.float64)
     neg = torch.zeros(bins, dtype=torch.float64)
     for s, lab in zip(scores, labels):
@@ -195,8 +201,13 @@ def best_f1_threshold(scores: list[torch.Tensor], labels: list[torch.Tensor], bi
         neg += torch.bincount(idx[~lab], minlength=bins).double()
     tp = pos.flip(0).cumsum(0).flip(0)  # predicted positive: score >= bin start
     fp = neg.flip(0).cumsum(0).flip(0)
-    f1 = 2 * tp / (2 * tp + fp + (pos.sum() - tp)).clamp(min=1)
-    return float(torch.argmax(f1)) / bins
+    return tp, fp, pos.sum() - tp
+
+
+def best_f1_threshold(scores: list[torch.Tensor], labels: list[torch.Tensor], bins: int = 1000) -> float:
+    """The probability threshold (to 1/``bins``) that maximises F1 over the pooled elements."""
+    tp, fp, fn = threshold_counts(scores, labels, bins)
+    return float(torch.argmax(2 * tp / (2 * tp + fp + fn).clamp(min=1))) / bins
 
 
 def calibrate_threshold(model: "OccupancyMAE", points: list[torch.Tensor], seed: int = 0) -> float:

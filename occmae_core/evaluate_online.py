@@ -14,17 +14,16 @@ model look calibrated.
 from __future__ import annotations
 
 import logging
-from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
-from occmae_core.evaluate import BANDS, band_grid
+from occmae_core.evaluate import BANDS, band_grid, dilate, threshold_counts
+from occmae_core.sources import frames_by_drive
 from occmae_core.truth import OccupancyTruth, fused_truth, voxel_hits
 
 log = logging.getLogger(__name__)
@@ -44,6 +43,9 @@ class Counts:
         self.tp += int((pred & truth).sum())
         self.fp += int((pred & ~truth).sum())
         self.fn += int((~pred & truth).sum())
+
+    def merge(self, other: "Counts") -> None:
+        self.tp, self.fp, self.fn = self.tp + other.tp, self.fp + other.fp, self.fn + other.fn
 
     def metrics(self) -> dict[str, float]:
         tp, fp, fn = self.tp, self.fp, self.fn
@@ -71,9 +73,7 @@ class Scores:
         occ = truth.occupied
         frame = Counts()
         frame.add(pred[known], occ[known])
-        self.overall.tp += frame.tp
-        self.overall.fp += frame.fp
-        self.overall.fn += frame.fn
+        self.overall.merge(frame)
         for k, (name, _, _) in enumerate(BANDS):
             sel = known & (bands == k)
             self.bands[name].add(pred[sel], occ[sel])
@@ -84,6 +84,15 @@ class Scores:
         self.hits += np.bincount(b, weights=y.astype(float), minlength=ECE_BINS)
         self.n += np.bincount(b, minlength=ECE_BINS)
         return frame.metrics()
+
+    def merge(self, other: "Scores") -> None:
+        """Add ``other``'s counts and calibration histogram to these."""
+        self.overall.merge(other.overall)
+        for k, counts in self.bands.items():
+            counts.merge(other.bands[k])
+        self.prob_sum += other.prob_sum
+        self.hits += other.hits
+        self.n += other.n
 
     def ece(self) -> float:
         """Sum over bins of (share of voxels) x |mean probability - fraction occupied|."""
@@ -102,34 +111,6 @@ class Scores:
                 "ece": self.ece(), "reliability": self.reliability()}
 
 
-def dilate(grid: torch.Tensor, radius: int = 1) -> torch.Tensor:
-    """[nz, ny, nx] bool dilated by a (2 radius + 1)^3 cube."""
-    k = 2 * radius + 1
-    return F.max_pool3d(grid.float()[None, None], k, stride=1, padding=radius)[0, 0] > 0
-
-
-def drives(sources: list[str], topic: str | None, fields: list[str], poses: str) -> dict[str, list]:
-    """Frames with poses, grouped by the source they came from (a drive each), in order."""
-    from occmae_core.sources import iter_frames
-
-    groups: dict[str, list] = defaultdict(list)
-    for f in iter_frames(sources, topic, fields=fields, with_poses=poses == "given"):
-        groups[f.origin.path].append(f)
-    if poses == "estimate":
-        from occmae_core.sources.odometry import estimate_poses
-
-        for path, frames in groups.items():
-            for f, pose in zip(frames, estimate_poses(frames)):
-                f.pose = pose
-    for path, frames in groups.items():
-        missing = [f for f in frames if f.pose is None]
-        if missing:
-            raise ValueError(f"{path}: {len(missing)} of {len(frames)} frames have no pose (the online ground truth "
-                             "needs /tf, Odometry or KITTI poses.txt); give --poses estimate to estimate them with "
-                             "KISS-ICP")
-    return dict(groups)
-
-
 def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = None, window: int = 5,
                     min_sweeps: int = 2, threshold: float | None = None, png_dir: str | None = None,
                     poses: str = "given", progress: bool = True) -> dict[str, Any]:
@@ -139,21 +120,20 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.online import OnlinePredictor
+    from occmae_core.simulate import simulation_of
 
     model, _ = load_model(checkpoint)
     config = model.config
     thr = config.train.node_threshold if threshold is None else threshold
     predictor = OnlinePredictor(model, threshold=thr)
     voxel = config.voxel
-    groups = drives(sources, topic, list(config.features.extra), poses)
+    groups = frames_by_drive(sources, topic, list(config.features.extra), poses)
     nx, ny, nz = voxel.grid_size
     bands = band_grid(voxel, (nz, ny, nx))
     total = {m: Scores() for m in METHODS}
     per_source: dict[str, dict[str, Scores]] = {}
     frames_done = 0
     bar = tqdm(total=sum(len(v) for v in groups.values()), desc="eval --online", unit="frame", disable=not progress)
-    from occmae_core.simulate import simulation_of
-
     exact = {m: Scores() for m in METHODS}  # simulated drives only: against the scene's true occupancy
     for path, frames in groups.items():
         per_source[path] = {m: Scores() for m in METHODS}
@@ -166,10 +146,7 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
             with torch.no_grad():
                 probs = {"model": torch.sigmoid(predictor.occupancy_logits(pts)).cpu(),
                          "input": observed.float(), "dilation": dilate(observed).float()}
-            frame_scores = {}
-            for m in METHODS:
-                frame_scores[m] = total[m].add(probs[m], thr, truth, bands, support)
-                per_source[path][m].add(probs[m], thr, truth, bands, support)
+            frame_scores = {m: per_source[path][m].add(probs[m], thr, truth, bands, support) for m in METHODS}
             if sim is not None:
                 scene = scene_truth(sim, f.origin.index, voxel)
                 for m in METHODS:
@@ -184,6 +161,9 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
             frames_done += 1
             bar.update(1)
     bar.close()
+    for scores in per_source.values():
+        for m in METHODS:
+            total[m].merge(scores[m])
     results: dict[str, Any] = {m: total[m].result() for m in METHODS}
     results["per_source"] = {p: {m: s.result() for m, s in d.items()} for p, d in per_source.items()}
     if any(e.overall.tp + e.overall.fn for e in exact.values()):
@@ -211,15 +191,6 @@ def scene_truth(sim, index: int, voxel) -> OccupancyTruth:
 
 def best_iou_threshold(prob_grids: list[torch.Tensor], truths: list[OccupancyTruth], bins: int = 200) -> float:
     """The probability threshold (to 1/``bins``) with the highest IoU over the known voxels of all frames."""
-    pos = torch.zeros(bins, dtype=torch.float64)
-    neg = torch.zeros(bins, dtype=torch.float64)
-    for p, t in zip(prob_grids, truths):
-        k = t.known
-        idx = (p[k].float().clamp(0, 1 - 1e-7) * bins).long()
-        occ = t.occupied[k]
-        pos += torch.bincount(idx[occ], minlength=bins).double()
-        neg += torch.bincount(idx[~occ], minlength=bins).double()
-    tp = pos.flip(0).cumsum(0).flip(0)
-    fp = neg.flip(0).cumsum(0).flip(0)
-    iou = tp / (tp + fp + (pos.sum() - tp)).clamp(min=1)
-    return float(torch.argmax(iou)) / bins
+    tp, fp, fn = threshold_counts([p[t.known] for p, t in zip(prob_grids, truths)],
+                                  [t.occupied[t.known] for t in truths], bins)
+    return float(torch.argmax(tp / (tp + fp + fn).clamp(min=1))) / bins

@@ -102,10 +102,9 @@ def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, c
         rays = torch.nonzero(n > 0).squeeze(1)
         if len(rays) == 0:
             continue
-        n = n[rays]
-        total = int(n.sum())
-        for lo_i in range(0, len(rays), max(1, len(rays) * chunk_samples // max(total, 1))):
-            r = rays[lo_i:lo_i + max(1, len(rays) * chunk_samples // max(total, 1))]
+        per_chunk = max(1, len(rays) * chunk_samples // max(int(n[rays].sum()), 1))  # rays of ~chunk_samples
+        for lo_i in range(0, len(rays), per_chunk):
+            r = rays[lo_i:lo_i + per_chunk]
             c = crossings[r, a]
             ray = torch.repeat_interleave(r, c)
             first = torch.cumsum(c, 0) - c

@@ -138,13 +138,12 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
 
 def render_grid_png(grid, points, path: str, checkpoint: str | None = None) -> Path:
     """The last ~/occupancy_grid with that frame's input points, in metres (see occmae_core.render.grid_png)."""
-    from occmae_core.checkpoint import load_checkpoint
+    from occmae_core.checkpoint import checkpoint_config, load_checkpoint
     from occmae_core.render import grid_png
     from occmae_ros.occupancy_node import default_checkpoint
 
     ckpt = checkpoint or default_checkpoint()
-    train = load_checkpoint(ckpt)["config"]["train"]
-    thr = train.get("online_threshold") or train["threshold"]
+    thr = checkpoint_config(load_checkpoint(ckpt)).train.node_threshold
     cells = np.array(grid.data, dtype=np.int8).reshape(grid.info.height, grid.info.width)
     stamp = f"{grid.header.stamp.sec}.{grid.header.stamp.nanosec:09d}"
     title = (f"~/occupancy_grid of the last answered frame (stamp {stamp}, frame {grid.header.frame_id!r})\n"

@@ -208,7 +208,7 @@ def test_kiss_icp_estimates_real_poses_within_centimetres(realdata, drive, per_f
 
 
 def test_a_source_without_poses_names_the_fix(sim_bag, tmp_path):
-    from occmae_core.evaluate_online import drives
+    from occmae_core.sources import frames_by_drive as drives
     from occmae_core.pointcloud2 import encode
     from occmae_core.sources import iter_frames
     from occmae_core.sources.writer import BagWriter

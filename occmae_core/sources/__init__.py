@@ -13,7 +13,7 @@ from occmae_core.sources.frame import Frame, FrameOrigin
 from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 
 __all__ = ["Bag", "BagReadError", "Frame", "FrameOrigin", "PointFileError", "SourceError", "TopicInfo",
-           "KittiSequence", "expand_sources", "is_kitti_sequence", "iter_frames", "normalize_intensity",
+           "KittiSequence", "expand_sources", "frames_by_drive", "is_kitti_sequence", "iter_frames", "normalize_intensity",
            "scale_intensity"]
 
 
@@ -79,6 +79,31 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
         else:
             files.append(p)
     yield from iter_point_files(files)
+
+
+def frames_by_drive(paths: Iterable[str | Path], topic: str | None, fields: Sequence[str] | None, poses: str
+                    ) -> dict[str, list[Frame]]:
+    """Every frame with its pose, grouped by the source it came from (one drive each), in order.
+
+    ``poses``: "given" (the source's /tf, Odometry or KITTI poses.txt) or "estimate" (KISS-ICP). Raises
+    ValueError naming the source when frames lack a pose.
+    """
+    groups: dict[str, list[Frame]] = {}
+    for f in iter_frames(paths, topic, fields=fields, with_poses=poses == "given"):
+        groups.setdefault(f.origin.path, []).append(f)
+    if poses == "estimate":
+        from occmae_core.sources.odometry import estimate_poses
+
+        for frames in groups.values():
+            for f, pose in zip(frames, estimate_poses(frames)):
+                f.pose = pose
+    for path, frames in groups.items():
+        missing = [f for f in frames if f.pose is None]
+        if missing:
+            raise ValueError(f"{path}: {len(missing)} of {len(frames)} frames have no pose (the online ground truth "
+                             "needs /tf, Odometry or KITTI poses.txt); give --poses estimate to estimate them with "
+                             "KISS-ICP")
+    return groups
 
 
 def normalize_intensity(frame: Frame, scale: float | str = "auto") -> float:

@@ -140,14 +140,13 @@ class PoseBuffer:
         """Every frame named by a transform."""
         return set(self._edges) | {p for e in self._edges.values() for p in e.parents}
 
-    def root(self, frame: str, stamp: int | None = None) -> str:
-        """The top of ``frame``'s tree (at ``stamp``; default: by each frame's latest parent)."""
+    def root(self, frame: str) -> str:
+        """The top of ``frame``'s tree, by each frame's latest parent."""
         frame = frame.lstrip("/")
         seen = set()
         while frame in self._edges and frame not in seen:
             seen.add(frame)
-            edge = self._edges[frame]
-            frame = edge.parents[-1] if stamp is None else edge.at(stamp, 1 << 62)[0]
+            frame = self._edges[frame].parents[-1]
         return frame
 
     def lookup(self, frame: str, stamp: int) -> np.ndarray:

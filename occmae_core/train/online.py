@@ -28,8 +28,9 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
-from occmae_core.evaluate_online import best_iou_threshold, drives
+from occmae_core.evaluate_online import best_iou_threshold
 from occmae_core.features import point_features
+from occmae_core.sources import frames_by_drive
 from occmae_core.truth import fused_truth, voxel_hits
 
 log = logging.getLogger(__name__)
@@ -55,7 +56,7 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     voxel = config.voxel
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    groups = drives(sources, topic, list(config.features.extra), poses)
+    groups = frames_by_drive(sources, topic, list(config.features.extra), poses)
     samples = []
     t0 = time.perf_counter()
     for path, frames in tqdm(groups.items(), desc="ground truth", unit="drive", disable=not progress):
