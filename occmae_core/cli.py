@@ -21,7 +21,12 @@ def _info(args: argparse.Namespace) -> int:
 
     reports = info.info(args.paths, args.topic)
     print(json.dumps(info.to_json(reports), indent=2) if args.json else info.format_text(reports))
-    return 0
+    damaged = [r for r in reports if r.damaged]
+    for r in damaged:  # one line per damaged file on stderr, for scripts; the report above has the details
+        of = f" of {r.declared} declared" if r.declared is not None else ""
+        print(f"occmae info: damaged: {r.path}: {'; '.join(r.problems)}; {r.readable}{of} PointCloud2 messages "
+              "readable", file=sys.stderr)
+    return 1 if damaged else 0
 
 
 def _simulate(args: argparse.Namespace) -> int:
@@ -46,7 +51,8 @@ def _pretrain(args: argparse.Namespace) -> int:
     opts = PretrainOptions(sources=args.sources, out_dir=Path(args.out), topic=args.topic, epochs=args.epochs,
                            batch_size=args.batch_size, accumulate=args.accumulate, workers=args.workers,
                            shuffle_buffer=args.shuffle_buffer, seed=args.seed, checkpoint_every=args.checkpoint_every,
-                           resume=args.resume, device=args.device, augment=not args.no_augment)
+                           resume=args.resume, device=args.device, augment=not args.no_augment,
+                           skip_bad=args.skip_bad)
     path = pretrain(config, opts)
     print(f"checkpoint: {path}")
     return 0
@@ -56,7 +62,7 @@ def _eval_online(args: argparse.Namespace) -> int:
     from occmae_core.evaluate_online import METHODS, evaluate_online
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
-                          args.png, args.poses)
+                          args.png, args.poses, skip_bad=args.skip_bad)
     print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, ground truth from +-{args.window} sweeps "
           f"(other sweeps need {args.min_sweeps} to agree); known voxels only")
     for name in METHODS:
@@ -74,7 +80,7 @@ def _eval_online(args: argparse.Namespace) -> int:
         out["per_source"] = res["per_source"]
         if "true_scene" in res:
             out["true_scene"] = res["true_scene"]
-        out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"])
+        out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"], damaged=res["damaged"])
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
                                                 res["preset"]))
     return 0
@@ -86,7 +92,8 @@ def _eval(args: argparse.Namespace) -> int:
     if args.online:
         return _eval_online(args)
 
-    res = evaluate_checkpoint(args.checkpoint, args.sources, args.topic, args.seed, args.png, args.threshold)
+    res = evaluate_checkpoint(args.checkpoint, args.sources, args.topic, args.seed, args.png, args.threshold,
+                              args.skip_bad)
     rows = []
     for name in ("model", "untrained", "dilation"):
         for band, m in [("overall", res[name]["overall"])] + list(res[name]["bands"].items()):
@@ -100,7 +107,7 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"{len(res['frames'])} frames, threshold {res['threshold']:.3f}")
     print("\n".join(rows))
     if args.json:
-        out = {k: res[k] for k in ("model", "untrained", "dilation", "true_occupancy") if k in res}
+        out = {k: res[k] for k in ("model", "untrained", "dilation", "true_occupancy", "damaged") if k in res}
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, len(res["frames"]), res["threshold"],
                                                 res["preset"]))
     return 0
@@ -123,7 +130,7 @@ def _train_online(args: argparse.Namespace) -> int:
     from occmae_core.train.online import train_online
 
     path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window, args.min_sweeps,
-                        args.dropout, args.seed, args.topic, args.poses)
+                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad)
     print(f"checkpoint: {path}")
     return 0
 
@@ -209,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "frames, the last good weights saved) or skip that step (default: the config's train.on_nan, stop)")
     q.add_argument("--out", required=True, help="run folder (created; --resume continues the run in it)")
     q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")
+    q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
+                   "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
+                   "damaged bag stops the command before any work, naming the file and what is readable)")
     q.set_defaults(func=_pretrain)
 
     q = sub.add_parser("train-online", help="train a pretrained checkpoint's decoder for what the node publishes",
@@ -230,6 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="seed of order and dropout")
     q.add_argument("--poses", choices=("given", "estimate"), default="given", help="the drives' own poses, or "
                    "KISS-ICP estimates")
+    q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
+                   "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
+                   "damaged bag stops the command before any work, naming the file and what is readable)")
     q.set_defaults(func=_train_online)
 
     q = sub.add_parser("eval", help="masked occupancy completion against the untrained model and dilation",
@@ -260,6 +273,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "hit a voxel for it to count as occupied (moving objects smear)")
     q.add_argument("--poses", choices=("given", "estimate"), default="given", help="with --online: the drive's "
                    "own poses (/tf, Odometry, KITTI poses.txt), or estimate them with KISS-ICP")
+    q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
+                   "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
+                   "damaged bag stops the command before any work, naming the file and what is readable)")
     q.set_defaults(func=_eval)
 
     q = sub.add_parser("export", help="the encoder as an OpenPCDet --pretrained_model file",

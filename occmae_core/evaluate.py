@@ -146,19 +146,24 @@ def true_cases(frames: list, cases: list[CompletionCase], voxel: VoxelConfig) ->
 
 
 def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None = None, seed: int = 0,
-                        png_dir: str | None = None, threshold: float | None = None) -> dict[str, Any]:
+                        png_dir: str | None = None, threshold: float | None = None,
+                        skip_bad: bool = False) -> dict[str, Any]:
     """``occmae eval``: the checkpoint, the same model untrained, and the dilation baseline, scored on the same
-    masked frames. Returns ``{"model", "untrained", "dilation"}`` metric blocks plus ``frames``; for simulated
-    bags also ``true_occupancy``: the same three scored against what the scene really holds."""
+    masked frames. Returns ``{"model", "untrained", "dilation"}`` metric blocks plus ``frames`` and ``damaged``
+    (what ``skip_bad`` used or skipped); for simulated bags also ``true_occupancy``: the same three scored against
+    what the scene really holds. A damaged bag stops it before any scoring unless ``skip_bad``."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.model.occmae import OccupancyMAE
-    from occmae_core.sources import iter_frames
+    from occmae_core.sources import expand_sources, iter_frames
+    from occmae_core.sources.salvage import usable_sources
 
     model, _ = load_model(checkpoint)
     config = model.config
     thr = config.train.threshold if threshold is None else threshold
-    frames = list(iter_frames(sources, topic, fields=list(config.features.extra)))
+    usable = usable_sources(expand_sources(sources), topic, skip_bad)
+    usable.announce()
+    frames = list(iter_frames(usable.paths, topic, fields=list(config.features.extra), salvage=usable.salvage))
     if not frames:
         raise ValueError(f"no frames in {sources}")
     points = [torch.from_numpy(point_features(f, config.features)) for f in frames]
@@ -166,7 +171,8 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     torch.manual_seed(seed)
     untrained = OccupancyMAE(config).eval()
     cases = masked_cases(model, points, origins, seed)
-    results: dict[str, Any] = {"frames": origins, "threshold": thr, "preset": config.name}
+    results: dict[str, Any] = {"frames": origins, "threshold": thr, "preset": config.name,
+                               "damaged": usable.report()}
     scores_by = {}
     truth = true_cases(frames, [c for c, _ in cases], config.voxel)
     if truth is not None:

@@ -23,7 +23,8 @@ import torch
 from tqdm import tqdm
 
 from occmae_core.evaluate import BANDS, band_grid, dilate, threshold_counts
-from occmae_core.sources import frames_by_drive
+from occmae_core.sources import expand_sources, frames_by_drive
+from occmae_core.sources.salvage import usable_sources
 from occmae_core.truth import OccupancyTruth, fused_truth, voxel_hits
 
 log = logging.getLogger(__name__)
@@ -113,10 +114,11 @@ class Scores:
 
 def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = None, window: int = 5,
                     min_sweeps: int = 2, threshold: float | None = None, png_dir: str | None = None,
-                    poses: str = "given", progress: bool = True) -> dict[str, Any]:
+                    poses: str = "given", progress: bool = True, skip_bad: bool = False) -> dict[str, Any]:
     """``occmae eval --online``. Returns ``{"model" | "input" | "dilation": {"overall", "bands", "ece",
-    "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "window", "min_sweeps"}``, and
-    for simulated drives ``"true_scene"``: the same methods against the scene's true occupancy."""
+    "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "window", "min_sweeps",
+    "damaged"}``, and for simulated drives ``"true_scene"``: the same methods against the scene's true occupancy.
+    A damaged bag stops it before any scoring unless ``skip_bad`` (then its readable frames are scored)."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.online import OnlinePredictor
@@ -127,7 +129,9 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     thr = config.train.node_threshold if threshold is None else threshold
     predictor = OnlinePredictor(model, threshold=thr)
     voxel = config.voxel
-    groups = frames_by_drive(sources, topic, list(config.features.extra), poses)
+    usable = usable_sources(expand_sources(sources), topic, skip_bad)
+    usable.announce()
+    groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
     nx, ny, nz = voxel.grid_size
     bands = band_grid(voxel, (nz, ny, nx))
     total = {m: Scores() for m in METHODS}
@@ -169,7 +173,7 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     if any(e.overall.tp + e.overall.fn for e in exact.values()):
         results["true_scene"] = {m: exact[m].result() for m in METHODS}
     results.update(ece=results["model"]["ece"], frames=frames_done, threshold=thr, window=window,
-                   min_sweeps=min_sweeps, preset=config.name)
+                   min_sweeps=min_sweeps, preset=config.name, damaged=usable.report())
     if png_dir is not None:
         from occmae_core.render import reliability_png
 

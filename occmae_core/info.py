@@ -15,6 +15,7 @@ from occmae_core.pointcloud2 import DATATYPE_NAMES, PointField, decode
 from occmae_core.sources import expand_sources
 from occmae_core.sources.bags import Bag, is_bag, stamp_ns
 from occmae_core.sources.files import read_point_file
+from occmae_core.sources.salvage import check_bag
 
 
 @dataclass
@@ -41,8 +42,19 @@ class TopicReport:
 
 @dataclass
 class SourceReport:
+    """One source; for a damaged bag, ``problems`` says what is wrong, ``readable`` how many of its PointCloud2
+    messages can still be read, and the topics and statistics are those of the readable part."""
+
     path: str
     topics: list[TopicReport] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    readable: int | None = None
+    declared: int | None = None
+
+    @property
+    def damaged(self) -> bool:
+        return bool(self.problems)
 
 
 class _CloudStats:
@@ -88,8 +100,11 @@ def _field_dicts(fields: Iterable[Any]) -> list[dict[str, Any]]:
 
 def bag_report(path: Path, topic: str | None = None) -> SourceReport:
     """Report for one bag; only ``topic`` gets cloud statistics when given, otherwise every PointCloud2 topic."""
-    rep = SourceReport(str(path))
-    with Bag(path) as bag:
+    health = check_bag(path, topic)
+    rep = SourceReport(str(path), problems=health.problems, notes=health.notes)
+    if not health.ok:
+        rep.readable, rep.declared = health.readable, health.declared
+    with Bag(path, salvage=not health.ok) as bag:
         topics = bag.topics()
         if topic is not None:
             bag.pointcloud_topic(topic)  # raises with the list of topics when it is not there
@@ -146,9 +161,18 @@ def info(paths: Iterable[str | Path], topic: str | None = None) -> list[SourceRe
 
 
 def to_json(reports: list[SourceReport]) -> dict[str, Any]:
-    """``{"sources": [{"path", "topics": [{"topic", "type", "count", "fields", "point_step", ...}]}]}``."""
-    return {"sources": [{"path": r.path, "topics": [{k: v for k, v in asdict(t).items() if v is not None}
-                                                   for t in r.topics]} for r in reports]}
+    """``{"sources": [{"path", "topics": [{"topic", "type", "count", "fields", "point_step", ...}]}]}``; a damaged
+    bag adds ``"problems"``, ``"readable_messages"`` and ``"declared_messages"``, a bag with notes ``"notes"``."""
+    out = []
+    for r in reports:
+        src: dict[str, Any] = {"path": r.path, "topics": [{k: v for k, v in asdict(t).items() if v is not None}
+                                                          for t in r.topics]}
+        if r.damaged:
+            src.update(problems=r.problems, readable_messages=r.readable, declared_messages=r.declared)
+        if r.notes:
+            src["notes"] = r.notes
+        out.append(src)
+    return {"sources": out}
 
 
 def format_text(reports: list[SourceReport]) -> str:
@@ -156,6 +180,13 @@ def format_text(reports: list[SourceReport]) -> str:
     lines: list[str] = []
     for src in reports:
         lines.append(f"{src.path}")
+        for problem in src.problems:
+            lines.append(f"  DAMAGED: {problem}")
+        for note in src.notes:
+            lines.append(f"  note: {note}")
+        if src.damaged:
+            of = f" of {src.declared} declared" if src.declared is not None else ""
+            lines.append(f"  {src.readable}{of} PointCloud2 messages are readable; the figures below are theirs")
         for t in src.topics:
             lines.append(f"  {t.topic or '(files)':40s} {t.type:36s} {t.count:8d}")
             if t.fields is None:

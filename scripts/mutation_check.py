@@ -165,6 +165,28 @@ MUTATIONS = [
       ("tests/test_train.py::test_yaml_configs_load_safely_and_name_unknown_keys_and_wrong_types",)),
     M("non-finite loss not checked", "occmae_core/train/loop.py", "if not torch.isfinite(res.loss):", "if False:",
       ("tests/test_train.py::test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped",)),
+    # --- damaged bags
+    M("salvage: a bad chunk ends the read instead of being skipped", "occmae_core/sources/salvage.py",
+      "f\"{exc}); skipped\")\n        pos = end", "f\"{exc}); skipped\")\n            return\n        pos = end",
+      ("tests/test_damaged_bags.py::test_a_chunk_that_fails_its_crc_costs_only_its_own_message",)),
+    M("salvage: chunk CRCs not checked", "occmae_core/sources/salvage.py",
+      "breakup_chunk(Chunk.read(stream), validate_crc=True)", "breakup_chunk(Chunk.read(stream), validate_crc=False)",
+      ("tests/test_damaged_bags.py::test_a_chunk_that_fails_its_crc_costs_only_its_own_message",)),
+    M("salvage: a record running past the end is read anyway", "occmae_core/sources/salvage.py",
+      "        if end > size:\n", "        if end > size + 1_000_000_000:\n",
+      ("tests/test_damaged_bags.py::test_an_mcap_cut_anywhere_gives_every_cloud_whose_chunk_is_whole",)),
+    M("salvage: sqlite probe stops at the first missing id", "occmae_core/sources/salvage.py",
+      "_ID_GAP = 256", "_ID_GAP = 1",
+      ("tests/test_damaged_bags.py::test_a_cut_sqlite_bag_gives_the_rows_on_whole_pages",)),
+    M("salvage: the last probed sqlite row lost", "occmae_core/sources/salvage.py",
+      "rows = _probe_rows(con)", "rows = _probe_rows(con)[:-2]",
+      ("tests/test_damaged_bags.py::test_a_cut_sqlite_bag_gives_the_rows_on_whole_pages",)),
+    M("--skip-bad ignored: damaged bags pass unchecked", "occmae_core/sources/salvage.py",
+      "    if damaged and not skip_bad:\n", "    if damaged and False:\n",
+      ("tests/test_damaged_bags.py::test_runs_stop_before_any_work_on_damage_and_skip_bad_uses_what_is_readable",)),
+    M("message compression not recognised without metadata", "occmae_core/sources/bags.py",
+      "if bytes(data[:4]) != ZSTD_MAGIC:", "if True:",
+      ("tests/test_damaged_bags.py::test_a_compressed_bag_reads_without_its_metadata",)),
 ]
 
 

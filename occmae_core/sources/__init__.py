@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import glob
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Collection, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -50,7 +50,7 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
 
 
 def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields: Sequence[str] | None = None,
-                drop_zeros: bool = False, with_poses: bool = False) -> Iterator[Frame]:
+                drop_zeros: bool = False, with_poses: bool = False, salvage: Collection[str] = ()) -> Iterator[Frame]:
     """Frames from every source in order. Consecutive point files form one sequence (indexed 0, 1, ...).
 
     Args:
@@ -59,6 +59,8 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
         drop_zeros: drop exact (0, 0, 0) points.
         with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages (KITTI
             sequence folders always carry their poses).
+        salvage: bags (as ``str`` of their paths) to read through the salvaging readers: the readable part of
+            damaged bags (:func:`~occmae_core.sources.salvage.usable_sources` says which).
     """
     files: list[Path] = []
     for p in expand_sources(paths):
@@ -69,7 +71,7 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
         elif is_bag(p):
             yield from iter_point_files(files)
             files = []
-            with Bag(p) as bag:
+            with Bag(p, salvage=str(p) in salvage) as bag:
                 poses = None
                 if with_poses:
                     from occmae_core.sources.poses import read_poses
@@ -81,15 +83,15 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
     yield from iter_point_files(files)
 
 
-def frames_by_drive(paths: Iterable[str | Path], topic: str | None, fields: Sequence[str] | None, poses: str
-                    ) -> dict[str, list[Frame]]:
+def frames_by_drive(paths: Iterable[str | Path], topic: str | None, fields: Sequence[str] | None, poses: str,
+                    salvage: Collection[str] = ()) -> dict[str, list[Frame]]:
     """Every frame with its pose, grouped by the source it came from (one drive each), in order.
 
     ``poses``: "given" (the source's /tf, Odometry or KITTI poses.txt) or "estimate" (KISS-ICP). Raises
-    ValueError naming the source when frames lack a pose.
+    ValueError naming the source when frames lack a pose. ``salvage`` as in :func:`iter_frames`.
     """
     groups: dict[str, list[Frame]] = {}
-    for f in iter_frames(paths, topic, fields=fields, with_poses=poses == "given"):
+    for f in iter_frames(paths, topic, fields=fields, with_poses=poses == "given", salvage=salvage):
         groups.setdefault(f.origin.path, []).append(f)
     if poses == "estimate":
         from occmae_core.sources.odometry import estimate_poses

@@ -16,6 +16,7 @@ from typing import Any, Callable, Iterator, Protocol, Sequence
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
 from occmae_core.sources.frame import Frame, FrameOrigin
 from occmae_core.sources.mcap_index import IndexedMcap
+from occmae_core.sources.salvage import ZSTD_MAGIC, SalvagedFile
 from occmae_core.sources.wire import WireFormatError, parse_cdr_pointcloud2, parse_ros1_pointcloud2
 
 log = logging.getLogger(__name__)
@@ -94,10 +95,10 @@ class _RosbagsBackend:
                 if raw:
                     yield conn.topic, int(log_time), data
                 elif conn.msgtype in POINTCLOUD2_TYPES:
-                    yield conn.topic, int(log_time), cloud_parser(data)
+                    yield conn.topic, int(log_time), cloud_parser(decompressed(data))
                 else:
                     try:
-                        msg = self._reader.deserialize(data, conn.msgtype)
+                        msg = self._reader.deserialize(decompressed(data), conn.msgtype)
                     except Exception as exc:  # rosbags: KeyError for unknown types, its own errors for bad CDR
                         raise BagReadError(f"{self.path}: cannot deserialize {conn.msgtype} on {conn.topic} "
                                            f"({type(exc).__name__}: {exc}); the bag carries no usable "
@@ -110,6 +111,67 @@ class _RosbagsBackend:
 
     def close(self) -> None:
         self._reader.close()
+
+
+def decompressed(data: Any) -> Any:
+    """``data`` itself, or its decompression where it starts with the zstd magic number (rosbag2's per-message
+    compression read without the metadata.yaml that says so; no CDR or ROS 1 message starts with those bytes)."""
+    if bytes(data[:4]) != ZSTD_MAGIC:
+        return data
+    import zstandard
+
+    return zstandard.ZstdDecompressor().decompressobj().decompress(bytes(data))
+
+
+class MessageDecoder:
+    """Payloads of one storage file to messages: PointCloud2 parsed zero-copy (ROS 1 or CDR by the file's profile),
+    other types by mcap_ros1 / mcap_ros2 from the channel's schema, or by rosbags' Jazzy store where the file has no
+    schemas (SQLite). A payload that starts with the zstd magic number is decompressed first: rosbag2's
+    per-message compression, where the metadata.yaml that says so is missing.
+
+    Args:
+        path: the file, for messages.
+        profile: the MCAP profile ("ros1" or else ROS 2).
+    """
+
+    def __init__(self, path: Path, profile: str):
+        self.path = path
+        self._ros1 = profile == "ros1"
+        self._cloud_parser = parse_ros1_pointcloud2 if self._ros1 else parse_cdr_pointcloud2
+        self._decoders: dict[int, Callable[[bytes], Any]] = {}
+        self._factory: Any = None
+
+    def __call__(self, channel_id: int, topic: str, msgtype: str, schema: Any, data: Any,
+                 encoding: str | None = None) -> Any:
+        data = decompressed(data)
+        if _ros2_type_name(msgtype) in POINTCLOUD2_TYPES:
+            return self._cloud_parser(data)
+        if channel_id not in self._decoders:
+            self._decoders[channel_id] = self._decoder(topic, msgtype, schema, encoding)
+        return self._decoders[channel_id](bytes(data))
+
+    def _decoder(self, topic: str, msgtype: str, schema: Any, encoding: str | None) -> Callable[[bytes], Any]:
+        if schema is None:
+            from rosbags.typesys import Stores, get_typestore
+
+            store = get_typestore(Stores.ROS2_JAZZY)
+            name = _ros2_type_name(msgtype)
+            if name not in store.types:
+                raise BagReadError(f"{self.path}: cannot deserialize {name} on {topic}: the file carries no "
+                                   "definition for it")
+            return lambda raw: store.deserialize_cdr(raw, name)
+        if self._factory is None:
+            if self._ros1:
+                from mcap_ros1.decoder import DecoderFactory
+            else:
+                from mcap_ros2.decoder import DecoderFactory
+            self._factory = DecoderFactory()
+        encoding = encoding or ("ros1" if self._ros1 else "cdr")
+        decoder = self._factory.decoder_for(encoding, schema)
+        if decoder is None:
+            raise BagReadError(f"{self.path}: topic {topic} has message encoding {encoding!r}; readable encodings "
+                               "are cdr and ros1")
+        return decoder
 
 
 class _McapBackend:
@@ -132,13 +194,7 @@ class _McapBackend:
         except Exception as exc:  # the mcap library raises its own types for bad magic, records and truncation
             self._file.close()
             raise BagReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from exc
-        if profile == "ros1":
-            from mcap_ros1.decoder import DecoderFactory
-            self._cloud_parser = parse_ros1_pointcloud2
-        else:
-            from mcap_ros2.decoder import DecoderFactory
-            self._cloud_parser = parse_cdr_pointcloud2
-        self._factory = DecoderFactory()
+        self._decode = MessageDecoder(path, profile)
         if self._summary is None:
             self._file.close()
             raise BagReadError(f"{path}: MCAP file has no summary section (unfinished recording?)")
@@ -173,22 +229,15 @@ class _McapBackend:
             yield channel, message.log_time, message.data
 
     def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
-        decoders: dict[int, Any] = {}
+        schemas = self._summary.schemas
         try:
             for channel, log_time, data in self._raw_messages(topics):
                 if raw:
                     yield channel.topic, int(log_time), data
                     continue
-                if self._msgtype(channel.schema_id) in POINTCLOUD2_TYPES:
-                    yield channel.topic, int(log_time), self._cloud_parser(data)
-                    continue
-                if channel.id not in decoders:
-                    schema = self._summary.schemas.get(channel.schema_id)
-                    decoders[channel.id] = self._factory.decoder_for(channel.message_encoding, schema)
-                    if decoders[channel.id] is None:
-                        raise BagReadError(f"{self.path}: topic {channel.topic} has message encoding "
-                                           f"{channel.message_encoding!r}; readable encodings are cdr and ros1")
-                yield channel.topic, int(log_time), decoders[channel.id](bytes(data))
+                schema = schemas.get(channel.schema_id)
+                yield channel.topic, int(log_time), self._decode(channel.id, channel.topic, schema.name if schema
+                                                                 else "", schema, data, channel.message_encoding)
         except (WireFormatError, BagReadError):
             raise
         except Exception as exc:  # truncated chunks and bad records surface as assorted mcap exceptions
@@ -233,9 +282,15 @@ def _ros2_type_name(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
+def is_storage_file(path: Path) -> bool:
+    """True for a rosbag2 storage file: .mcap or .db3, or either one zstd-compressed (rosbag2's file mode)."""
+    return path.suffix in STORAGE_SUFFIXES or (path.suffix == ".zstd" and Path(path.stem).suffix in STORAGE_SUFFIXES)
+
+
 def is_bag(path: Path) -> bool:
-    """True for a rosbag2 folder, an .mcap, .db3 or ROS 1 .bag file."""
-    return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix in (".mcap", ".db3", ".bag")
+    """True for a rosbag2 folder, a storage file (:func:`is_storage_file`) or a ROS 1 .bag file."""
+    return (path.is_dir() and (path / "metadata.yaml").exists()) or path.suffix == ".bag" or \
+        (not path.is_dir() and is_storage_file(path))
 
 
 def _metadata(folder: Path) -> dict:
@@ -256,20 +311,26 @@ def _storage_files(folder: Path, meta: dict | None = None) -> list[Path]:
     .db3 file in the folder (bag_2 before bag_10)."""
     meta = _metadata(folder) if meta is None else meta
     listed = [folder / f for f in meta.get("relative_file_paths") or []]
-    listed = [p for p in listed if p.suffix in STORAGE_SUFFIXES and p.exists()]
+    listed = [p for p in listed if is_storage_file(p) and p.exists()]
     if listed:
         return listed
 
     def key(p: Path) -> tuple:
-        stem, _, num = p.stem.rpartition("_")
-        return (stem, int(num)) if num.isdigit() else (p.stem, -1)
-    return sorted((p for p in folder.iterdir() if p.suffix in STORAGE_SUFFIXES), key=key)
+        stem, _, num = p.name.split(".")[0].rpartition("_")
+        return (stem, int(num)) if num.isdigit() else (p.name, -1)
+    return sorted((p for p in folder.iterdir() if is_storage_file(p)), key=key)
 
 
 def _open_file(path: Path) -> _Backend:
     """A backend for one bag file (not a folder)."""
     if path.suffix == ".mcap":
         return _McapBackend(path)
+    if path.suffix == ".zstd":  # a file-compressed storage file read without its metadata.yaml
+        backend = SalvagedFile(path)
+        if backend.problems:
+            backend.close()
+            raise BagReadError(f"{path}: {'; '.join(backend.problems)}")
+        return backend
     try:
         return _RosbagsBackend([path])
     except Exception as exc:
@@ -280,22 +341,54 @@ class Bag:
     """One bag (folder or file) opened for reading.
 
     Args:
-        path: a rosbag2 folder, or an .mcap, .db3 or ROS 1 .bag file.
+        path: a rosbag2 folder, or an .mcap, .db3 (either may be .zstd-compressed) or ROS 1 .bag file.
+        salvage: read it through the salvaging readers (:mod:`occmae_core.sources.salvage`): what is still whole
+            of a damaged bag, with ``problems`` saying what is not; the counts are those of the readable messages.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, salvage: bool = False):
         self.path = Path(path)
         if not self.path.exists():
             raise BagReadError(f"{self.path}: no such file or folder")
         self._fallback_files: list[Path] = []
-        if self.path.is_dir():
+        #: what the salvaging readers found damaged (always empty without ``salvage``)
+        self.problems: list[str] = []
+        #: what they found wrong that loses no message (an unreadable metadata.yaml beside whole storage files)
+        self.notes: list[str] = []
+        if salvage:
+            self._backend = self._open_salvaged()
+        elif self.path.is_dir():
             self._backend = self._open_folder()
         else:
             self._backend = _open_file(self.path)
         self._topics = self._backend.topics()
 
+    def _open_salvaged(self) -> _Backend:
+        if not self.path.is_dir():
+            if self.path.suffix == ".bag":  # ROS 1 bags have no salvaging reader: whole or refused
+                return _open_file(self.path)
+            backend = SalvagedFile(self.path)
+            self.problems = backend.problems
+            return backend
+        meta: dict = {}
+        try:
+            meta = _metadata(self.path)
+        except BagReadError as exc:
+            self.notes.append(str(exc).replace(f"{self.path}/", "") + "; its storage files are read directly")
+        missing = [f for f in meta.get("relative_file_paths") or [] if not (self.path / f).exists()]
+        self.problems.extend(f"metadata.yaml lists {f}, which is missing" for f in missing)
+        files = _storage_files(self.path, meta)
+        if not files:
+            self.problems.append("the folder holds no .mcap or .db3 storage file")
+        backends = [SalvagedFile(f) for f in files]
+        self.problems.extend(f"{b.path.name}: {p}" for b in backends for p in b.problems)
+        return _MultiFileBackend(files, backends)
+
     def _open_folder(self) -> _Backend:
-        files = _storage_files(self.path)
+        try:
+            files = _storage_files(self.path)
+        except BagReadError:  # an unreadable metadata.yaml: the storage files may still be whole
+            files = _storage_files(self.path, {})
         try:
             return _FolderBackend(self.path)
         except Exception as exc:
@@ -412,9 +505,9 @@ def _next_or_error(source: Iterator[tuple[str, int, Any]], path: Path) -> tuple[
 class _MultiFileBackend:
     """Storage files of one folder read one after another, each with the backend that opens it."""
 
-    def __init__(self, files: list[Path]):
+    def __init__(self, files: list[Path], backends: list[_Backend] | None = None):
         self._files = files
-        self._backends = [_open_file(f) for f in files]
+        self._backends = backends if backends is not None else [_open_file(f) for f in files]
 
     def topics(self) -> list[TopicInfo]:
         merged: dict[str, TopicInfo] = {}

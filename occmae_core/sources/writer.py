@@ -15,10 +15,11 @@ class BagWriter:
     Args:
         path: the bag folder to create (it must not exist).
         storage: ``"mcap"`` or ``"sqlite3"``.
+        compression: None, or rosbag2's zstd compression per ``"file"`` or per ``"message"``.
     """
 
-    def __init__(self, path: str | Path, storage: str = "mcap"):
-        from rosbags.rosbag2 import StoragePlugin, Writer
+    def __init__(self, path: str | Path, storage: str = "mcap", compression: str | None = None):
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
         from rosbags.typesys import Stores, get_typestore
 
         self.path = Path(path)
@@ -27,6 +28,9 @@ class BagWriter:
         plugin = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}[storage]
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
         self._writer = Writer(self.path, version=9, storage_plugin=plugin)
+        if compression is not None:
+            mode = {"file": CompressionMode.FILE, "message": CompressionMode.MESSAGE}[compression]
+            self._writer.set_compression(mode, CompressionFormat.ZSTD)
         self._writer.open()
         self._conns: dict[str, object] = {}
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Collection, Iterator
 
 import numpy as np
 import torch
@@ -36,15 +36,15 @@ class Sample:
     target: torch.Tensor | None = None
 
 
-def count_frames(paths: list[Path], topic: str | None) -> list[int]:
-    """Frames in each source (bags: the declared count of the cloud topic; KITTI sequences: their scans;
-    files: 1)."""
+def count_frames(paths: list[Path], topic: str | None, salvage: Collection[str] = ()) -> list[int]:
+    """Frames in each source (bags: the declared count of the cloud topic, or the readable count of a bag in
+    ``salvage``; KITTI sequences: their scans; files: 1)."""
     counts = []
     for p in paths:
         if is_kitti_sequence(p):
             counts.append(len(KittiSequence(p)))
         elif is_bag(p):
-            with Bag(p) as bag:
+            with Bag(p, salvage=str(p) in salvage) as bag:
                 counts.append(bag.pointcloud_topic(topic).count)
         else:
             counts.append(1)
@@ -102,17 +102,19 @@ class FrameStream(IterableDataset):
         seed, epoch: the order and the augmentation follow from (seed, epoch, shard).
         skip: samples to drop at the start (resuming mid-epoch).
         limit: stop after this many samples (whole batches per shard).
+        salvage: damaged bags to read through the salvaging readers (their readable frames).
     """
 
     def __init__(self, sources: list[str | Path], config: OccMAEConfig, topic: str | None = None, shard: int = 0,
                  num_shards: int = 1, shuffle_buffer: int = 16, seed: int = 0, epoch: int = 0,
-                 augment: bool = True, skip: int = 0, limit: int | None = None):
+                 augment: bool = True, skip: int = 0, limit: int | None = None, salvage: Collection[str] = ()):
         super().__init__()
         self.paths = expand_sources(sources)
         self.config, self.topic = config, topic
         self.shard, self.num_shards = shard, num_shards
         self.shuffle_buffer, self.seed, self.epoch = max(1, shuffle_buffer), seed, epoch
         self.augment, self.skip, self.limit = augment, skip, limit
+        self.salvage = frozenset(salvage)
 
     def _frames(self, shard: int, num_shards: int) -> Iterator[Sample]:
         """This shard's frames in source order, decoded (frames of other shards are skipped undecoded)."""
@@ -148,7 +150,7 @@ class FrameStream(IterableDataset):
             seq = KittiSequence(path)
             yield from samples(seq.frames(select=needed))
             return len(seq)
-        with Bag(path) as bag:
+        with Bag(path, salvage=str(path) in self.salvage) as bag:
             n = bag.pointcloud_topic(self.topic).count
             frames = bag.frames(self.topic, fields=list(self.config.features.extra), select=needed,
                                 poses=_poses_for_targets(bag, k))

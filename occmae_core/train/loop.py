@@ -27,6 +27,7 @@ from occmae_core.config import OccMAEConfig
 from occmae_core.evaluate import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
 from occmae_core.sources import expand_sources
+from occmae_core.sources.salvage import usable_sources
 from occmae_core.train.dataset import FrameStream, collate, count_frames, frames_left_out, steps_per_epoch
 
 log = logging.getLogger(__name__)
@@ -50,6 +51,7 @@ class PretrainOptions:
     device: str = "auto"
     progress: bool = True
     augment: bool = True
+    skip_bad: bool = False             # damaged bags: use their readable frames instead of stopping
     recalibrate_frames: int = 32       # BatchNorm statistics (and the threshold) re-estimated on these at the end
     max_steps: int | None = None       # stop early (tests)
 
@@ -125,8 +127,12 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     # the run's own values, so that config.yaml and every checkpoint say what ran
     config = config.merged({"train": {"epochs": epochs, "batch_size": batch}})
     shards = world * opts.accumulate
-    sources = [str(p) for p in expand_sources(opts.sources)]
-    total = sum(count_frames([Path(s) for s in sources], opts.topic))
+    usable = usable_sources(expand_sources(opts.sources), opts.topic, opts.skip_bad)
+    if rank == 0:
+        usable.announce()
+    sources = [str(p) for p in usable.paths]
+    salvage = usable.salvage
+    total = sum(count_frames(usable.paths, opts.topic, salvage))
     if total < shards:
         raise ValueError(f"{total} frames cannot give each of the {shards} ranks x accumulation slots one frame; "
                          "use fewer ranks or --accumulate")
@@ -188,7 +194,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
             skip = start_step * batch if epoch == start_epoch else 0
             loaders = [iter(DataLoader(FrameStream(sources, config, opts.topic, rank * opts.accumulate + a, shards,
                                                    opts.shuffle_buffer, opts.seed, epoch, opts.augment, skip=skip,
-                                                   limit=(per_epoch - (skip // batch)) * batch),
+                                                   limit=(per_epoch - (skip // batch)) * batch, salvage=salvage),
                                        batch_size=batch, collate_fn=collate, num_workers=opts.workers))
                        for a in range(opts.accumulate)]
             first = start_step if epoch == start_epoch else 0
@@ -272,7 +278,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
         return last
     final = out / "final.pth"
     if rank == 0 and global_step >= total_steps:
-        _recalibrate(model, config, opts, sources, batch, device)
+        _recalibrate(model, config, opts, sources, batch, device, salvage)
         save_atomic(model_checkpoint(model, epoch=epochs, global_step=global_step, sources=sources), final)
     if distributed:
         dist.barrier()
@@ -280,12 +286,12 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
 
 
 def _recalibrate(model: OccupancyMAE, config: OccMAEConfig, opts: PretrainOptions, sources: list[str], batch: int,
-                 device: torch.device) -> None:
+                 device: torch.device, salvage: frozenset[str]) -> None:
     """BatchNorm statistics of the final weights (momentum 0.01 lags far behind a short run)."""
     if opts.recalibrate_frames <= 0:
         return
     stream = FrameStream(sources, config, opts.topic, 0, 1, opts.shuffle_buffer, opts.seed, 10_000, augment=False,
-                         limit=opts.recalibrate_frames)
+                         limit=opts.recalibrate_frames, salvage=salvage)
     batches = []
     for s in stream:
         batches.append([s.points.to(device)])

@@ -30,7 +30,8 @@ from tqdm import tqdm
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
 from occmae_core.evaluate_online import best_iou_threshold
 from occmae_core.features import point_features
-from occmae_core.sources import frames_by_drive
+from occmae_core.sources import expand_sources, frames_by_drive
+from occmae_core.sources.salvage import usable_sources
 from occmae_core.truth import fused_truth, voxel_hits
 
 log = logging.getLogger(__name__)
@@ -46,17 +47,20 @@ def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float)
 
 def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epochs: int = 4, lr: float = 1e-3,
                  window: int = 5, min_sweeps: int = 2, dropout: float = 0.0, seed: int = 0, topic: str | None = None,
-                 poses: str = "given", progress: bool = True) -> Path:
+                 poses: str = "given", progress: bool = True, skip_bad: bool = False) -> Path:
     """Train ``checkpoint``'s decoder for the online task on ``sources`` (drives with poses); writes
-    ``out_dir/online.pth`` (atomically) and returns its path."""
+    ``out_dir/online.pth`` (atomically) and returns its path. A damaged bag stops it before any training unless
+    ``skip_bad`` (then its readable frames are used)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model, ckpt = load_model(checkpoint)
     config = model.config
     voxel = config.voxel
+    usable = usable_sources(expand_sources(sources), topic, skip_bad)
+    usable.announce()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    groups = frames_by_drive(sources, topic, list(config.features.extra), poses)
+    groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
     samples = []
     t0 = time.perf_counter()
     for path, frames in tqdm(groups.items(), desc="ground truth", unit="drive", disable=not progress):
