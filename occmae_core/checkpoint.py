@@ -33,25 +33,63 @@ def versions() -> dict[str, str]:
     return {"occmae": __version__, "torch": str(torch.__version__), "spconv": str(getattr(spconv, "__version__", "?"))}
 
 
+class CheckpointWriteError(OSError):
+    """A checkpoint that could not be written (a full disk, say); the message names the file, the reason and the
+    free space, and says that the previous checkpoint at that path is intact."""
+
+
 def save_atomic(obj: dict[str, Any], path: str | Path) -> Path:
-    """``torch.save`` to a temporary file in the same folder, fsync, then rename over ``path``: a crash or a
-    full disk leaves the previous checkpoint intact."""
+    """``torch.save`` to a temporary file in the same folder, fsync, rename over ``path``, fsync the folder: a
+    crash (even SIGKILL) or a full disk leaves the previous checkpoint intact and loadable.
+
+    Raises :class:`CheckpointWriteError` when the file system refuses the write.
+    """
+    import io
+    import shutil
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    # serialized in memory first: torch's zip writer turns a full disk into an opaque RuntimeError, a plain
+    # write reports ENOSPC
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMPORARY_SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
+            f.write(buf.getbuffer())
             f.flush()
             os.fsync(f.fileno())
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; a checkpoint is an ordinary file
         os.replace(tmp, path)
-    except BaseException:
+        folder = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(folder)  # the rename itself survives a power cut
+        finally:
+            os.close(folder)
+    except BaseException as exc:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(exc, OSError) and not isinstance(exc, CheckpointWriteError):
+            free = shutil.disk_usage(path.parent).free
+            previous = "the previous checkpoint there is intact" if path.exists() else "no earlier checkpoint there"
+            raise CheckpointWriteError(exc.errno, f"cannot write checkpoint {path}: {exc.strerror or exc} "
+                                       f"({free} bytes free in {path.parent}); {previous}") from exc
         raise
     return path
+
+
+#: what :func:`save_atomic`'s temporary files end in; a SIGKILL mid-write leaves one behind
+TEMPORARY_SUFFIX = ".tmp"
+
+
+def remove_stale_temporaries(folder: Path) -> list[Path]:
+    """Delete the temporary files a killed :func:`save_atomic` left in ``folder`` (``.NAME.pth.XXXX.tmp``);
+    returns them."""
+    stale = sorted(folder.glob(f".*.pth.*{TEMPORARY_SUFFIX}")) if folder.is_dir() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
 
 
 def model_checkpoint(model: OccupancyMAE, **extra: Any) -> dict[str, Any]:

@@ -11,9 +11,9 @@ from occmae_core.checkpoint import CheckpointError
 from occmae_core.pointcloud2 import PointCloudLayoutError
 from occmae_core.sources import BagReadError, PointFileError, SourceError
 
-#: Errors that mean "this input is bad", reported as one line without a traceback.
-INPUT_ERRORS = (BagReadError, PointFileError, SourceError, PointCloudLayoutError, CheckpointError, FileExistsError,
-                FileNotFoundError, ValueError, FloatingPointError)
+#: Errors that mean "this input (or the disk) is bad", reported as one line without a traceback.
+INPUT_ERRORS = (BagReadError, PointFileError, SourceError, PointCloudLayoutError, CheckpointError, OSError,
+                ValueError, FloatingPointError)
 
 
 def _info(args: argparse.Namespace) -> int:

@@ -36,6 +36,9 @@ TILE_POINTS = 8192
 #: Upper bound on points in one message; beyond it a cloud is treated as corrupt, not as data.
 MAX_POINTS = 50_000_000
 
+#: Largest point_step numpy can describe (a structured dtype's itemsize is a C int).
+MAX_POINT_STEP = 2 ** 31 - 1
+
 
 class PointCloudLayoutError(ValueError):
     """A PointCloud2 whose fields, sizes or buffer do not describe a valid cloud."""
@@ -99,6 +102,8 @@ def cloud_dtype(fields: Sequence[PointField], point_step: int, is_bigendian: boo
     """
     if point_step <= 0:
         raise PointCloudLayoutError(f"point_step is {point_step}; it must be positive")
+    if point_step > MAX_POINT_STEP:
+        raise PointCloudLayoutError(f"point_step {point_step} exceeds the largest point of {MAX_POINT_STEP} bytes")
     order = ">" if is_bigendian else "<"
     names, formats, offsets = [], [], []
     for f in fields:
@@ -195,13 +200,14 @@ def decode(msg: Any, fields: Sequence[str] | None = None, *, organized: bool = F
     # the whole record, so one pass per block over a multi-MB buffer would fetch it from memory each time.
     tile_w = min(width, TILE_POINTS) or 1
     tile_h = max(1, TILE_POINTS // tile_w)
-    for h0 in range(0, height, tile_h):
-        for w0 in range(0, width, tile_w):
-            tile = (slice(h0, h0 + tile_h), slice(w0, w0 + tile_w))
-            for start, stop, block in blocks:
-                out[tile + (slice(start, stop),)] = block[tile]  # converts type and byte order while copying
-            if keep is not None:
-                keep[tile] = _valid_xyz(out[tile], xyz, drop_zeros)
+    with np.errstate(over="ignore"):  # a float64 beyond float32's range becomes inf (and its point is dropped)
+        for h0 in range(0, height, tile_h):
+            for w0 in range(0, width, tile_w):
+                tile = (slice(h0, h0 + tile_h), slice(w0, w0 + tile_w))
+                for start, stop, block in blocks:
+                    out[tile + (slice(start, stop),)] = block[tile]  # converts type and byte order while copying
+                if keep is not None:
+                    keep[tile] = _valid_xyz(out[tile], xyz, drop_zeros)
     if organized:
         return DecodedCloud(out, channels, height, width)
     out = out.reshape(height * width, len(cols))
@@ -213,7 +219,8 @@ def decode(msg: Any, fields: Sequence[str] | None = None, *, organized: bool = F
 def _valid_xyz(points: np.ndarray, xyz: list[int], drop_zeros: bool) -> np.ndarray:
     """Boolean mask over (..., C) float32 ``points``: x, y, z finite (and, optionally, not all zero)."""
     x, y, z = (points[..., i] for i in xyz)
-    keep = np.isfinite(x + y + z)  # non-finite iff any of x, y, z is (inf - inf is nan)
+    with np.errstate(invalid="ignore"):  # inf - inf
+        keep = np.isfinite(x + y + z)  # non-finite iff any of x, y, z is (inf - inf is nan)
     if drop_zeros:
         keep &= (x != 0) | (y != 0) | (z != 0)
     return keep

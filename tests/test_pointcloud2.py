@@ -266,3 +266,15 @@ def test_truncated_cdr_names_the_problem():
     raw = bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
     with pytest.raises(WireFormatError, match="runs past the message end"):
         parse_cdr_pointcloud2(raw[:-40])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(__import__("tests.fuzz_clouds", fromlist=["KINDS"]).KINDS), st.integers(0, 2 ** 32 - 1))
+def test_fuzzed_clouds_decode_exactly_or_raise_the_named_error(kind, seed):
+    """Random layouts, NaN and Inf, row padding, oversized and truncated buffers, sizes whose product overflows,
+    duplicate, unknown, zero-count, overlapping and missing fields: the exact points or the named error."""
+    from tests.fuzz_clouds import outcome, random_case
+
+    case = random_case(np.random.default_rng(seed), kind)
+    result = outcome(case)
+    assert result == ("decoded" if case.expected is not None else f"rejected: {kind}"), result

@@ -225,6 +225,74 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(small_bag, tmp_path):
     assert ckpt["global_step"] >= 2 and not (out / "final.pth").exists()
 
 
+_WRITER = """
+import sys, torch
+from occmae_core.checkpoint import save_atomic
+v = 0
+while True:
+    save_atomic({"version": torch.tensor(v), "w": torch.full((4_000_000,), float(v))}, sys.argv[1])
+    print(v, flush=True)
+    v += 1
+"""
+
+
+def test_sigkill_during_checkpoint_writes_leaves_the_previous_one_loadable(tmp_path):
+    """SIGKILL at random moments of a loop of 16 MB checkpoint writes: the file always loads whole, with the last
+    version reported written or the one after it, never a torn mix; the temporary files killed writes leave behind
+    are found and removed."""
+    import random
+
+    from occmae_core.checkpoint import remove_stale_temporaries
+
+    path = tmp_path / "last.pth"
+    rng = random.Random(0)
+    stale_seen = 0
+    for trial in range(6):
+        proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+        versions = [int(proc.stdout.readline()) for _ in range(2)]
+        time.sleep(rng.uniform(0.0, 0.08))
+        proc.kill()
+        proc.wait()
+        rest = proc.stdout.read().split()
+        versions += [int(v) for v in rest]
+        ckpt = torch.load(path, weights_only=True)
+        v = int(ckpt["version"])
+        assert v in (versions[-1], versions[-1] + 1), (v, versions[-3:])
+        assert torch.all(ckpt["w"] == float(v))
+        stale = remove_stale_temporaries(tmp_path)
+        stale_seen += bool(stale)
+        assert [p.name for p in tmp_path.iterdir()] == ["last.pth"]
+    assert stale_seen >= 1  # at least one kill landed in the middle of a write
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 16 MB tmpfs: room for one 10 MB training checkpoint, not for the temporary copy of the next."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    res = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if res.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here (needs root): {res.stderr.strip()}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+def test_a_full_disk_ends_pretraining_with_a_clear_error_and_the_last_checkpoint_intact(small_bag, small_disk):
+    out = small_disk / "run"
+    res = subprocess.run(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "2",
+                                   "--batch-size", "2", "--checkpoint-every", "1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 2, res.stderr[-2000:]
+    lines = [line for line in res.stderr.splitlines() if "error" in line]
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    assert f"cannot write checkpoint {out / 'last.pth'}: No space left on device" in lines[0]
+    assert "the previous checkpoint there is intact" in lines[0]
+    ckpt = load_checkpoint(out / "last.pth")
+    assert ckpt["global_step"] == 1 and all(torch.isfinite(v).all() for v in ckpt["model"].values()
+                                            if v.is_floating_point())
+    assert not list(out.glob(".*.tmp"))
+
+
 # ------------------------------------------------------------------ export and eval
 def test_export_loads_every_backbone_key_into_voxelbackbone8x(small_bag, tmp_path):
     from occmae_core.model.encoder import VoxelBackBone8x

@@ -22,7 +22,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from occmae_core.checkpoint import load_checkpoint, model_checkpoint, save_atomic
+from occmae_core.checkpoint import load_checkpoint, model_checkpoint, remove_stale_temporaries, save_atomic
 from occmae_core.config import OccMAEConfig
 from occmae_core.evaluate import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
@@ -147,6 +147,8 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     total_steps = epochs * per_epoch
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        for stale in remove_stale_temporaries(out):
+            log.warning("removed %s, left by a checkpoint write that was killed", stale)
         (out / "config.yaml").write_text(config.to_yaml())
 
     torch.manual_seed(opts.seed)
