@@ -121,7 +121,8 @@ class OccupancyNode(Node):
         self._pending: PointCloud2 | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.received = self.processed = self.dropped = self.rejected = 0
+        self.received = self.processed = self.dropped = self.rejected = self.lost_in_transport = 0
+        self._last_sequence: int | None = None
         self._times: deque[float] = deque(maxlen=100)
         self._in_stamps: deque[float] = deque(maxlen=50)
         self._out_stamps: deque[float] = deque(maxlen=50)
@@ -168,6 +169,12 @@ class OccupancyNode(Node):
             "input subscription is not receiving. Fix: set input_qos to match the driver (reliable for RELIABLE "
             "publishers such as Livox, sensor_data for BEST_EFFORT), or keep best_available")
 
+    def _on_message_lost(self, event) -> None:
+        # clouds the middleware reports lost in transport, counted beside the queue overflows found from sequence
+        # numbers and the node's own newest-first drops, so that every cloud sent is accounted for
+        with self._lock:
+            self.lost_in_transport += int(event.total_count_change)
+
     # ------------------------------------------------------------------ input
     def _subscribe(self) -> None:
         """Subscribe to ``points``. BEST_AVAILABLE resolves its policies against the publishers that exist when
@@ -182,11 +189,26 @@ class OccupancyNode(Node):
         if hasattr(self, "_wait_timer"):
             self.destroy_timer(self._wait_timer)
             del self._wait_timer
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos)
+        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+                                            message_lost=self._on_message_lost)
         self.sub = self.create_subscription(PointCloud2, "points", self._on_cloud, INPUT_QOS[self.qos_name],
                                             event_callbacks=events)
 
-    def _on_cloud(self, msg: PointCloud2) -> None:
+    def _count_transport_losses(self, info: dict) -> None:
+        """Count the clouds the middleware lost before this callback (its subscription queue overflowing while the
+        node is busy): gaps in the publisher's sequence numbers. Only with one publisher on the topic, whose
+        numbers are then one sequence (the message info names no publisher); a restart starts it again."""
+        seq = info.get("publication_sequence_number") if isinstance(info, dict) else None
+        if seq is None or self.count_publishers(self.sub.topic_name) != 1:
+            self._last_sequence = None
+            return
+        last, self._last_sequence = self._last_sequence, seq
+        if last is not None and seq > last + 1:
+            with self._lock:
+                self.lost_in_transport += seq - last - 1
+
+    def _on_cloud(self, msg: PointCloud2, info: dict) -> None:
+        self._count_transport_losses(info)
         # the layout is checked here, without decoding (every size, the fields the model needs): a malformed
         # cloud must never displace a valid one that waits for the worker
         try:
@@ -301,6 +323,7 @@ class OccupancyNode(Node):
         values = {"processing_time_ms_p50": f"{p50:.1f}", "input_rate_hz": f"{self._rate(self._in_stamps):.2f}",
                   "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
                   "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
+                  "lost_in_transport": self.lost_in_transport,
                   "device": str(self.device), "checkpoint": self.checkpoint}
         self.pub_diag.publish(messages.diagnostics("occmae: occupancy_node", self.get_fully_qualified_name(), level,
                                                    message, values, self.get_clock().now().to_msg()))

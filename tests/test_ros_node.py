@@ -296,6 +296,42 @@ def test_malformed_clouds_never_displace_a_waiting_valid_one(node):
     assert proc.poll() is None
 
 
+def test_layout_changes_and_new_or_extra_publishers_do_not_stop_the_node(node):
+    """The point layout changing mid-stream (Velodyne 22 bytes, PCL 32, Ouster-like 48), a second publisher on the
+    topic, and the publisher going away and a new one coming: every cloud is answered, in its own layout."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_reliability import _layouts
+
+    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+    from occmae_ros.messages import header_of, to_ros_cloud
+
+    proc, lst = node
+    time.sleep(1.2)
+    rng = np.random.default_rng(900)
+    arr = np.zeros(20000, VELODYNE_DTYPE)
+    arr["x"], arr["y"] = rng.uniform(-30, 30, 20000), rng.uniform(-30, 30, 20000)
+    arr["z"], arr["intensity"] = -1.7 + rng.normal(0, 0.02, 20000), rng.uniform(0, 100, 20000)
+    layouts = _layouts(encode(arr))
+    assert [m.point_step for _, m in layouts] == [22, 32, 48]
+
+    def answered(pub, body, sec: int) -> bool:
+        n0 = lst.count("occupancy")
+        pub.publish(to_ros_cloud(body, header_of(sec * 1_000_000_000, "lidar")))
+        return lst.wait(lambda: any(m.header.stamp.sec == sec for m in list(lst.got["occupancy"])[n0:]), timeout=30)
+
+    for k, (name, body) in enumerate(layouts * 2):
+        assert answered(lst.pub, body, 910 + k), name
+    second = lst.node.create_publisher(PointCloud2, "/points", RELIABLE)
+    assert answered(second, layouts[1][1], 920) and answered(lst.pub, layouts[0][1], 921)
+    lst.node.destroy_publisher(second)
+    lst.node.destroy_publisher(lst.pub)
+    time.sleep(1.0)
+    lst.pub = lst.node.create_publisher(PointCloud2, "/points", RELIABLE)  # a restarted driver
+    time.sleep(1.0)
+    assert answered(lst.pub, layouts[2][1], 930)
+    assert proc.poll() is None
+
+
 def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros):
     import signal
 

@@ -1,0 +1,366 @@
+"""Reliability: the node under overload and under publisher faults, and training under crashes and a full disk.
+
+    python benchmarks/bench_reliability.py [--seconds 60] [--factors 2 5] [--kills 10] [--no-training]
+
+1. Overload. The occupancy node (bundled checkpoint, defaults) in its own process; this process publishes 64-beam
+   clouds (real KITTI scans from $OCCMAE_REALDATA, else simulated HDL-64E sweeps) at ``factor`` x the node's
+   capacity (1 / its processing time, measured first at 2 Hz) for ``--seconds`` each. Per load: clouds sent,
+   answered, the node's drop counter against sent - answered, end-to-end latency p50 / p99 (cloud stamp = publish
+   time, to its ~/occupancy arriving here) against the node's processing time p50, and the node's resident memory
+   (first 10 s against the last 10 s). Goals: p99 <= 2 x processing time, growth < 50 MB, the counter exact.
+2. Faults, each followed by valid clouds that must be answered: a publisher process killed (SIGKILL) and started
+   again; a second publisher on the same topic; a publisher with incompatible QoS (BEST_EFFORT against the node's
+   RELIABLE input); the point layout changing mid-stream (Velodyne 22-byte, PCL 32-byte, Ouster-like 48-byte).
+3. Training faults: ``--kills`` SIGKILLs at random moments of a loop of checkpoint writes (the file must always load,
+   whole); pretraining into a 16 MB tmpfs (root only) that fills up (a one-line error, the last checkpoint intact).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import REALDATA, table  # noqa: E402
+
+TOPIC = "/reliability_points"
+
+#: a publisher process: python -c PUBLISHER TOPIC STAMP0 COUNT HZ QOS(reliable|best_effort)
+PUBLISHER = """
+import sys, time, numpy as np, rclpy
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+from occmae_ros.messages import header_of, to_ros_cloud
+topic, stamp0, count, hz, qos = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4]), sys.argv[5]
+rclpy.init()
+node = rclpy.create_node(f"bench_publisher_{stamp0}")
+rel = QoSReliabilityPolicy.RELIABLE if qos == "reliable" else QoSReliabilityPolicy.BEST_EFFORT
+pub = node.create_publisher(PointCloud2, topic, QoSProfile(depth=10, reliability=rel))
+rng = np.random.default_rng(stamp0)
+arr = np.zeros(30000, VELODYNE_DTYPE)  # a street: ground at -1.7 m and two facades at y = +-12 m
+arr["x"], arr["y"] = rng.uniform(-40, 40, 30000), rng.uniform(-40, 40, 30000)
+arr["z"] = -1.7 + rng.normal(0, 0.03, 30000)
+wall = rng.random(30000) < 0.3
+arr["y"][wall] = np.where(rng.random(int(wall.sum())) < 0.5, -12.0, 12.0)
+arr["z"][wall] = rng.uniform(-1.7, 6.0, int(wall.sum()))
+arr["intensity"] = rng.uniform(0, 100, 30000)
+body = encode(arr)
+end = time.time() + 30
+while node.count_subscribers(topic) == 0 and time.time() < end:
+    time.sleep(0.05)
+time.sleep(0.5)
+for k in range(count):
+    pub.publish(to_ros_cloud(body, header_of((stamp0 + k) * 1_000_000_000, "lidar")))
+    print(stamp0 + k, flush=True)
+    time.sleep(1.0 / hz)
+time.sleep(1.0)
+"""
+
+
+def rss_mb(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _valid_clouds(n: int) -> list:
+    """``n`` 64-beam cloud bodies with x, y, z, intensity (KITTI scans, else simulated HDL-64E sweeps)."""
+    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+
+    scans = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
+    if not scans:
+        from occmae_core.simulate import Simulation, encode as sim_encode
+
+        sim = Simulation("hdl64", 0)
+        return [sim_encode(sim.frame(k).points) for k in range(n)]
+    out = []
+    for k in range(n):
+        s = np.fromfile(scans[k % len(scans)], np.float32).reshape(-1, 4)
+        arr = np.zeros(len(s), VELODYNE_DTYPE)
+        for j, name in enumerate(("x", "y", "z", "intensity")):
+            arr[name] = s[:, j]
+        out.append(encode(arr))
+    return out
+
+
+def _layouts(body) -> list:
+    """The same points in three drivers' layouts: Velodyne (22 bytes), PCL PointXYZI (32), Ouster-like (48)."""
+    from occmae_core.pointcloud2 import decode, encode
+
+    pts = decode(body, ["x", "y", "z", "intensity"]).points
+    pcl = np.zeros(len(pts), np.dtype({"names": ["x", "y", "z", "intensity"], "formats": ["<f4"] * 4,
+                                       "offsets": [0, 4, 8, 16], "itemsize": 32}))
+    ouster = np.zeros(len(pts), np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring",
+                                                    "ambient", "range"],
+                                          "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+                                          "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48}))
+    for a in (pcl, ouster):
+        for j, name in enumerate(("x", "y", "z", "intensity")):
+            a[name] = pts[:, j]
+    return [("velodyne 22 B", body), ("pcl xyzi 32 B", encode(pcl)), ("ouster-like 48 B", encode(ouster))]
+
+
+class Client:
+    """This process's rclpy side: a RELIABLE publisher on the node's input, its answers and diagnostics."""
+
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile, QoSReliabilityPolicy
+        from sensor_msgs.msg import PointCloud2
+
+        rclpy.init()
+        self.node = rclpy.create_node(f"bench_reliability_{os.getpid()}")
+        qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+        self.pub = self.node.create_publisher(PointCloud2, TOPIC, qos)
+        self.answers: dict[int, float] = {}  # stamp s -> arrival time
+        self.diag: dict[str, str] = {}
+        self.lock = threading.Lock()
+        self.node.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occ, qos)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, qos)
+        self.ex = SingleThreadedExecutor()
+        self.ex.add_node(self.node)
+        threading.Thread(target=self.ex.spin, daemon=True).start()
+
+    def _on_occ(self, msg):
+        with self.lock:
+            self.answers[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = time.time_ns()
+
+    def _on_diag(self, msg):
+        for st in msg.status:
+            if st.name.startswith("occmae"):
+                with self.lock:
+                    self.diag = {kv.key: kv.value for kv in st.values}
+
+    def counter(self, key: str) -> float:
+        with self.lock:
+            return float(self.diag.get(key, "nan"))
+
+    def settled_counters(self, wait: float = 2.5) -> dict[str, float]:
+        time.sleep(wait)  # diagnostics come once a second
+        return {k: self.counter(k) for k in ("received", "processed", "dropped", "rejected", "lost_in_transport",
+                                             "processing_time_ms_p50")}
+
+    def publish(self, body, stamp_ns: int) -> None:
+        from occmae_ros.messages import header_of, to_ros_cloud
+
+        self.pub.publish(to_ros_cloud(body, header_of(stamp_ns, "velodyne")))
+
+    def answered(self, stamps) -> int:
+        with self.lock:
+            return sum(s in self.answers for s in stamps)
+
+    def close(self):
+        import rclpy
+
+        self.ex.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown()
+
+
+def overload(client: Client, pid: int, bodies: list, hz: float, seconds: float) -> dict:
+    before = client.settled_counters()
+    sent: list[int] = []
+    rss: list[tuple[float, float]] = []
+    t0 = time.time()
+    k = 0
+    while time.time() - t0 < seconds:
+        stamp = time.time_ns()
+        client.publish(bodies[k % len(bodies)], stamp)
+        sent.append(stamp)
+        k += 1
+        if not rss or time.time() - rss[-1][0] >= 1.0:
+            rss.append((time.time(), rss_mb(pid)))
+        time.sleep(max(0.0, t0 + k / hz - time.time()))
+    after = client.settled_counters(4.0)
+    with client.lock:
+        lat = sorted((client.answers[s] - s) / 1e6 for s in sent if s in client.answers)
+    first = [m for t, m in rss if t - t0 <= 10]
+    last = [m for t, m in rss if t - t0 >= seconds - 10]
+    answered = len(lat)
+    dropped = after["dropped"] - before["dropped"]
+    lost = after["lost_in_transport"] - before["lost_in_transport"]
+    return {"hz": hz, "sent": len(sent), "received": int(after["received"] - before["received"]),
+            "processed": int(after["processed"] - before["processed"]), "answered": answered, "dropped": int(dropped),
+            "lost": int(lost),
+            "unaccounted": int(len(sent) - answered - dropped - lost), "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99)), "processing": after["processing_time_ms_p50"],
+            "rss_first": float(np.median(first)), "rss_last": float(np.median(last))}
+
+
+def _publisher(stamp0: int, count: int, hz: float, qos: str = "reliable") -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", PUBLISHER, TOPIC, str(stamp0), str(count), str(hz), qos],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+
+
+def _stamps(proc: subprocess.Popen) -> list[int]:
+    return [int(s) * 1_000_000_000 for s in proc.stdout.read().split()]
+
+
+def faults(client: Client, node_proc: subprocess.Popen, bodies: list) -> list[list[object]]:
+    rows = []
+    # a publisher killed mid-stream, then started again
+    p = _publisher(10_000, 1000, 3.0)
+    time.sleep(4.0)
+    p.kill()
+    p.wait()
+    first = _stamps(p)
+    p = _publisher(11_000, 8, 3.0)
+    again = _stamps(p) if p.wait(120) == 0 else []
+    time.sleep(2.0)
+    rows.append(["publisher SIGKILLed, restarted", node_proc.poll() is None,
+                 f"{client.answered(again)} of {len(again)} (before the kill {client.answered(first)} of {len(first)})"])
+    # two publishers on the same topic at once
+    a, b = _publisher(20_000, 8, 2.0), _publisher(21_000, 8, 2.0)
+    sa, sb = _stamps(a), _stamps(b)
+    a.wait(), b.wait()
+    time.sleep(2.0)
+    rows.append(["second publisher on the topic", node_proc.poll() is None,
+                 f"{client.answered(sa)} of {len(sa)} and {client.answered(sb)} of {len(sb)} (newest first)"])
+    # incompatible QoS: a BEST_EFFORT publisher cannot feed the node's RELIABLE input; the reliable one still does
+    be = _publisher(30_000, 6, 2.0, "best_effort")
+    sbe = _stamps(be)
+    be.wait()
+    ok = [time.time_ns() for _ in range(1)]
+    client.publish(bodies[0], ok[0])
+    time.sleep(3.0)
+    rows.append(["BEST_EFFORT publisher (incompatible)", node_proc.poll() is None,
+                 f"{client.answered(sbe)} of {len(sbe)} delivered (DDS refuses them); the RELIABLE one after it "
+                 f"{client.answered(ok)} of 1"])
+    # the point layout changes mid-stream
+    got = []
+    for name, body in _layouts(bodies[0]) * 2:
+        stamp = time.time_ns()
+        client.publish(body, stamp)
+        time.sleep(1.0)
+        got.append((name, client.answered([stamp])))
+    time.sleep(1.0)
+    rows.append(["layout changes: " + ", ".join(n for n, _ in got[:3]), node_proc.poll() is None,
+                 f"{sum(a for _, a in got)} of {len(got)}"])
+    return rows
+
+
+_WRITER = """
+import sys, torch
+from occmae_core.checkpoint import save_atomic
+v = 0
+while True:
+    save_atomic({"version": torch.tensor(v), "w": torch.full((4_000_000,), float(v))}, sys.argv[1])
+    print(v, flush=True)
+    v += 1
+"""
+
+
+def training_faults(kills: int) -> list[list[object]]:
+    import torch
+
+    from occmae_core.checkpoint import remove_stale_temporaries
+
+    rows = []
+    rng = random.Random(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "last.pth"
+        whole = mid_write = 0
+        for _ in range(kills):
+            proc = subprocess.Popen([sys.executable, "-c", _WRITER, str(path)], stdout=subprocess.PIPE, text=True)
+            done = [int(proc.stdout.readline())]
+            time.sleep(rng.uniform(0.0, 0.1))
+            proc.kill()
+            proc.wait()
+            done += [int(v) for v in proc.stdout.read().split()]
+            ckpt = torch.load(path, weights_only=True)
+            v = int(ckpt["version"])
+            whole += v in (done[-1], done[-1] + 1) and bool(torch.all(ckpt["w"] == v))
+            mid_write += bool(remove_stale_temporaries(Path(tmp)))
+        rows.append([f"SIGKILL during checkpoint writes x {kills}", f"{whole} of {kills} loaded whole",
+                     f"{mid_write} kills landed mid-write; their temporaries removed"])
+        mnt = Path(tmp) / "disk"
+        mnt.mkdir()
+        if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(mnt)],
+                          capture_output=True).returncode != 0:
+            rows.append(["full disk", "not run", "mounting a tmpfs needs root"])
+            return rows
+        try:
+            from occmae_core.simulate import write_simulated_bag
+
+            bag = write_simulated_bag(Path(tmp) / "bag", "vlp16", 8, progress=False)
+            out = mnt / "run"
+            res = subprocess.run([str(Path(sys.executable).parent / "occmae"), "pretrain", str(bag), "--epochs", "2",
+                                  "--batch-size", "2", "--checkpoint-every", "1", "--out", str(out)],
+                                 capture_output=True, text=True, timeout=600)
+            err = [line for line in res.stderr.splitlines() if "error" in line]
+            from occmae_core.checkpoint import load_checkpoint
+
+            step = load_checkpoint(out / "last.pth")["global_step"]
+            rows.append(["full disk (16 MB tmpfs)", f"exit {res.returncode}, last.pth loads (step {step})",
+                         err[0].split("\r")[-1].split("error: ")[-1][:160] if err else "no error line"])
+        finally:
+            subprocess.run(["umount", "-l", str(mnt)], check=False)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--factors", type=float, nargs="+", default=[2.0, 5.0])
+    ap.add_argument("--kills", type=int, default=10)
+    ap.add_argument("--no-training", action="store_true", help="skip the training faults")
+    args = ap.parse_args()
+    from occmae_ros.live_run import stop_process
+
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    bodies = _valid_clouds(6)
+    node_proc = subprocess.Popen([str(Path(sys.executable).parent / "occupancy_node"), "--ros-args", "-r",
+                                  f"points:={TOPIC}", "-p", "input_qos:=reliable"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    client = Client()
+    try:
+        end = time.time() + 120
+        while client.node.count_subscribers(TOPIC) == 0 and time.time() < end:
+            time.sleep(0.1)
+        for k in range(12):  # warm up and measure the processing time at 2 Hz
+            client.publish(bodies[k % len(bodies)], time.time_ns())
+            time.sleep(0.5)
+        processing = client.settled_counters()["processing_time_ms_p50"]
+        capacity = 1000.0 / processing
+        print(f"node processing p50 {processing:.0f} ms at 2 Hz: capacity {capacity:.1f} clouds/s; "
+              f"{len(bodies[0].data) / 1e6:.1f} MB clouds ({'KITTI' if (REALDATA / 'kitti_sequence').exists() else 'simulated'})")
+        rows = []
+        for f in args.factors:
+            r = overload(client, node_proc.pid, bodies, f * capacity, args.seconds)
+            rows.append([f"{f:g}x ({r['hz']:.1f} Hz)", r["sent"], r["received"], r["processed"], r["answered"],
+                         r["dropped"], r["lost"],
+                         r["unaccounted"],
+                         f"{r['p50']:.0f}", f"{r['p99']:.0f}", f"{r['processing']:.0f}",
+                         f"{r['p99'] / r['processing']:.2f}", f"{r['rss_first']:.0f} -> {r['rss_last']:.0f}"])
+        print(f"\n1. Overload, {args.seconds:g} s per load")
+        print(table(["load", "sent", "received", "processed", "answered", "dropped (newest first)",
+                     "lost in transport",
+                     "sent - answered - dropped - lost", "e2e p50 ms",
+                     "e2e p99 ms", "processing p50 ms", "p99 / processing", "node RSS MB first -> last 10 s"], rows))
+        print("\n2. Faults")
+        print(table(["fault", "node alive", "valid clouds answered"], faults(client, node_proc, bodies)))
+    finally:
+        client.close()
+        stop_process(node_proc)
+    if not args.no_training:
+        print("\n3. Training faults")
+        print(table(["fault", "outcome", "detail"], training_faults(args.kills)))
+
+
+if __name__ == "__main__":
+    main()
