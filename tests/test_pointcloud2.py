@@ -266,6 +266,17 @@ def test_truncated_cdr_names_the_problem():
     raw = bytes(ts.serialize_cdr(msg, "sensor_msgs/msg/PointCloud2"))
     with pytest.raises(WireFormatError, match="runs past the message end"):
         parse_cdr_pointcloud2(raw[:-40])
+    # cut at every byte, in both wire formats: the named error or a cloud, never another exception
+    from occmae_core.pointcloud2 import PointCloudLayoutError
+    from occmae_core.sources.wire import parse_ros1_pointcloud2
+
+    ros1 = bytes(ts.cdr_to_ros1(raw, "sensor_msgs/msg/PointCloud2"))
+    for parse, whole in ((parse_cdr_pointcloud2, raw), (parse_ros1_pointcloud2, ros1)):
+        for cut in range(len(whole)):
+            try:
+                decode(parse(whole[:cut]))
+            except (WireFormatError, PointCloudLayoutError):
+                pass
 
 
 @settings(max_examples=300, deadline=None)

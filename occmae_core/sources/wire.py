@@ -43,19 +43,19 @@ class _Cursor:
         if self.aligned:
             self.pos += (-(self.pos - self.base)) % n
 
-    def u32(self) -> int:
+    def _word(self, fmt: str) -> int:
         self._align(4)
         if self.pos + 4 > len(self.buf):
-            raise WireFormatError(f"message ends at byte {len(self.buf)} while reading a uint32 at {self.pos}")
-        (v,) = struct.unpack_from(self.e + "I", self.buf, self.pos)
+            raise WireFormatError(f"message ends at byte {len(self.buf)} while reading a 4-byte integer at {self.pos}")
+        (v,) = struct.unpack_from(self.e + fmt, self.buf, self.pos)
         self.pos += 4
         return v
 
+    def u32(self) -> int:
+        return self._word("I")
+
     def i32(self) -> int:
-        self._align(4)
-        (v,) = struct.unpack_from(self.e + "i", self.buf, self.pos)
-        self.pos += 4
-        return v
+        return self._word("i")
 
     def u8(self) -> int:
         if self.pos >= len(self.buf):
