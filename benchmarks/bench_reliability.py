@@ -56,8 +56,8 @@ arr["z"][wall] = rng.uniform(-1.7, 6.0, int(wall.sum()))
 arr["intensity"] = rng.uniform(0, 100, 30000)
 body = encode(arr)
 end = time.time() + 30
-while node.count_subscribers(topic) == 0 and time.time() < end:
-    time.sleep(0.05)
+while pub.get_subscription_count() == 0 and time.time() < end:  # matched, not only discovered: the first
+    rclpy.spin_once(node, timeout_sec=0.05)                      # messages would be lost to a reader still matching
 time.sleep(0.5)
 for k in range(count):
     pub.publish(to_ros_cloud(body, header_of((stamp0 + k) * 1_000_000_000, "lidar")))
@@ -218,11 +218,14 @@ def faults(client: Client, node_proc: subprocess.Popen, bodies: list) -> list[li
     p.kill()
     p.wait()
     first = _stamps(p)
+    before = client.settled_counters()
     p = _publisher(11_000, 8, 3.0)
     again = _stamps(p) if p.wait(120) == 0 else []
-    time.sleep(2.0)
+    after = client.settled_counters()
+    delta = {k: int(after[k] - before[k]) for k in ("received", "processed", "dropped", "lost_in_transport")}
     rows.append(["publisher SIGKILLed, restarted", node_proc.poll() is None,
-                 f"{client.answered(again)} of {len(again)} (before the kill {client.answered(first)} of {len(first)})"])
+                 f"{client.answered(again)} of {len(again)} (before the kill {client.answered(first)} of {len(first)}; "
+                 f"node after the restart: {delta})"])
     # two publishers on the same topic at once
     a, b = _publisher(20_000, 8, 2.0), _publisher(21_000, 8, 2.0)
     sa, sb = _stamps(a), _stamps(b)
@@ -241,15 +244,16 @@ def faults(client: Client, node_proc: subprocess.Popen, bodies: list) -> list[li
                  f"{client.answered(sbe)} of {len(sbe)} delivered (DDS refuses them); the RELIABLE one after it "
                  f"{client.answered(ok)} of 1"])
     # the point layout changes mid-stream
-    got = []
+    before = client.settled_counters()
+    sent = []
     for name, body in _layouts(bodies[0]) * 2:
-        stamp = time.time_ns()
-        client.publish(body, stamp)
+        sent.append((name, time.time_ns()))
+        client.publish(body, sent[-1][1])
         time.sleep(1.0)
-        got.append((name, client.answered([stamp])))
-    time.sleep(1.0)
-    rows.append(["layout changes: " + ", ".join(n for n, _ in got[:3]), node_proc.poll() is None,
-                 f"{sum(a for _, a in got)} of {len(got)}"])
+    after = client.settled_counters(3.0)
+    delta = {k: int(after[k] - before[k]) for k in ("received", "processed", "dropped", "lost_in_transport")}
+    rows.append(["layout changes: " + ", ".join(n for n, _ in sent[:3]), node_proc.poll() is None,
+                 f"{client.answered([s for _, s in sent])} of {len(sent)} (node: {delta})"])
     return rows
 
 
@@ -315,7 +319,8 @@ def training_faults(kills: int) -> list[list[object]]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--factors", type=float, nargs="+", default=[2.0, 5.0])
+    ap.add_argument("--factors", type=float, nargs="*", default=[2.0, 5.0], help="loads as multiples of the "
+                    "capacity (none: skip the overload part)")
     ap.add_argument("--kills", type=int, default=10)
     ap.add_argument("--no-training", action="store_true", help="skip the training faults")
     args = ap.parse_args()
