@@ -135,6 +135,32 @@ def _train_online(args: argparse.Namespace) -> int:
     return 0
 
 
+def _segment_train(args: argparse.Namespace) -> int:
+    from occmae_core.train.segment import train_segmentation
+
+    path = train_segmentation(args.sources, args.out, args.init, args.preset, args.epochs, args.seed, args.frames,
+                              args.freeze, args.steps, args.batch_size, args.lr, args.resume)
+    print(f"checkpoint: {path}")
+    return 0
+
+
+def _segment_eval(args: argparse.Namespace) -> int:
+    from occmae_core.evaluate_segment import evaluate_segmentation
+
+    res = evaluate_segmentation(args.checkpoint, args.sources, args.png)
+    print(f"{res['frames']} frames, {res['points_scored']} labelled points scored "
+          f"({res['labelled_points_outside_grid']} outside the grid, left out)")
+    print(f"mIoU {res['miou']:.3f}  accuracy {res['accuracy']:.3f}")
+    for name, iou in res["per_class"].items():
+        print(f"  {name:14s} IoU {iou:.3f}")
+    if res["absent"]:
+        print("absent from these frames (left out of the mean): " + ", ".join(res["absent"]))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from occmae_core.export import export_openpcdet
 
@@ -277,6 +303,43 @@ def build_parser() -> argparse.ArgumentParser:
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")
     q.set_defaults(func=_eval)
+
+    seg = sub.add_parser("segment", help="3D semantic segmentation on labelled scans: what the backbone is worth "
+                         "downstream", description="Fine-tune the VoxelBackBone8x encoder (pretrained or random) "
+                         "with a light sparse U-Net decoder and a per-voxel classifier on SemanticKITTI labels, "
+                         "and score per-point predictions.", formatter_class=fmt)
+    segsub = seg.add_subparsers(dest="segment_command", required=True, metavar="SUBCOMMAND",
+                                help="train (fine-tune) or eval (score a segmentation checkpoint)")
+    labelled_help = ("KITTI odometry / SemanticKITTI sequence folders with labels/ (uint32 per point; SemanticKITTI's "
+                     "learning map gives 19 classes plus ignore), or folders of them")
+    q = segsub.add_parser("train", help="fine-tune for segmentation; writes --out/last.pth and final.pth",
+                          description="Voxel labels by majority vote of their points, class-weighted "
+                          "cross-entropy, the label-free augmentation of pretraining, AdamW one-cycle. Checkpoints "
+                          "are atomic, weights-only and hold the configuration.", formatter_class=fmt)
+    q.add_argument("sources", nargs="+", help=labelled_help)
+    q.add_argument("--init", required=True, help="an occmae checkpoint whose encoder starts the network, or "
+                   "'scratch' for a random one")
+    q.add_argument("--preset", choices=sorted(PRESETS), help="configuration for --init scratch (default realtime); "
+                   "with a checkpoint, its own preset")
+    q.add_argument("--epochs", type=int, default=10, help="passes over the labelled frames (unless --steps)")
+    q.add_argument("--steps", type=int, help="optimizer steps, whatever the number of frames (a fixed budget)")
+    q.add_argument("--frames", type=int, help="use only the first N labelled frames")
+    q.add_argument("--freeze", action="store_true", help="train only the decoder and classifier on a frozen backbone")
+    q.add_argument("--batch-size", type=int, default=1, help="frames per step")
+    q.add_argument("--lr", type=float, default=3e-3, help="peak learning rate")
+    q.add_argument("--seed", type=int, default=0, help="seed of initialisation, order and augmentation")
+    q.add_argument("--out", required=True, help="run folder (created): config.yaml, metrics.csv, last.pth, final.pth")
+    q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")
+    q.set_defaults(func=_segment_train)
+    q = segsub.add_parser("eval", help="per-point mIoU, per-class IoU and accuracy against the labels",
+                          description="Each point takes its voxel's class; points outside the grid are left out and "
+                          "counted; classes absent from the frames are left out of the mean and listed.",
+                          formatter_class=fmt)
+    q.add_argument("checkpoint", help="a segmentation checkpoint (occmae segment train)")
+    q.add_argument("sources", nargs="+", help=labelled_help)
+    q.add_argument("--json", help="write the scores to this JSON file")
+    q.add_argument("--png", help="folder for one bird's-eye picture per frame: labels beside predictions")
+    q.set_defaults(func=_segment_eval)
 
     q = sub.add_parser("export", help="the encoder as an OpenPCDet --pretrained_model file",
                        description="Writes {'model_state': {'backbone_3d.<key>': ...}} and prints, key by key, what "

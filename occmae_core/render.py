@@ -191,3 +191,29 @@ def grid_png(cells: np.ndarray, origin_xy: tuple[float, float], resolution: floa
     ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.9)
     ax.set_title(title, fontsize=9)
     return _save(plt, fig, path)
+
+
+def segmentation_png(xy: np.ndarray, truth: np.ndarray, pred: np.ndarray, extent: tuple[float, float, float, float],
+                     path: str | Path, title: str = "") -> Path:
+    """Bird's-eye view of one scan, labels beside predictions, in SemanticKITTI's colours with a legend of the
+    classes present. ``xy``: (N, 2) metres; ``truth``, ``pred``: (N,) training ids (-1: unlabelled, drawn grey)."""
+    from occmae_core.segmentation import CLASSES, COLORS
+
+    plt = _figure()
+    palette = np.array([COLORS[c] for c in CLASSES] + [(90, 90, 90)], np.float32) / 255.0
+    fig, axes = plt.subplots(1, 2, figsize=(13, 6.4), sharex=True, sharey=True)
+    for ax, ids, name in ((axes[0], truth, "labels (SemanticKITTI)"), (axes[1], pred, "prediction")):
+        ax.set_facecolor((0.08, 0.08, 0.1))
+        ax.scatter(xy[:, 0], xy[:, 1], c=palette[np.where(ids < 0, len(CLASSES), ids)], s=0.3, linewidths=0)
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        _metres(ax, extent)
+    present = sorted(set(truth[truth >= 0].tolist()) | set(pred[pred >= 0].tolist()))
+    handles = [plt.Line2D([], [], marker="s", linestyle="", color=palette[k], label=CLASSES[k]) for k in present]
+    handles.append(plt.Line2D([], [], marker="s", linestyle="", color=palette[-1], label="unlabelled / not predicted"))
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 7), fontsize=8, frameon=False)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.96))
+    return _save(plt, fig, path)

@@ -90,12 +90,16 @@ def test_every_argument_of_every_subcommand_has_help():
 
     parser = build_parser()
     subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(subs.choices) >= {"info", "simulate", "pretrain", "eval", "export"}
-    for name, sub in subs.choices.items():
+    assert set(subs.choices) >= {"info", "simulate", "pretrain", "eval", "export", "segment"}
+    pending = list(subs.choices.items())
+    while pending:
+        name, sub = pending.pop()
         assert sub.description, name
         for action in sub._actions:
             if isinstance(action, argparse._HelpAction):
                 continue
             assert action.help and len(action.help) >= 12, (name, action.dest, action.help)
+            if isinstance(action, argparse._SubParsersAction):  # occmae segment train / eval
+                pending.extend((f"{name} {k}", v) for k, v in action.choices.items())
     text = subs.choices["eval"].format_help()
     assert "default: the checkpoint's calibrated" in text and "(default: 0)" in text

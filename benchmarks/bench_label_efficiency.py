@@ -1,0 +1,136 @@
+"""Label efficiency: 3D semantic segmentation fine-tuned from the Occupancy-MAE backbone against from scratch, on
+real SemanticKITTI labels, the paper's label-efficiency figure in miniature.
+
+    python benchmarks/bench_label_efficiency.py [--pretrain-epochs 3] [--steps 50] [--frames 1 2 5 30]
+                                                [--seeds 0 1 2] [--out label_efficiency.png]
+
+1. Pretraining, occmae's recipe of bench_completion (realtime preset, defaults, batch 1) on 36 unlabelled real
+   scans: the 6 KITTI object scans and the scans of odometry drives 00, 01, 02 (their labels unused).
+2. Fine-tuning (`occmae segment train`'s code) on the first 1, 2, 5 and all 30 labelled scans of drives 00, 01,
+   02, from the pretrained encoder and from a random one, with the same budget and schedule (``--steps``
+   optimizer steps, batch 1, AdamW one-cycle 3e-3) and seeds ``--seeds``.
+3. Evaluation (`occmae segment eval`'s code) on drives 03 and 04, which neither pretraining nor fine-tuning saw:
+   per-point mIoU over the classes present there, mean and spread (min-max) over the seeds.
+4. The frozen-backbone probe: decoder and classifier trained on all 30 scans on a frozen backbone, pretrained
+   against random: what the node's published features alone hold.
+The table is printed and the curve (mIoU against labelled scans) drawn to ``--out``. Everything stays in a
+temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import REALDATA, table  # noqa: E402
+
+from occmae_core.config import preset  # noqa: E402
+from occmae_core.evaluate_segment import evaluate_segmentation  # noqa: E402
+from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
+from occmae_core.train.segment import train_segmentation  # noqa: E402
+
+FINE_TUNE, HELD_OUT = ("00", "01", "02"), ("03", "04")
+
+
+def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    for name, color in (("pretrained", "tab:blue"), ("scratch", "tab:orange")):
+        m = np.array([np.mean(results[name][n]) for n in frames]) * 100
+        lo = np.array([np.min(results[name][n]) for n in frames]) * 100
+        hi = np.array([np.max(results[name][n]) for n in frames]) * 100
+        ax.plot(frames, m, marker="o", color=color, label=f"{name} (mean of seeds)")
+        ax.fill_between(frames, lo, hi, color=color, alpha=0.2, label=f"{name} (min-max of seeds)")
+    ax.set_xscale("log")
+    ax.set_xticks(frames)
+    ax.set_xticklabels([str(n) for n in frames])
+    ax.set_xlabel("labelled scans used for fine-tuning")
+    ax.set_ylabel("mIoU (%) on held-out drives 03, 04")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--pretrain-epochs", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--frames", type=int, nargs="+", default=[1, 2, 5, 30])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--out", default="label_efficiency.png")
+    args = ap.parse_args()
+    seqs = REALDATA / "kitti_odometry" / "sequences"
+    if not seqs.is_dir():
+        sys.exit(f"the SemanticKITTI drives are not under {seqs} (set OCCMAE_REALDATA)")
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(2)
+    tune = [str(seqs / d) for d in FINE_TUNE]
+    held = [str(seqs / d) for d in HELD_OUT]
+    t0 = time.time()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
+        ckpt = pretrain(preset("realtime"), PretrainOptions(unlabelled, tmp / "pretrain", epochs=args.pretrain_epochs,
+                                                            batch_size=1, progress=False))
+        print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)} "
+              f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
+        results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
+        for n in args.frames:
+            for name, init in (("pretrained", str(ckpt)), ("scratch", "scratch")):
+                for seed in args.seeds:
+                    run = tmp / f"{name}_{n}_{seed}"
+                    final = train_segmentation(tune, run, init=init, seed=seed, frames=n, steps=args.steps,
+                                               progress=False)
+                    r = evaluate_segmentation(str(final), held, progress=False)
+                    results[name].setdefault(n, []).append(r["miou"])
+                    print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
+                          f"  ({time.time() - t0:.0f} s)", flush=True)
+        probe: dict[str, list[float]] = {"pretrained": [], "random": []}
+        for name, init in (("pretrained", str(ckpt)), ("random", "scratch")):
+            for seed in args.seeds:
+                final = train_segmentation(tune, tmp / f"probe_{name}_{seed}", init=init, seed=seed,
+                                           frames=max(args.frames), steps=args.steps, freeze=True, progress=False)
+                probe[name].append(evaluate_segmentation(str(final), held, progress=False)["miou"])
+        absent = r["absent"]
+
+    def cell(v: list[float]) -> str:
+        return f"{100 * np.mean(v):.1f} ({100 * np.min(v):.1f}-{100 * np.max(v):.1f})"
+
+    rows = []
+    for n in args.frames:
+        p, s = results["pretrained"][n], results["scratch"][n]
+        gap = 100 * (np.mean(p) - np.mean(s))
+        beyond = "yes" if min(p) > max(s) else "no"
+        rows.append([n, cell(p), cell(s), f"{gap:+.1f}", beyond])
+    print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}; "
+          f"classes absent there, left out: {', '.join(absent)}")
+    print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
+                 "beyond the spread"], rows))
+    full = np.mean(results["scratch"][max(args.frames)])
+    reach = [n for n in args.frames if np.mean(results["pretrained"][n]) >= full]
+    print(f"scratch with all {max(args.frames)} scans: {100 * full:.1f}; the pretrained curve reaches it with "
+          f"{reach[0] if reach else 'none'} of them")
+    print(table(["frozen-backbone probe (all scans)", "mIoU mean (min-max)"],
+                [["pretrained features", cell(probe["pretrained"])], ["random features", cell(probe["random"])]]))
+    out = curve_png(args.frames, results, Path(args.out), f"SemanticKITTI miniature: fine-tuned on drives 00-02, "
+                    f"scored on 03-04 ({args.steps} steps, {len(args.seeds)} seeds)")
+    print(f"curve: {out}  ({time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
