@@ -72,6 +72,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--frames", type=int, nargs="+", default=[1, 2, 5, 30])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--backbone-lr-scale", type=float, default=1.0, help="the pretrained encoder's learning rate "
+                    "as a multiple of the decoder's (scratch always trains its encoder at the full rate)")
     ap.add_argument("--out", default="label_efficiency.png")
     args = ap.parse_args()
     seqs = REALDATA / "kitti_odometry" / "sequences"
@@ -95,7 +97,8 @@ def main() -> None:
                 for seed in args.seeds:
                     run = tmp / f"{name}_{n}_{seed}"
                     final = train_segmentation(tune, run, init=init, seed=seed, frames=n, steps=args.steps,
-                                               progress=False)
+                                               progress=False, backbone_lr_scale=args.backbone_lr_scale
+                                               if name == "pretrained" else 1.0)
                     r = evaluate_segmentation(str(final), held, progress=False)
                     results[name].setdefault(n, []).append(r["miou"])
                     print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
@@ -117,7 +120,8 @@ def main() -> None:
         gap = 100 * (np.mean(p) - np.mean(s))
         beyond = "yes" if min(p) > max(s) else "no"
         rows.append([n, cell(p), cell(s), f"{gap:+.1f}", beyond])
-    print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}; "
+    print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}, "
+          f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate; "
           f"classes absent there, left out: {', '.join(absent)}")
     print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
                  "beyond the spread"], rows))

@@ -13,6 +13,8 @@
    RELIABLE input); the point layout changing mid-stream (Velodyne 22-byte, PCL 32-byte, Ouster-like 48-byte).
 3. Training faults: ``--kills`` SIGKILLs at random moments of a loop of checkpoint writes (the file must always load,
    whole); pretraining into a 16 MB tmpfs (root only) that fills up (a one-line error, the last checkpoint intact).
+4. Damaged bags: copies of the real MCAP and SQLite bags cut at 25, 50, 75 and 95 %, one with a byte flipped in a
+   CRC'd chunk, an empty file: the clouds still readable and the problem named.
 """
 from __future__ import annotations
 
@@ -316,6 +318,49 @@ def training_faults(kills: int) -> list[list[object]]:
     return rows
 
 
+def damaged_bags() -> list[list[object]]:
+    """Real bags (copies in a temporary folder) cut at several offsets, one with a chunk failing its CRC, an empty
+    file: what `occmae info` and --skip-bad recover of each."""
+    import shutil
+
+    from occmae_core.sources.salvage import check_bag
+
+    sources = [REALDATA / "bags_ros2/kitti_sequence_velodyne_mcap/kitti_sequence_velodyne_mcap.mcap",
+               REALDATA / "bags_ros2/kitti_object_pclxyzi_sqlite3/kitti_object_pclxyzi_sqlite3.db3"]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for src in sources:
+            if not src.exists():
+                rows.append([src.name, "-", "not found (set OCCMAE_REALDATA)", "-"])
+                continue
+            data = src.read_bytes()
+            whole = check_bag(src).readable
+            for frac in (0.25, 0.5, 0.75, 0.95):
+                cut = tmp / f"cut_{int(frac * 100)}{src.suffix}"
+                cut.write_bytes(data[:int(len(data) * frac)])
+                h = check_bag(cut)
+                rows.append([f"{src.name} cut at {int(frac * 100)} %", f"{h.readable} of {whole}",
+                             "; ".join(h.problems)[:90], "")
+        src = sources[0]
+        if src.exists():  # rosbag2's C++ writer computes chunk CRCs; rosbags does not: rewrite it as the former does
+            sys.path.insert(0, str(ROOT))
+            from tests.test_damaged_bags import _rosbag2_style_mcap
+
+            crc = _rosbag2_style_mcap(src, tmp / "crc.mcap")
+            raw = bytearray(crc.read_bytes())
+            raw[len(raw) // 2] ^= 0xFF
+            (tmp / "bad_crc.mcap").write_bytes(bytes(raw))
+            h = check_bag(tmp / "bad_crc.mcap")
+            rows.append(["one byte flipped mid-file (CRC'd chunks)", f"{h.readable} of {check_bag(crc).readable}",
+                         "; ".join(h.problems)[:90], ""])
+        (tmp / "empty.mcap").write_bytes(b"")
+        h = check_bag(tmp / "empty.mcap")
+        rows.append(["empty .mcap", f"{h.readable}", "; ".join(h.problems), ""])
+        shutil.rmtree(tmp, ignore_errors=True)
+    return [r[:3] for r in rows]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0)
@@ -365,6 +410,8 @@ def main() -> None:
     if not args.no_training:
         print("\n3. Training faults")
         print(table(["fault", "outcome", "detail"], training_faults(args.kills)))
+    print("\n4. Damaged bags (what occmae info reports and --skip-bad reads)")
+    print(table(["file", "clouds readable", "problem found"], damaged_bags()))
 
 
 if __name__ == "__main__":

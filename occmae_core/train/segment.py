@@ -109,12 +109,13 @@ def build(init: str, preset_name: str | None) -> tuple[SegmentationNet, str]:
 def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scratch", preset_name: str | None = None,
                        epochs: int = 10, seed: int = 0, frames: int | None = None, freeze: bool = False,
                        steps: int | None = None, batch_size: int = 1, lr: float = 3e-3, resume: bool = False,
-                       progress: bool = True) -> Path:
+                       progress: bool = True, backbone_lr_scale: float = 1.0) -> Path:
     """Fine-tune and write ``out_dir/final.pth`` (and ``last.pth`` after each epoch); returns the final path.
 
     ``steps`` fixes the number of optimizer steps (the same budget whatever the number of frames); by default it
     is ``epochs`` passes over the frames. ``freeze`` trains the decoder and classifier on a fixed backbone (its
-    BatchNorm statistics too): the probe of what the published features alone hold.
+    BatchNorm statistics too): the probe of what the published features alone hold. ``backbone_lr_scale``
+    multiplies the encoder's learning rate (below 1: fine-tune a pretrained backbone gently).
     """
     out = Path(out_dir)
     torch.manual_seed(seed)
@@ -130,11 +131,14 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     if freeze:
         for p in net.encoder.parameters():
             p.requires_grad_(False)
-    params = [p for p in net.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-2)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=0.1)
+    encoder = [p for p in net.encoder.parameters() if p.requires_grad]
+    rest = [p for n, p in net.named_parameters() if not n.startswith("encoder.")]
+    groups = [(rest, lr)] + ([(encoder, lr * backbone_lr_scale)] if encoder else [])
+    opt = torch.optim.AdamW([{"params": ps} for ps, _ in groups], lr=lr, weight_decay=1e-2)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[m for _, m in groups], total_steps=total, pct_start=0.1)
     run = {"task": TASK, "sources": [str(s) for s in sources], "frames": [f.origin for f in data], "init": init_name,
-           "seed": seed, "freeze": freeze, "total_steps": total, "batch_size": batch_size, "lr": lr}
+           "seed": seed, "freeze": freeze, "total_steps": total, "batch_size": batch_size, "lr": lr,
+           "backbone_lr_scale": backbone_lr_scale}
     start = 0
     last = out / "last.pth"
     if resume:
