@@ -341,7 +341,7 @@ def damaged_bags() -> list[list[object]]:
                 cut.write_bytes(data[:int(len(data) * frac)])
                 h = check_bag(cut)
                 rows.append([f"{src.name} cut at {int(frac * 100)} %", f"{h.readable} of {whole}",
-                             "; ".join(h.problems)[:90], "")
+                             "; ".join(h.problems)[:90], ""])
         src = sources[0]
         if src.exists():  # rosbag2's C++ writer computes chunk CRCs; rosbags does not: rewrite it as the former does
             sys.path.insert(0, str(ROOT))

@@ -63,6 +63,20 @@ class Listener:
             time.sleep(0.05)
         return False
 
+    def quiet(self, seconds: float = 2.0, timeout: float = 60.0) -> bool:
+        """Wait until no output has arrived for ``seconds`` (late answers of an earlier test, on a loaded machine)."""
+        end = time.time() + timeout
+        last = {k: self.count(k) for k in self.got if k != "diag"}
+        calm = time.time()
+        while time.time() < end:
+            time.sleep(0.1)
+            now = {k: self.count(k) for k in self.got if k != "diag"}
+            if now != last:
+                last, calm = now, time.time()
+            elif time.time() - calm >= seconds:
+                return True
+        return False
+
     def diag_value(self, key: str) -> str | None:
         with self.lock:
             for msg in reversed(self.got["diag"]):
@@ -119,6 +133,7 @@ def test_real_clouds_reach_every_output_with_their_stamp_and_frame(node, realdat
 
     proc, lst = node
     stamps = {f.stamp_ns for f in iter_frames([realdata / bag], fields=[])}
+    assert lst.quiet(seconds=5.0)  # the previous bag's last answers may still be on their way
     before = {k: lst.count(k) for k in lst.got}
     player = subprocess.run([str(BIN / "bag_player"), "--ros-args", "-p", f"bag:={realdata / bag}", "-p", "rate:=0.25",
                              "-p", "output_topic:=/points"], capture_output=True, text=True, timeout=120)

@@ -346,7 +346,8 @@ def test_eval_writes_json_and_pictures(small_bag, eval_bag, tmp_path):
     assert meta == {"checkpoint": str(run / "final.pth"), "sources": [str(eval_bag)], "frames": 3,
                     "threshold": ckpt["config"]["train"]["threshold"], "preset": "realtime",
                     "occmae_version": __version__}
-    assert set(data) == {"model", "untrained", "dilation", "true_occupancy"}  # a simulated bag: the true scene too
+    assert set(data) == {"model", "untrained", "dilation", "true_occupancy", "damaged"}  # simulated: the true scene
+    assert data.pop("damaged") == []  # a whole bag: nothing salvaged or skipped
     truth = data.pop("true_occupancy")
     assert set(truth) == {"model", "untrained", "dilation"}
     # the scene holds far more than the sensor saw, and all that was masked is in it
