@@ -44,3 +44,26 @@ def kitti_drives():
     for drive in sorted(p.name for p in seqs.iterdir()):
         seq = KittiSequence(seqs / drive)
         yield drive, seq, [seq.frame(i) for i in range(len(seq))]
+
+
+def kitti_cloud_bodies(n: int) -> list:
+    """``n`` 64-beam cloud bodies (x, y, z, intensity in the Velodyne layout): the KITTI sequence scans under
+    $OCCMAE_REALDATA repeated, or simulated HDL-64E sweeps when they are absent."""
+    import numpy as np
+
+    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
+
+    scans = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
+    if not scans:
+        from occmae_core.simulate import Simulation, encode as sim_encode
+
+        sim = Simulation("hdl64", 0)
+        return [sim_encode(sim.frame(k % 5).points) for k in range(n)]
+    out = []
+    for k in range(n):
+        s = np.fromfile(scans[k % len(scans)], np.float32).reshape(-1, 4)
+        arr = np.zeros(len(s), VELODYNE_DTYPE)
+        for j, name in enumerate(("x", "y", "z", "intensity")):
+            arr[name] = s[:, j]
+        out.append(encode(arr))
+    return out

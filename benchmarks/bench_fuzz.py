@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(ROOT))
-from _common import REALDATA, table  # noqa: E402
+from _common import kitti_cloud_bodies, table  # noqa: E402
 
 from tests.fuzz_clouds import KINDS, MALFORMED_KINDS, decode_case, outcome, random_case  # noqa: E402
 
@@ -117,26 +117,6 @@ def fuzz_wire(n: int, seed: int) -> collections.Counter:
     return out
 
 
-def _valid_clouds(n: int) -> list:
-    """``n`` 64-beam clouds with x, y, z, intensity: KITTI scans (Velodyne layout) or simulated HDL-64E sweeps."""
-    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
-
-    scans = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
-    if scans:
-        out = []
-        for k in range(n):
-            s = np.fromfile(scans[k % len(scans)], np.float32).reshape(-1, 4)
-            arr = np.zeros(len(s), VELODYNE_DTYPE)
-            for j, name in enumerate(("x", "y", "z", "intensity")):
-                arr[name] = s[:, j]
-            out.append(encode(arr))
-        return out
-    from occmae_core.simulate import Simulation, encode as sim_encode
-
-    sim = Simulation("hdl64", 0)
-    return [sim_encode(sim.frame(k % 5).points) for k in range(n)]
-
-
 def fuzz_node(malformed: int, valid: int, seed: int) -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -180,7 +160,7 @@ def fuzz_node(malformed: int, valid: int, seed: int) -> dict:
     t0 = time.time()
     while not diag and time.time() - t0 < 120:
         time.sleep(0.1)
-    bodies = _valid_clouds(valid)
+    bodies = kitti_cloud_bodies(valid)
     # the malformed stream: every malformed kind that a PointCloud2 can carry, and valid layouts without intensity
     kinds = [k for k in MALFORMED_KINDS if k != "negative_offset"] + ["valid"]
     bad = []

@@ -32,7 +32,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import REALDATA, kitti_cloud_bodies, table  # noqa: E402
 
 TOPIC = "/reliability_points"
 
@@ -75,26 +75,6 @@ def rss_mb(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def _valid_clouds(n: int) -> list:
-    """``n`` 64-beam cloud bodies with x, y, z, intensity (KITTI scans, else simulated HDL-64E sweeps)."""
-    from occmae_core.pointcloud2 import VELODYNE_DTYPE, encode
-
-    scans = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
-    if not scans:
-        from occmae_core.simulate import Simulation, encode as sim_encode
-
-        sim = Simulation("hdl64", 0)
-        return [sim_encode(sim.frame(k).points) for k in range(n)]
-    out = []
-    for k in range(n):
-        s = np.fromfile(scans[k % len(scans)], np.float32).reshape(-1, 4)
-        arr = np.zeros(len(s), VELODYNE_DTYPE)
-        for j, name in enumerate(("x", "y", "z", "intensity")):
-            arr[name] = s[:, j]
-        out.append(encode(arr))
-    return out
 
 
 def _layouts(body) -> list:
@@ -259,21 +239,12 @@ def faults(client: Client, node_proc: subprocess.Popen, bodies: list) -> list[li
     return rows
 
 
-_WRITER = """
-import sys, torch
-from occmae_core.checkpoint import save_atomic
-v = 0
-while True:
-    save_atomic({"version": torch.tensor(v), "w": torch.full((4_000_000,), float(v))}, sys.argv[1])
-    print(v, flush=True)
-    v += 1
-"""
-
-
 def training_faults(kills: int) -> list[list[object]]:
     import torch
 
+    sys.path.insert(0, str(ROOT))
     from occmae_core.checkpoint import remove_stale_temporaries
+    from tests.test_train import _WRITER
 
     rows = []
     rng = random.Random(0)
@@ -373,7 +344,7 @@ def main() -> None:
 
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    bodies = _valid_clouds(6)
+    bodies = kitti_cloud_bodies(6)
     node_proc = subprocess.Popen([str(Path(sys.executable).parent / "occupancy_node"), "--ros-args", "-r",
                                   f"points:={TOPIC}", "-p", "input_qos:=reliable"],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -57,7 +57,7 @@ class Salvage:
     problems: list[str] = field(default_factory=list)
 
 
-def _mcap_records(path: Path, data: bytes | mmap.mmap, out: Salvage) -> Iterator[tuple[int, int, bytes]]:
+def _mcap_records(data: bytes | mmap.mmap, out: Salvage) -> Iterator[tuple[int, int, bytes]]:
     """(channel id, log time ns, payload) of every readable message of an MCAP image, in file order; schemas,
     channels and problems are recorded in ``out`` as they are met."""
     from mcap.data_stream import ReadDataStream
@@ -125,13 +125,13 @@ def _mcap_records(path: Path, data: bytes | mmap.mmap, out: Salvage) -> Iterator
 def _mcap_messages(path: Path, image: bytes | None, out: Salvage) -> Iterator[tuple[int, int, bytes]]:
     """:func:`_mcap_records` over the file (memory-mapped) or over its decompressed ``image``."""
     if image is not None:
-        yield from _mcap_records(path, image, out)
+        yield from _mcap_records(image, out)
         return
     if path.stat().st_size == 0:
-        yield from _mcap_records(path, b"", out)
+        yield from _mcap_records(b"", out)
         return
     with open(path, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as m:
-        yield from _mcap_records(path, m, out)
+        yield from _mcap_records(m, out)
 
 
 def _padded_sqlite(path: Path, out: Salvage) -> Path | None:

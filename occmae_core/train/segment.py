@@ -23,8 +23,8 @@ from occmae_core.checkpoint import (CheckpointError, checkpoint_config, load_che
                                     remove_stale_temporaries, save_atomic)
 from occmae_core.config import OccMAEConfig, preset
 from occmae_core.features import point_features
-from occmae_core.segmentation import (CLASSES, IGNORE, SegmentationNet, class_weights, point_voxel_index,
-                                      segmentation_loss, training_labels, voxel_labels)
+from occmae_core.segmentation import (SegmentationNet, class_weights, point_voxel_index, segmentation_loss,
+                                      training_labels, voxel_labels)
 from occmae_core.sources import expand_sources
 from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 from occmae_core.train.dataset import augment
@@ -209,6 +209,3 @@ def load_segmentation(path: str | Path) -> tuple[SegmentationNet, dict[str, Any]
     net.load_state_dict(ckpt["model"])
     return net.eval(), ckpt
 
-
-__all__ = ["CLASSES", "IGNORE", "LabelledFrame", "labelled_frames", "load_segmentation", "train_segmentation",
-           "voxelized"]
