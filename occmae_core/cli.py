@@ -44,6 +44,8 @@ def _pretrain(args: argparse.Namespace) -> int:
     from occmae_core.train.loop import PretrainOptions, pretrain
 
     config = preset(args.preset)
+    if args.decoder:
+        config = config.with_decoder(args.decoder)
     if args.config:
         config = config.merged(OccMAEConfig.read_overrides(args.config))
     if args.on_nan:
@@ -225,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("sources", nargs="+", help=sources_help)
     q.add_argument("--topic", help=topic_help)
     q.add_argument("--preset", choices=sorted(PRESETS), default="realtime", help="configuration preset")
+    q.add_argument("--decoder", choices=("dense", "sparse"), help="occupancy decoder: dense (the paper's) or sparse "
+                   "(coarse to fine, cost with the occupied voxels: any grid, 10x+ faster); default the preset's, "
+                   "dense")
     q.add_argument("--config", help="YAML file of overrides on top of the preset (nested keys, e.g. loss: "
                    "{target_frames: 3}); unknown keys are errors")
     q.add_argument("--epochs", type=int, help="passes over the sources (default: the preset's train.epochs)")

@@ -73,19 +73,25 @@ class MaskingConfig:
 
 @dataclass
 class DecoderConfig:
-    """kind: "dense" (the paper's three transposed 3D convolutions);
+    """kind: "dense" (the paper's three transposed 3D convolutions, a logit for every voxel of the grid) or "sparse"
+        (:class:`~occmae_core.model.decoders.SparseDecoder`: coarse to fine over the proposed voxels only, for any
+        grid; it takes no shortcut, its skip connections carry the visible voxels);
     prior_probability: initial occupancy probability of every voxel (the last layer's bias, focal-loss style);
     zero_init: the last layer's weights start at zero, so the untrained decoder adds the same logit everywhere
         instead of noise;
     shortcut: add a learned 3 x 3 x 3 filter over the visible voxels at full resolution, one per masking band,
         to the logits (:class:`~occmae_core.model.occmae.VisibleShortcut`; not in the paper);
-    shortcut_init: its initial weight, in logits per visible neighbour."""
+    shortcut_init: its initial weight, in logits per visible neighbour;
+    keep_threshold: (sparse) probability below which a proposal is pruned before the next level at inference;
+    max_keep: (sparse) at most this many voxels per sample go on from a level (the most likely)."""
 
     kind: str = "dense"
     prior_probability: float = 0.01
     zero_init: bool = True
     shortcut: bool = True
     shortcut_init: float = 2.0
+    keep_threshold: float = 0.05
+    max_keep: int = 200_000
 
 
 @dataclass
@@ -178,10 +184,27 @@ class OccMAEConfig:
             raise ConfigError(f"train.on_nan {self.train.on_nan!r}; choose stop or skip")
         if self.train.shortcut_lr_scale <= 0:
             raise ConfigError(f"train.shortcut_lr_scale {self.train.shortcut_lr_scale} must be positive")
-        if self.decoder.kind != "dense":
-            raise ConfigError(f"decoder.kind {self.decoder.kind!r}; the available decoder is 'dense'")
-        self._check_dense_decoder()
+        d = self.decoder
+        if d.kind not in ("dense", "sparse"):
+            raise ConfigError(f"decoder.kind {d.kind!r}; choose dense or sparse")
+        if d.kind == "dense":
+            self._check_dense_decoder()
+            return self
+        if d.shortcut:
+            raise ConfigError("decoder.shortcut is for the dense decoder; set it to false with decoder.kind sparse "
+                              "(its skip connections carry the visible voxels)")
+        if self.loss.supervise == "masked":
+            raise ConfigError("loss.supervise 'masked' needs the dense decoder's full grid; with decoder.kind sparse "
+                              "choose all or masked_and_free")
+        if not 0.0 < d.keep_threshold < 1.0:
+            raise ConfigError(f"decoder.keep_threshold {d.keep_threshold} must lie in (0, 1)")
+        if d.max_keep < 1:
+            raise ConfigError(f"decoder.max_keep {d.max_keep} must be at least 1")
         return self
+
+    def with_decoder(self, kind: str) -> "OccMAEConfig":
+        """A copy with decoder ``kind``, the shortcut on for dense and off for sparse."""
+        return self.merged({"decoder": {"kind": kind, "shortcut": kind == "dense"}})
 
     def _check_dense_decoder(self) -> None:
         nx, ny, nz = self.voxel.grid_size

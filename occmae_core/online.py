@@ -12,8 +12,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from occmae_core.model.decoders import SparseLogits
+from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE
 from occmae_core.voxelize import occupied_coords, voxel_centers
+
+#: What ``OnlinePredictor(encoder=...)`` accepts: spconv's own path, or the PyTorch gather-GEMM path in float32 or
+#: bfloat16; "auto" is bfloat16 where the CPU multiplies it natively, else float32, and spconv on CUDA.
+ENCODERS = ("auto", "spconv", "float32", "bfloat16")
 
 
 #: The logit given to the input's own voxels (sigmoid 1 in float32).
@@ -47,11 +53,23 @@ class OnlinePredictor:
         bev_z_min, bev_z_max: height band (sensor frame, m) projected into the occupancy grid.
         keep_input: publish the input's own voxels as occupied (probability 1) whatever the decoder says of them:
             a return is an observation, and the decoder's job online is what the sweep did not see.
+        encoder: one of ``ENCODERS`` (the fast paths agree with spconv within 1e-5 in float32 and 1e-2 of the
+            largest feature in bfloat16: ``tests/test_fast_encoder.py``).
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
-                 max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True):
+                 max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True,
+                 encoder: str = "auto", fast_encoder: FastEncoder | None = None):
         self.model = model.eval()
+        self.encoder_kind = self.resolve_encoder(encoder, model.device)
+        if fast_encoder is not None and fast_encoder.dtype != {"float32": torch.float32, "bfloat16": torch.bfloat16,
+                                                                "spconv": None}[self.encoder_kind]:
+            fast_encoder = None
+        if self.encoder_kind == "spconv":
+            self.fast_encoder = None
+        else:  # folding the weights costs a few ms: a caller that rebuilds the predictor hands the old one back
+            self.fast_encoder = fast_encoder or FastEncoder(
+                model.encoder, torch.bfloat16 if self.encoder_kind == "bfloat16" else torch.float32)
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
@@ -64,6 +82,17 @@ class OnlinePredictor:
         r = np.hypot(xc[None, :], yc[:, None])
         self._outside = (r < min_range) | (r > max_range)
 
+    @staticmethod
+    def resolve_encoder(name: str, device: torch.device) -> str:
+        """``name`` with "auto" resolved for ``device``; ValueError naming the choices for an unknown one."""
+        if name not in ENCODERS:
+            raise ValueError(f"encoder {name!r}; choose one of {', '.join(ENCODERS)}")
+        if device.type != "cpu":
+            return "spconv"  # the gather-GEMM path is for CPUs; spconv's CUDA kernels are the fast path there
+        if name == "auto":
+            return "bfloat16" if bf16_supported() else "float32"
+        return name
+
     def process(self, points: np.ndarray, want_bev_features: bool = False, want_occupancy: bool = True
                 ) -> OnlineResult:
         """``points``: (N, C) float32 in the model's feature order (x, y, z first). ``want_occupancy=False``
@@ -71,9 +100,12 @@ class OnlinePredictor:
         t0 = time.perf_counter()
         pts = self.in_range(points)
         t1 = time.perf_counter()
-        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy)
+        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
+                                  encoder=self.fast_encoder, sparse_output=True)
         t2 = time.perf_counter()
-        if want_occupancy:
+        if want_occupancy and pred.sparse is not None:
+            xyz, p, grid = self._sparse_occupancy(pred.sparse, pts)
+        elif want_occupancy:
             xyz, p, grid = self._occupancy(self._final_logits(pred.logits[0], pts))
         else:
             xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
@@ -110,7 +142,8 @@ class OnlinePredictor:
         """[nz, ny, nx] logits of what :meth:`process` publishes (the input's voxels at ``OBSERVED_LOGIT`` when
         ``keep_input``); a voxel is published where its logit is at least ``logit(threshold)``."""
         pts = self.in_range(points)
-        return self._final_logits(self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))]).logits[0], pts)
+        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder)
+        return self._final_logits(pred.logits[0], pts)
 
     def _final_logits(self, logits: torch.Tensor, pts: np.ndarray) -> torch.Tensor:
         """The range's layers of [41, ny, nx] ``logits`` (modified in place), the input's own voxels set to
@@ -135,6 +168,32 @@ class OnlinePredictor:
         else:
             band = torch.zeros(logits.shape[1:])
         grid = np.round(band.numpy() * 100.0).astype(np.int8)
+        grid[self._outside] = -1
+        return xyz, p, grid
+
+    def _sparse_occupancy(self, proposals: SparseLogits, pts: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume: the input's
+        voxels join them at ``OBSERVED_LOGIT`` (when ``keep_input``), every other voxel is empty."""
+        nz, ny, nx = self.model.config.voxel.sparse_shape
+        coords, logits = proposals.coords[:, 1:].long(), proposals.logits
+        if self.keep_input and len(pts):
+            seen = occupied_coords(torch.from_numpy(pts[:, :3]), self.model.config.voxel).long()
+            keys = torch.cat([(coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2],
+                              (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2]])
+            values = torch.cat([logits, torch.full((len(seen),), OBSERVED_LOGIT)])
+            keys, inverse = torch.unique(keys, return_inverse=True)
+            logits = torch.full((len(keys),), -float("inf")).scatter_reduce_(0, inverse, values, "amax")
+            coords = torch.stack([keys // (ny * nx), keys // nx % ny, keys % nx], dim=1)
+        t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
+        sel = logits >= t
+        occ = coords[sel]
+        xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)
+        p = torch.sigmoid(logits[sel]).numpy().astype(np.float32)
+        in_band = self._band[coords[:, 0]]
+        cells = (coords[in_band, 1] * nx + coords[in_band, 2])
+        band = torch.zeros(ny * nx).scatter_reduce_(0, cells, torch.sigmoid(logits[in_band]), "amax")
+        grid = np.round(band.view(ny, nx).numpy() * 100.0).astype(np.int8)
         grid[self._outside] = -1
         return xyz, p, grid
 

@@ -47,7 +47,8 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 #: Every parameter the node declares, in declaration order.
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "bev_z_min",
                    "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
-                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "threshold")
+                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "encoder",
+                   "threshold")
 
 
 def default_checkpoint() -> str:
@@ -87,6 +88,8 @@ class OccupancyNode(Node):
         p("max_markers", 20000, _describe("voxels in ~/occupancy_markers at most", 1, 1_000_000, integer=True))
         p("input_qos", "best_available", _describe("best_available, sensor_data, reliable or system_default"))
         p("num_threads", 2, _describe("torch CPU threads", 1, 256, integer=True))
+        p("encoder", "auto", _describe("encoder implementation: auto, spconv, float32 or bfloat16 (auto: the "
+                                       "PyTorch gather-GEMM path, bfloat16 where the CPU has it; spconv on CUDA)"))
 
         torch.set_num_threads(int(self.get_parameter("num_threads").value))
         self.device = self._device(str(self.get_parameter("device").value))
@@ -97,7 +100,7 @@ class OccupancyNode(Node):
           _describe("occupancy probability published as occupied (default: the checkpoint's)", 0.0, 1.0))
         self.channels = model.config.features.channels
         self.intensity_auto = True
-        self.predictor = OnlinePredictor(model)
+        self.predictor = OnlinePredictor(model, encoder=str(self.get_parameter("encoder").value))
         self._apply_params()
         self.add_on_set_parameters_callback(self._on_params)
 
@@ -129,7 +132,8 @@ class OccupancyNode(Node):
         self._last_rejection = ""
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f"occupancy_node ready: checkpoint {self.checkpoint} ({model.config.name} preset, "
-                               f"features {', '.join(self.channels)}), device {self.device}, input QoS {qos_name}")
+                               f"features {', '.join(self.channels)}, {model.config.decoder.kind} decoder), device "
+                               f"{self.device}, encoder {self.predictor.encoder_kind}, input QoS {qos_name}")
 
     # ------------------------------------------------------------------ parameters
     def _device(self, name: str) -> torch.device:
@@ -143,8 +147,10 @@ class OccupancyNode(Node):
     def _apply_params(self, overrides: dict | None = None) -> None:
         get = lambda n: (overrides or {}).get(n, self.get_parameter(n).value)
         m = self.predictor.model
+        old = self.predictor
         self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
-                                         float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")))
+                                         float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")),
+                                         old.encoder_kind, old.fast_encoder)
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale
@@ -153,7 +159,7 @@ class OccupancyNode(Node):
         self.max_markers = int(get("max_markers"))
 
     def _on_params(self, params) -> SetParametersResult:
-        fixed = {"checkpoint", "device", "input_qos", "num_threads"}
+        fixed = {"checkpoint", "device", "input_qos", "num_threads", "encoder"}
         changed = {q.name: q.value for q in params}
         if fixed & set(changed):
             return SetParametersResult(successful=False,

@@ -45,6 +45,8 @@ VOXELS = ("tests/test_model.py::test_voxelizer_equals_the_slow_reference_on_real
           "tests/test_model.py::test_occupancy_target_is_never_truncated_by_the_cap")
 SHORTCUT = ("tests/test_model.py::test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels",
             "tests/test_model.py::test_untrained_model_scores_a_voxel_by_its_visible_neighbours")
+FAST = ("tests/test_fast_encoder.py",)
+SPARSE = ("tests/test_sparse_decoder.py",)
 MUTATIONS = [
     # --- poses and multi-frame targets
     M("fused target: rotation not transposed", "occmae_core/train/dataset.py",
@@ -187,6 +189,27 @@ MUTATIONS = [
     M("message compression not recognised without metadata", "occmae_core/sources/bags.py",
       "if bytes(data[:4]) != ZSTD_MAGIC:", "if True:",
       ("tests/test_damaged_bags.py::test_a_compressed_bag_reads_without_its_metadata",)),
+    # --- fast inference encoder and sparse decoder
+    M("fast encoder: kernel taps read mirrored", "occmae_core/model/fast_encoder.py",
+      "pos = coords[:, axis + 1, None] * s - p + torch.arange(k, dtype=coords.dtype)",
+      "pos = coords[:, axis + 1, None] * s - p + torch.arange(k - 1, -1, -1, dtype=coords.dtype)", FAST),
+    M("fast encoder: BatchNorm folded without the mean", "occmae_core/model/fast_encoder.py",
+      "bias = norm.bias.detach() - norm.running_mean * scale", "bias = norm.bias.detach()", FAST),
+    M("fast encoder: strided outputs one voxel off", "occmae_core/model/fast_encoder.py",
+      "terms.append(torch.where(ok, torch.div(num, s, rounding_mode=\"floor\") * mult[axis], cells))",
+      "terms.append(torch.where(ok, (torch.div(num, s, rounding_mode=\"floor\") + 1).clamp(max=n_out - 1) * mult[axis], cells))",
+      FAST),
+    M("sparse decoder: true cells not kept in training", "occmae_core/model/decoders.py",
+      "        if true is not None:\n            keep |= true", "        pass", SPARSE),
+    M("sparse decoder: children not doubled in z", "occmae_core/model/decoders.py",
+      "coords = (coords[:, None, :] * torch.tensor([1, 2, 2, 2])", "coords = (coords[:, None, :] * torch.tensor([1, 1, 2, 2])",
+      SPARSE),
+    M("sparse node path: BEV grid transposed", "occmae_core/online.py",
+      "cells = (coords[in_band, 1] * nx + coords[in_band, 2])", "cells = (coords[in_band, 2] * nx + coords[in_band, 1])",
+      SPARSE),
+    M("sparse node path: input voxels not kept", "occmae_core/online.py",
+      "        if self.keep_input and len(pts):\n            seen = occupied_coords", "        if False:\n            seen = occupied_coords",
+      SPARSE),
     # --- segmentation downstream
     M("learning map: moving cars ignored", "occmae_core/segmentation.py", "252: 1,", "252: 0,",
       ("tests/test_segment.py::test_the_learning_map_folds_moving_classes_and_drops_instances",)),

@@ -1,10 +1,16 @@
-"""Occupancy decoders: stride-8 encoder output -> one occupancy logit per voxel of the full grid."""
+"""Occupancy decoders: stride-8 encoder output -> occupancy logits at full resolution.
+
+``dense``: the paper's, a logit for every voxel of the grid. ``sparse``: coarse to fine, logits for the voxels it
+proposes (every other voxel is certainly empty).
+"""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import spconv.pytorch as spconv
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -43,4 +49,202 @@ class DenseDecoder(nn.Module):
         return self.deconv3(self.deconv2(self.deconv1(x))).squeeze(1)
 
 
-DECODERS = {"dense": DenseDecoder}
+
+
+# ---------------------------------------------------------------------------------------------------- sparse
+@dataclass
+class Stage:
+    """One level of the sparse decoder: the voxels it proposed and their occupancy logits.
+
+    coords: (K, 4) int (b, z, y, x) at this level (level 0 = full resolution, level l = 2^l voxels per cell and
+    axis); logits: (K,); shape: (nz, ny, nx) of the level's grid; level: l.
+    """
+
+    coords: torch.Tensor
+    logits: torch.Tensor
+    shape: tuple[int, int, int]
+    level: int
+
+
+@dataclass
+class SparseLogits:
+    """Full-resolution logits of the voxels the sparse decoder proposed; every other voxel counts as
+    ``fill`` (certainly empty). coords: (K, 4) int64 (b, z, y, x); logits: (K,); shape: [B, nz + 1, ny, nx]."""
+
+    coords: torch.Tensor
+    logits: torch.Tensor
+    shape: tuple[int, int, int, int]
+
+    def dense(self, fill: float) -> torch.Tensor:
+        """[B, nz + 1, ny, nx] grid (differentiable in ``logits``)."""
+        b, nz, ny, nx = self.shape
+        c = self.coords
+        flat = ((c[:, 0] * nz + c[:, 1]) * ny + c[:, 2]) * nx + c[:, 3]
+        grid = torch.full((b * nz * ny * nx,), fill, dtype=self.logits.dtype, device=self.logits.device)
+        return grid.index_put((flat,), self.logits).view(self.shape)
+
+
+def pooled_keys(coords: torch.Tensor, level: int, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Sorted unique keys ((b * nz + z) * ny + y) * nx + x of full-resolution ``coords`` (M, 4) pooled to
+    ``level`` (coordinates >> level) on a grid of ``shape``."""
+    c = coords.long().clone()
+    c[:, 1:] >>= level
+    nz, ny, nx = shape
+    return torch.unique(((c[:, 0] * nz + c[:, 1]) * ny + c[:, 2]) * nx + c[:, 3])
+
+
+def contains(sorted_keys: torch.Tensor, coords: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """(K,) bool: whether each of (K, 4) ``coords`` has its key in ``sorted_keys``."""
+    nz, ny, nx = shape
+    keys = ((coords[:, 0] * nz + coords[:, 1]) * ny + coords[:, 2]) * nx + coords[:, 3]
+    if not len(sorted_keys):
+        return torch.zeros(len(keys), dtype=torch.bool, device=keys.device)
+    pos = torch.searchsorted(sorted_keys, keys).clamp(max=len(sorted_keys) - 1)
+    return sorted_keys[pos] == keys
+
+
+class GatherConv(nn.Module):
+    """A submanifold 3 x 3 x 3 convolution as gather-GEMM over a neighbour table (autograd through plain PyTorch
+    operations: no spconv backward on the CPU). Weight [out, 3, 3, 3, in] (spconv's KRSC layout), no bias."""
+
+    def __init__(self, c_in: int, c_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(c_out, 3, 3, 3, c_in))
+        nn.init.kaiming_uniform_(self.weight.view(c_out, -1), a=math.sqrt(5))
+
+    def forward(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        if not len(neighbours):
+            return features.new_zeros(0, len(self.weight))
+        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
+        gathered = torch.index_select(padded, 0, neighbours.reshape(-1)).reshape(len(neighbours), -1)
+        return gathered @ self.weight.reshape(len(self.weight), -1).t()
+
+
+class SparseDecoder(nn.Module):
+    """Coarse-to-fine generative decoder: from the encoder's stride-8 voxels to full resolution (8 -> 4 -> 2 -> 1),
+    with a cost that grows with the occupied voxels, not with the volume.
+
+    level 3  the encoder's ``x_conv4`` voxels, each with its own features and those of the stride-8 output
+             (``encoded``, z-downsampled: the voxel of its z-parent), mixed by a linear layer and a 3 x 3 x 3
+             convolution
+    level l  every kept voxel of level l + 1 proposes its 8 children (a generative transposed convolution with a
+             2 x 2 x 2 kernel, stride 2: one matrix per child offset); the encoder's features of level l are added
+             where the child is one of its voxels (skip connection); BatchNorm, ReLU, a 3 x 3 x 3 convolution at
+             levels 2 and 1
+    head     a linear layer per level gives each voxel an occupancy logit; voxels below ``keep_threshold`` are
+             pruned, and at most ``max_keep`` per sample (the most likely) go on to the next level. The cells of the
+             encoder's input voxels are always kept (they hold a return), and in training so are the true occupied
+             voxels of the level (the target pooled to it), so every positive of the next level is proposed and
+             supervised; the pruned negatives are supervised at their own level.
+
+    The encoder's voxels at level l contain the parents (coordinates >> 1) of its voxels at level l - 1 (its
+    strided convolutions dilate), so every visible voxel's cells are proposed from the start.
+
+    Args:
+        in_channels: channels of ``encoded`` (128).
+        sparse_shape: (nz + 1, ny, nx) of the full-resolution grid; ``height``: the layers that can hold points
+            (nz; OpenPCDet's extra top layer is never proposed).
+        keep_threshold: probability below which a proposal is pruned (inference) before the next level.
+        max_keep: at most this many voxels per sample go on from a level.
+    """
+
+    channels = (64, 32, 16, 8)  # levels 3, 2, 1, 0
+    skip_channels = (64, 64, 32, 16)  # x_conv4, x_conv3, x_conv2, x_conv1
+
+    def __init__(self, in_channels: int, prior_probability: float, zero_init: bool, sparse_shape, height: int,
+                 keep_threshold: float = 0.05, max_keep: int = 200_000):
+        super().__init__()
+        self.sparse_shape, self.height = tuple(sparse_shape), height
+        self.keep_logit = math.log(keep_threshold / (1.0 - keep_threshold))
+        self.max_keep = max_keep
+        c3, c2, c1, c0 = self.channels
+        self.mix = nn.Linear(self.skip_channels[0] + in_channels, c3, bias=False)
+        self.mix_norm = nn.BatchNorm1d(c3, eps=1e-3)
+        self.up = nn.ParameterList([nn.Parameter(torch.empty(a, 8 * b)) for a, b in ((c3, c2), (c2, c1), (c1, c0))])
+        for w in self.up:
+            nn.init.kaiming_uniform_(w.t(), a=math.sqrt(5))
+        self.skip = nn.ModuleList([nn.Linear(s, c, bias=False) for s, c in zip(self.skip_channels[1:], (c2, c1, c0))])
+        self.norm = nn.ModuleList([nn.BatchNorm1d(c, eps=1e-3) for c in (c2, c1, c0)])
+        self.refine = nn.ModuleList([GatherConv(c, c) for c in (c3, c2, c1)])
+        self.refine_norm = nn.ModuleList([nn.BatchNorm1d(c, eps=1e-3) for c in (c3, c2, c1)])
+        self.heads = nn.ModuleList([nn.Linear(c, 1) for c in self.channels])
+        for h in self.heads:
+            nn.init.constant_(h.bias, math.log(prior_probability / (1.0 - prior_probability)))
+        if zero_init:
+            nn.init.zeros_(self.heads[-1].weight)
+        self.register_buffer("child_offsets", torch.cartesian_prod(*[torch.arange(2)] * 3), persistent=False)
+
+    def forward(self, encoded: spconv.SparseConvTensor, multi: dict[str, spconv.SparseConvTensor],
+                target: torch.Tensor | None = None) -> tuple[list[Stage], SparseLogits]:
+        """The proposals of every level and the full-resolution logits.
+
+        Args:
+            encoded, multi: the encoder's outputs.
+            target: (T, 4) int (b, z, y, x) full-resolution occupied voxels, kept at every level (training); None
+                in inference.
+        """
+        from occmae_core.model.fast_encoder import LevelIndex, submanifold_map
+
+        b = encoded.batch_size
+        x4 = multi["x_conv4"]
+        coords = x4.indices.long()
+        enc_index = LevelIndex(encoded.indices.long(), tuple(encoded.spatial_shape), b)
+        parent = coords.clone()
+        parent[:, 1] = torch.clamp(coords[:, 1] // 2, max=encoded.spatial_shape[0] - 1)
+        enc_rows = enc_index.rows(enc_index.keys(parent))
+        enc_feats = torch.cat([encoded.features, encoded.features.new_zeros(1, encoded.features.shape[1])])[enc_rows]
+        x = F.relu(self.mix_norm(self.mix(torch.cat([x4.features, enc_feats], dim=1))))
+        stages: list[Stage] = []
+        skips = [multi["x_conv3"], multi["x_conv2"], multi["x_conv1"]]
+        visible = skips[2].indices.long()  # submanifold: x_conv1's voxels are the encoder's input voxels
+        # the encoder's level grids: z 41 -> 21 -> 11 -> 5 (conv4 has no z padding), x and y halved, rounded up
+        shapes = {3: x4.spatial_shape, 2: skips[0].spatial_shape, 1: skips[1].spatial_shape, 0: skips[2].spatial_shape}
+        for level in (3, 2, 1, 0):
+            shape = tuple(int(v) for v in shapes[level])
+            if level < 3:  # propose the 8 children of every kept parent
+                i = 3 - level - 1
+                c_out = self.channels[3 - level]
+                x = (x @ self.up[i]).reshape(len(x) * 8, c_out)
+                coords = (coords[:, None, :] * torch.tensor([1, 2, 2, 2]) + F.pad(self.child_offsets, (1, 0))[None]
+                          ).reshape(-1, 4)
+                height = self.height if level == 0 else shape[0]
+                inside = (coords[:, 1] < height) & (coords[:, 2] < shape[1]) & (coords[:, 3] < shape[2])
+                x, coords = x[inside], coords[inside]
+                skip = skips[i]
+                skip_index = LevelIndex(skip.indices.long(), tuple(skip.spatial_shape), b)
+                rows = skip_index.rows(skip_index.keys(coords))
+                skip_feats = torch.cat([skip.features, skip.features.new_zeros(1, skip.features.shape[1])])
+                x = F.relu(self.norm[i](x + self.skip[i](torch.index_select(skip_feats, 0, rows))))
+            if level > 0:  # context: a 3 x 3 x 3 convolution over this level's voxels
+                r = 3 - level
+                neighbours = submanifold_map(LevelIndex(coords, shape, b), (3, 3, 3))
+                x = F.relu(self.refine_norm[r](x + self.refine[r](x, neighbours)))
+            logits = self.heads[3 - level](x).squeeze(1)
+            stages.append(Stage(coords, logits, shape, level))
+            if level == 0:
+                break
+            keep = self._keep(logits.detach(), coords, level, shape, target, visible, b)
+            x, coords = x[keep], coords[keep]
+        final = stages[-1]
+        return stages, SparseLogits(final.coords, final.logits, (b, *self.sparse_shape))
+
+    def _keep(self, logits: torch.Tensor, coords: torch.Tensor, level: int, shape, target, visible: torch.Tensor,
+              batch_size: int) -> torch.Tensor:
+        """Indices of the voxels that go on to the next level: the likely ones, the cells of the encoder's input
+        voxels (a cell holding a return is occupied at every level) and, in training, the true ones."""
+        keep = logits >= self.keep_logit
+        keep |= contains(pooled_keys(visible, level, shape), coords, shape)
+        true = contains(pooled_keys(target, level, shape), coords, shape) if target is not None else None
+        if true is not None:
+            keep |= true
+        score = logits.clone()
+        if true is not None:
+            score[true] = float("inf")
+        out = []
+        for s in range(batch_size):  # the budget is per sample
+            idx = torch.nonzero(keep & (coords[:, 0] == s)).squeeze(1) if batch_size > 1 else torch.nonzero(keep).squeeze(1)
+            if len(idx) > self.max_keep:
+                idx = idx[torch.topk(score[idx], self.max_keep).indices]
+            out.append(idx)
+        return torch.cat(out)
+

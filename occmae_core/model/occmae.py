@@ -20,7 +20,7 @@ from torch import nn
 
 from occmae_core.config import OccMAEConfig, VoxelConfig
 from occmae_core.masking import band_index, horizontal_range, range_aware_mask
-from occmae_core.model.decoders import DECODERS
+from occmae_core.model.decoders import DenseDecoder, SparseDecoder, SparseLogits, Stage, contains, pooled_keys
 from occmae_core.model.encoder import VoxelBackBone8x
 from occmae_core.model.losses import focal_loss
 from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
@@ -33,26 +33,30 @@ EMPTY_LOGIT = -30.0
 @dataclass
 class TrainOutput:
     """loss: scalar; logits: [B, 41, ny, nx]; target, visible, masked: bool grids of the same shape (masked =
-    occupied voxels the encoder did not see); metrics: floats for logging."""
+    occupied voxels the encoder did not see); metrics: floats for logging. The sparse decoder makes no grid:
+    the four grids are None and ``stages`` holds its proposals level by level."""
 
     loss: torch.Tensor
-    logits: torch.Tensor
-    target: torch.Tensor
-    visible: torch.Tensor
-    masked: torch.Tensor
+    logits: torch.Tensor | None
+    target: torch.Tensor | None
+    visible: torch.Tensor | None
+    masked: torch.Tensor | None
     metrics: dict[str, float]
+    stages: list[Stage] | None = None
 
 
 @dataclass
 class Prediction:
     """logits: [B, 41, ny, nx] occupancy logits; encoded: the stride-8 sparse tensor (128 channels);
-    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input. A batch without any voxel in
-    range has ``encoded`` None, no multi-scale features, and every logit at ``EMPTY_LOGIT``."""
+    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input; sparse: the sparse decoder's
+    proposals when asked for instead of the grid (``logits`` is then None). A batch without any voxel in range has
+    ``encoded`` None, no multi-scale features, and every logit at ``EMPTY_LOGIT`` (no proposal)."""
 
     logits: torch.Tensor | None
     encoded: spconv.SparseConvTensor | None
     multi_scale: dict[str, spconv.SparseConvTensor]
     voxels: Voxels
+    sparse: SparseLogits | None = None
 
     @property
     def probabilities(self) -> torch.Tensor:
@@ -108,10 +112,13 @@ class OccupancyMAE(nn.Module):
         super().__init__()
         self.config = config.validate()
         self.encoder = VoxelBackBone8x(config.features.num_features, config.voxel.sparse_shape)
-        self.decoder = DECODERS[config.decoder.kind](self.encoder.num_point_features,
-                                                     config.decoder.prior_probability,
-                                                     config.decoder.zero_init)
         dc = config.decoder
+        if dc.kind == "sparse":
+            self.decoder = SparseDecoder(self.encoder.num_point_features, dc.prior_probability, dc.zero_init,
+                                         config.voxel.sparse_shape, config.voxel.grid_size[2], dc.keep_threshold,
+                                         dc.max_keep)
+        else:
+            self.decoder = DenseDecoder(self.encoder.num_point_features, dc.prior_probability, dc.zero_init)
         self.shortcut = (VisibleShortcut(dc.shortcut_init, config.voxel, config.masking.band_edges)
                          if dc.shortcut else None)
         self._voxelizers: dict[torch.device, Voxelizer] = {}
@@ -156,14 +163,29 @@ class OccupancyMAE(nn.Module):
         return voxels.select(~range_aware_mask(voxels.coords, self.config.voxel, self.config.masking, generator,
                                                ratios))
 
+    @property
+    def sparse(self) -> bool:
+        return isinstance(self.decoder, SparseDecoder)
+
     def decode(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor]
                ) -> torch.Tensor:
-        """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`)."""
+        """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`); the sparse decoder's
+        unproposed voxels get ``EMPTY_LOGIT`` (use :meth:`decode_sparse` to skip the grid)."""
+        if self.sparse:
+            return self.decode_sparse(encoded, multi_scale).dense(EMPTY_LOGIT)
         logits = self.decoder(encoded)
         return logits if self.shortcut is None else self.shortcut.add_to(logits, multi_scale["x_conv1"].indices)
 
-    def encode(self, voxels: Voxels) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
-        return self.encoder(voxels.features, voxels.coords, voxels.batch_size)
+    def decode_sparse(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor],
+                      target: torch.Tensor | None = None) -> SparseLogits:
+        """The sparse decoder's full-resolution logits of the voxels it proposes (``target``: see
+        :meth:`SparseDecoder.forward`)."""
+        return self.decoder(encoded, multi_scale, target)[1]
+
+    def encode(self, voxels: Voxels, encoder=None) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
+        """The encoder's outputs for ``voxels``; ``encoder``: another implementation of the same contract (e.g. a
+        :class:`~occmae_core.model.fast_encoder.FastEncoder` built from this model's), default the model's own."""
+        return (encoder or self.encoder)(voxels.features, voxels.coords, voxels.batch_size)
 
     def supervision(self, visible: torch.Tensor, masked: torch.Tensor) -> torch.Tensor | None:
         """Weight grid of the voxels that enter the loss (None: all), by ``config.loss.supervise``."""
@@ -186,10 +208,12 @@ class OccupancyMAE(nn.Module):
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
         seen = self.visible_voxels(points, training=True, generator=generator)
-        logits = self.decode(*self.encode(seen))
         target_points = points if extra_targets is None else [
             p if e is None else torch.cat([p[:, :3], torch.as_tensor(e, dtype=torch.float32)[:, :3]])
             for p, e in zip(points, extra_targets)]
+        if self.sparse:
+            return self._sparse_forward(seen, target_points)
+        logits = self.decode(*self.encode(seen))
         target = self.occupancy(target_points)
         visible = self.dense(seen.coords, len(points))
         masked = target & ~visible
@@ -197,6 +221,46 @@ class OccupancyMAE(nn.Module):
         lc = self.config.loss
         loss = focal_loss(logits, target, lc.alpha, lc.gamma, weight)
         return TrainOutput(loss, logits, target, visible, masked, self._metrics(loss, logits, masked, visible))
+
+    def target_coords(self, points: list[torch.Tensor]) -> torch.Tensor:
+        """(T, 4) int64 (b, z, y, x) of every voxel holding a point of ``points`` (uncapped, unique)."""
+        coords = [F.pad(occupied_coords(p.to(self.device), self.config.voxel).long(), (1, 0), value=b)
+                  for b, p in enumerate(points)]
+        return torch.cat(coords) if coords else torch.zeros((0, 4), dtype=torch.long)
+
+    def sparse_loss(self, stages: list[Stage], target: torch.Tensor, ignore: torch.Tensor | None = None
+                    ) -> torch.Tensor:
+        """Sum over the sparse decoder's levels of the focal loss of each level's proposals against ``target``
+        ((T, 4) full-resolution voxels) pooled to that level; at full resolution the voxels in ``ignore``
+        ((I, 4), e.g. the visible ones under ``supervise: masked_and_free``) are left out."""
+        lc = self.config.loss
+        total = torch.zeros((), device=self.device)
+        for s in stages:
+            labels = contains(pooled_keys(target, s.level, s.shape), s.coords, s.shape)
+            weight = None
+            if s.level == 0 and ignore is not None:
+                weight = (~contains(pooled_keys(ignore, 0, s.shape), s.coords, s.shape)).float()
+            total = total + focal_loss(s.logits, labels, lc.alpha, lc.gamma, weight)
+        return total
+
+    def _sparse_forward(self, seen: Voxels, target_points: list[torch.Tensor]) -> TrainOutput:
+        target = self.target_coords(target_points)
+        stages, final = self.decoder(*self.encode(seen), target)
+        visible = seen.coords.long()
+        ignore = visible if self.config.loss.supervise == "masked_and_free" else None
+        loss = self.sparse_loss(stages, target, ignore)
+        with torch.no_grad():
+            shape = stages[-1].shape
+            target_keys, visible_keys = pooled_keys(target, 0, shape), pooled_keys(visible, 0, shape)
+            masked_count = int((~contains(visible_keys, target, shape)).sum())  # target voxels are unique
+            thr = float(torch.logit(torch.tensor(self.config.train.threshold)))
+            child_visible = contains(visible_keys, final.coords, shape)
+            pred = (final.logits >= thr) & ~child_visible
+            tp = int((pred & contains(target_keys, final.coords, shape)).sum())
+            metrics = {"loss": float(loss.detach()), "masked_voxels": float(masked_count),
+                       "masked_recall": tp / max(masked_count, 1), "masked_precision": tp / max(int(pred.sum()), 1),
+                       "proposed_voxels": float(len(final.coords))}
+        return TrainOutput(loss, None, None, None, None, metrics, stages)
 
     def _metrics(self, loss: torch.Tensor, logits: torch.Tensor, masked: torch.Tensor, visible: torch.Tensor
                  ) -> dict[str, float]:
@@ -210,20 +274,28 @@ class OccupancyMAE(nn.Module):
 
     @torch.no_grad()
     def predict(self, points: list[torch.Tensor], mask_ratios: tuple[float, ...] | None = None,
-                generator: torch.Generator | None = None, decode: bool = True) -> Prediction:
+                generator: torch.Generator | None = None, decode: bool = True, encoder=None,
+                sparse_output: bool = False) -> Prediction:
         """Inference: occupancy logits and backbone features.
 
         ``mask_ratios`` None or all zeros encodes every voxel (online use); the paper's ratios reproduce the
         pretraining task for evaluation. ``decode=False`` skips the decoder (backbone features only; ``logits``
-        is then None).
+        is then None). ``encoder``: as in :meth:`encode`. ``sparse_output`` with the sparse decoder: its
+        proposals in ``Prediction.sparse`` and no grid.
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
         voxels = self.visible_voxels(points, False, generator, (0.0,) if mask_ratios is None else mask_ratios)
+        sparse = decode and sparse_output and self.sparse
         if len(voxels.coords) == 0:  # nothing in range (a covered or blinded sensor): nothing occupied, no features
+            if sparse:
+                none = SparseLogits(torch.zeros((0, 4), dtype=torch.long), torch.zeros(0), self.grid_shape(len(points)))
+                return Prediction(None, None, {}, voxels, none)
             logits = torch.full(self.grid_shape(len(points)), EMPTY_LOGIT, device=self.device) if decode else None
             return Prediction(logits, None, {}, voxels)
-        encoded, multi = self.encode(voxels)
+        encoded, multi = self.encode(voxels, encoder)
+        if sparse:
+            return Prediction(None, encoded, multi, voxels, self.decode_sparse(encoded, multi))
         return Prediction(self.decode(encoded, multi) if decode else None, encoded, multi, voxels)
 
     def _check_features(self, points: list[torch.Tensor]) -> None:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
 from occmae_core.evaluate_online import best_iou_threshold
 from occmae_core.features import point_features
+from occmae_core.model.decoders import contains, pooled_keys
 from occmae_core.sources import expand_sources, frames_by_drive
 from occmae_core.sources.salvage import usable_sources
 from occmae_core.truth import fused_truth, voxel_hits
@@ -78,8 +79,9 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     # reason for train.shortcut_lr_scale, used here too)
     shortcut = [p for n, p in model.named_parameters() if n.startswith("shortcut.")]
     rest = [p for n, p in model.named_parameters() if n.startswith("decoder.")]
-    opt = torch.optim.AdamW([{"params": rest, "lr": lr},
-                             {"params": shortcut, "lr": lr * config.train.shortcut_lr_scale}], weight_decay=0.01)
+    groups = [{"params": rest, "lr": lr}] + ([{"params": shortcut, "lr": lr * config.train.shortcut_lr_scale}]
+                                            if shortcut else [])
+    opt = torch.optim.AdamW(groups, weight_decay=0.01)
     steps = epochs * len(samples)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(steps, 1))
     nz = voxel.grid_size[2]
@@ -95,11 +97,14 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
                 if len(voxels.coords) == 0:
                     continue
                 encoded, multi = model.encode(voxels)
-            logits = model.decode(encoded, multi)[0, :nz]
             observed = voxel_hits(pts, voxel)
-            weight = (truth.known & ~observed).float()
-            loss = (F.binary_cross_entropy_with_logits(logits, truth.occupied.float(), reduction="none") * weight
-                    ).sum() / weight.sum().clamp(min=1.0)
+            if model.sparse:
+                loss = sparse_online_loss(model, encoded, multi, truth, observed)
+            else:
+                logits = model.decode(encoded, multi)[0, :nz]
+                weight = (truth.known & ~observed).float()
+                loss = (F.binary_cross_entropy_with_logits(logits, truth.occupied.float(), reduction="none")
+                        * weight).sum() / weight.sum().clamp(min=1.0)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"online stage: loss {float(loss.detach())} at epoch {epoch + 1}, "
                                          f"frame {origin}")
@@ -111,6 +116,8 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
             bar.set_postfix(loss=f"{float(loss.detach()):.4f}")
             bar.update(1)
     bar.close()
+    if model.sparse:
+        recalibrate_decoder(model, samples)
     model.eval()
     threshold = calibrate_online_threshold(model, samples)
     model.config = config.merged({"train": {"online_threshold": threshold}})
@@ -123,6 +130,51 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
                                  sources=ckpt.get("sources")), path)
     (out / "config.yaml").write_text(model.config.to_yaml())
     return path
+
+
+@torch.no_grad()
+def recalibrate_decoder(model, samples: list) -> None:
+    """The sparse decoder's BatchNorm statistics as the plain average over the training frames, with the final
+    weights (a few hundred steps leave momentum-averaged statistics behind the weights)."""
+    norms = [m for m in model.decoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+    model.eval()
+    model.decoder.train()
+    try:
+        for points, truth, _ in samples:
+            voxels = model.visible_voxels([points], training=False, ratios=(0.0,))
+            if len(voxels.coords):
+                model.decoder(*model.encode(voxels), F.pad(torch.nonzero(truth.occupied), (1, 0)))
+    finally:
+        for m, mom in zip(norms, momenta):
+            m.momentum = mom
+        model.eval()
+
+
+def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> torch.Tensor:
+    """The online loss for the sparse decoder, at every level: binary cross-entropy of each level's proposals
+    against the truth's occupied voxels pooled to the level (true occupied cells always kept, as in
+    pretraining), over the known cells (a cell is known when any of its voxels is); at full resolution over the
+    known voxels that are not input voxels, as for the dense decoder."""
+    occupied = torch.nonzero(truth.occupied)
+    stages, _ = model.decoder(encoded, multi, F.pad(occupied, (1, 0)))
+    known = F.pad(truth.known, (0, 0, 0, 0, 0, model.config.voxel.sparse_shape[0] - truth.known.shape[0]))
+    support = (known & ~F.pad(observed, (0, 0, 0, 0, 0, known.shape[0] - observed.shape[0]))).float()
+    grids = [known.float()]
+    for _ in range(3):  # the encoder's levels halve every axis, rounding up
+        grids.append(F.max_pool3d(grids[-1][None, None], 2, stride=2, ceil_mode=True)[0, 0])
+    total = torch.zeros(())
+    for s in stages:
+        c = s.coords
+        grid = support if s.level == 0 else grids[s.level]
+        weight = grid[c[:, 1], c[:, 2], c[:, 3]]
+        labels = contains(pooled_keys(F.pad(occupied, (1, 0)), s.level, s.shape), c, s.shape).float()
+        bce = F.binary_cross_entropy_with_logits(s.logits, labels, reduction="none")
+        total = total + (bce * weight).sum() / weight.sum().clamp(min=1.0)
+    return total
 
 
 @torch.no_grad()

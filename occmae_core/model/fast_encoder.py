@@ -1,0 +1,203 @@
+"""A faster CPU inference path for the trained :class:`~occmae_core.model.encoder.VoxelBackBone8x`.
+
+Same weights (spconv's KRSC layout, untouched in the model and in checkpoints), same outputs within a stated
+tolerance, computed with plain PyTorch operations:
+
+    kernel maps   built once per stride level from the voxel coordinates (a dense index table where the level's
+                  grid has at most ``DENSE_TABLE_LIMIT`` cells, a sorted search otherwise) and reused by every
+                  layer of that level (the submanifold pair of each stage shares one map, as spconv's indice keys do)
+    convolution   gather-GEMM: the (M, K) neighbour table gathers an (M, K * C_in) matrix (a missing neighbour
+                  reads a zero row) and one matrix product with the (K * C_in, C_out) weight does the layer.
+                  That multiplies zeros where a neighbour is missing, but one large GEMM runs at 2-3x the rate of
+                  spconv's 27 small ones per layer, and in bfloat16 (AVX-512-BF16 here) at 2-3x again
+    BatchNorm     folded into the weights and a bias (inference statistics), ReLU applied in place
+
+Why: the node's budget is one LiDAR period (100 ms) and spconv's CPU path spends 64 ms on the realtime preset's
+encoder, under a fifth of the arithmetic rate these cores reach (``benchmarks/bench_pipeline.py``).
+
+The tensors it returns are ``spconv.SparseConvTensor`` objects like the encoder's, with the same index sets in
+another order; features are float32 whatever the compute type.
+"""
+from __future__ import annotations
+
+import spconv.pytorch as spconv
+import torch
+from torch import nn
+
+from occmae_core.model.encoder import VoxelBackBone8x
+
+#: Grids up to this many cells (batch included) use a dense int32 index table for neighbour lookups.
+DENSE_TABLE_LIMIT = 1 << 24
+
+
+class LevelIndex:
+    """The voxels of one grid level: look up the row of a voxel from its key ((b * nz + z) * ny + y) * nx + x.
+
+    A dense int32 table where the grid has at most ``DENSE_TABLE_LIMIT`` cells (batch included) (one read per
+    lookup), a sorted search otherwise. ``missing`` (= the number of voxels) is the row of an absent voxel: the
+    convolutions append a zero row there.
+    """
+
+    def __init__(self, coords: torch.Tensor, shape: tuple[int, int, int], batch_size: int):
+        self.coords, self.shape, self.batch_size = coords, tuple(int(v) for v in shape), batch_size
+        self.missing = len(coords)
+        nz, ny, nx = self.shape
+        keys = self.keys(coords)
+        cells = batch_size * nz * ny * nx
+        if cells <= DENSE_TABLE_LIMIT:
+            # one more cell at the end: where every lookup outside the grid goes
+            self.table = torch.full((cells + 1,), self.missing, dtype=torch.int32)
+            self.table[keys] = torch.arange(len(coords), dtype=torch.int32)
+            self.sorted_keys = self.order = None
+        else:
+            self.table = None
+            self.sorted_keys, self.order = torch.sort(keys)
+        self.outside = cells
+
+    def keys(self, c: torch.Tensor) -> torch.Tensor:
+        nz, ny, nx = self.shape
+        return ((c[..., 0] * nz + c[..., 1]) * ny + c[..., 2]) * nx + c[..., 3]
+
+    def rows(self, keys: torch.Tensor) -> torch.Tensor:
+        """Row of each key (``outside`` for a position off the grid), ``missing`` where there is no voxel."""
+        if self.table is not None:
+            return self.table[keys]
+        if not len(self.sorted_keys):
+            return torch.full_like(keys, self.missing)
+        pos = torch.searchsorted(self.sorted_keys, keys).clamp(max=len(self.sorted_keys) - 1)
+        return torch.where(self.sorted_keys[pos] == keys, self.order[pos].to(keys.dtype), self.missing)
+
+    def tap_keys(self, coords: torch.Tensor, kernel, stride, padding) -> torch.Tensor:
+        """(M, K) keys of the input voxels each tap of a convolution reads for outputs ``coords`` of this level's
+        next one: output o reads o * stride - padding + k per axis (``outside`` off the grid). Built from three
+        per-axis terms, broadcast: no (M, K, 3) temporaries."""
+        nz, ny, nx = self.shape
+        mult = (ny * nx, nx, 1)
+        terms = []
+        for axis, (size, k, s, p) in enumerate(zip(self.shape, kernel, stride, padding)):
+            pos = coords[:, axis + 1, None] * s - p + torch.arange(k, dtype=coords.dtype)  # (M, k)
+            # off the grid on any axis: a term of ``outside``, so the sum clamps to ``outside`` (one op, no masks)
+            terms.append(torch.where((pos >= 0) & (pos < size), pos * mult[axis], self.outside))
+        kz, ky, kx = kernel
+        key = (coords[:, 0, None, None, None] * (nz * ny * nx) + terms[0][:, :, None, None]
+               + terms[1][:, None, :, None] + terms[2][:, None, None, :])
+        return key.clamp_(max=self.outside).reshape(len(coords), kz * ky * kx)
+
+
+def submanifold_map(index: LevelIndex, kernel: tuple[int, int, int]) -> torch.Tensor:
+    """(M, K) rows of the input neighbour each kernel tap reads, for a submanifold convolution at the level's own
+    voxels (kernel order kz, ky, kx as in spconv's KRSC weight [out, kz, ky, kx, in])."""
+    half = tuple(k // 2 for k in kernel)
+    return index.rows(index.tap_keys(index.coords, kernel, (1, 1, 1), half))
+
+
+def strided_map(index: LevelIndex, kernel, stride, padding) -> tuple[LevelIndex, torch.Tensor]:
+    """A regular sparse convolution's output level (every output some tap reaches from an input voxel) and its
+    (M_out, K) neighbour rows."""
+    out_shape = tuple((n + 2 * p - k) // s + 1 for n, k, s, p in zip(index.shape, kernel, stride, padding))
+    c = index.coords
+    nz, ny, nx = out_shape
+    cells = index.batch_size * nz * ny * nx
+    mult = (ny * nx, nx, 1)
+    # per axis, the outputs o with o * s = i + p - k for some tap k (no such o: a term of ``cells``, as above)
+    terms = []
+    for axis, (n_out, k, s, p) in enumerate(zip(out_shape, kernel, stride, padding)):
+        num = c[:, axis + 1, None] + p - torch.arange(k, dtype=c.dtype)  # (M, k)
+        ok = (num % s == 0) & (num >= 0) & (num < n_out * s)
+        terms.append(torch.where(ok, torch.div(num, s, rounding_mode="floor") * mult[axis], cells))
+    key = (c[:, 0, None, None, None] * (nz * ny * nx) + terms[0][:, :, None, None]
+           + terms[1][:, None, :, None] + terms[2][:, None, None, :]).reshape(-1)
+    if cells <= DENSE_TABLE_LIMIT:  # sorted unique keys without a sort
+        hit = torch.zeros(cells + 1, dtype=torch.bool)
+        hit[key.clamp_(max=cells)] = True
+        keys = torch.nonzero(hit[:cells]).squeeze(1)
+    else:
+        keys = torch.unique(key[key < cells])
+    keys = keys.to(c.dtype)
+    coords = torch.stack([keys // (nz * ny * nx), keys // (ny * nx) % nz, keys // nx % ny, keys % nx], dim=1)
+    out = LevelIndex(coords, out_shape, index.batch_size)
+    return out, index.rows(index.tap_keys(coords, kernel, stride, padding))
+
+
+class FoldedConv:
+    """One convolution + BatchNorm (+ ReLU) as a (K * C_in, C_out) matrix and a bias, in ``dtype``."""
+
+    def __init__(self, conv: nn.Module, norm: nn.BatchNorm1d | None, dtype: torch.dtype):
+        w = conv.weight.detach().float()  # [out, kz, ky, kx, in]
+        c_out = w.shape[0]
+        if norm is not None:
+            scale = norm.weight.detach() / torch.sqrt(norm.running_var + norm.eps)
+            bias = norm.bias.detach() - norm.running_mean * scale
+        else:
+            scale, bias = torch.ones(c_out), torch.zeros(c_out)
+        if getattr(conv, "bias", None) is not None:
+            bias = bias + conv.bias.detach() * scale
+        self.weight = (w * scale[:, None, None, None, None]).reshape(c_out, -1).t().contiguous().to(dtype)
+        self.bias = bias.to(dtype)
+        self.kernel = tuple(conv.kernel_size)
+        self.stride, self.padding = tuple(conv.stride), tuple(conv.padding)
+        self.submanifold = isinstance(conv, spconv.SubMConv3d)
+        self.key = conv.indice_key
+
+    def __call__(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
+        # index_select, not padded[neighbours]: 6x faster for this gather (measured, 11k x 27 x 16 bf16)
+        gathered = torch.index_select(padded, 0, neighbours.reshape(-1)).reshape(len(neighbours), -1)
+        out = torch.addmm(self.bias, gathered, self.weight)
+        return out.relu_()
+
+
+def _blocks(seq: nn.Module) -> list[tuple[nn.Module, nn.BatchNorm1d]]:
+    """(conv, norm) pairs of a SparseSequential of conv -> BatchNorm -> ReLU blocks, in order."""
+    mods = [m for m in seq.modules() if isinstance(m, (spconv.SubMConv3d, spconv.SparseConv3d, nn.BatchNorm1d))]
+    return list(zip(mods[0::2], mods[1::2]))
+
+
+class FastEncoder:
+    """Inference-only twin of a trained ``VoxelBackBone8x`` (eval-mode statistics folded in at construction:
+    build it again after the weights change).
+
+    Args:
+        encoder: the trained encoder.
+        dtype: compute type, ``torch.float32`` or ``torch.bfloat16`` (see :func:`bf16_supported`).
+    """
+
+    def __init__(self, encoder: VoxelBackBone8x, dtype: torch.dtype = torch.float32):
+        self.dtype = dtype
+        self.sparse_shape = tuple(encoder.sparse_shape)
+        self.stages = [[FoldedConv(c, n, dtype) for c, n in _blocks(getattr(encoder, name))]
+                       for name in ("conv_input", "conv1", "conv2", "conv3", "conv4", "conv_out")]
+
+    @torch.no_grad()
+    def __call__(self, features: torch.Tensor, coords: torch.Tensor, batch_size: int
+                 ) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
+        """Same contract as :meth:`VoxelBackBone8x.forward` (features (M, C_in), coords (M, 4) (b, z, y, x))."""
+        cells = batch_size * int(torch.tensor(self.sparse_shape).prod())
+        # int32 keys where they fit: half the memory traffic of the index arithmetic
+        index = LevelIndex(coords.to(torch.int32 if cells < 2 ** 31 - 1 else torch.int64), self.sparse_shape,
+                           batch_size)
+        maps: dict[str, torch.Tensor] = {}
+        x = features.to(self.dtype)
+        outputs = []
+        for stage in self.stages:
+            for conv in stage:
+                if conv.submanifold:
+                    if conv.key not in maps:  # one map per indice key, as spconv shares them
+                        maps[conv.key] = submanifold_map(index, conv.kernel)
+                    x = conv(x, maps[conv.key])
+                else:
+                    index, nbr = strided_map(index, conv.kernel, conv.stride, conv.padding)
+                    x = conv(x, nbr)
+            outputs.append(spconv.SparseConvTensor(x.float(), index.coords.int(), list(index.shape), batch_size))
+        multi = dict(zip(("x_conv1", "x_conv2", "x_conv3", "x_conv4"), outputs[1:5]))
+        return outputs[5], multi
+
+
+def bf16_supported() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX-512-BF16 or AMX); elsewhere bfloat16 is emulated and
+    slower than float32."""
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return " avx512_bf16" in flags or " amx_bf16" in flags

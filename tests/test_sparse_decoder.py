@@ -1,0 +1,156 @@
+"""The sparse coarse-to-fine decoder: what it proposes, what it learns (in metres, on an asymmetric scene), and
+that the node's sparse output path publishes exactly what the grid path would."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
+from occmae_core.config import ConfigError, preset
+from occmae_core.model.decoders import contains, pooled_keys
+from occmae_core.model.occmae import EMPTY_LOGIT, OccupancyMAE, recalibrate_batchnorm
+from occmae_core.online import OnlinePredictor
+
+
+def _wall_scene(seed: int = 0) -> torch.Tensor:
+    """A wall along y at x = +12 m (y from 2 to 9 m, z from -1.5 to 1.5 m) and a post at (-7, -4) m."""
+    rng = np.random.default_rng(seed)
+    wall = np.c_[np.full(4000, 12.0), rng.uniform(2, 9, 4000), rng.uniform(-1.5, 1.5, 4000)]
+    post = np.c_[rng.normal(-7, 0.05, 800), rng.normal(-4, 0.05, 800), rng.uniform(-1.7, 0.5, 800)]
+    xyz = np.concatenate([wall, post])
+    return torch.from_numpy(np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32))
+
+
+def _sparse_model(**decoder) -> OccupancyMAE:
+    torch.manual_seed(0)
+    config = preset("realtime").with_decoder("sparse")
+    if decoder:
+        config = config.merged({"decoder": decoder})
+    return OccupancyMAE(config)
+
+
+def test_training_keeps_every_true_voxel_at_every_level():
+    """With the target given, every true cell within the encoder's stride-8 reach is proposed at every level, so
+    every such positive is supervised (a true cell whose whole stride-8 neighbourhood is masked is out of reach,
+    for the dense decoder's stride-8 features as much as here)."""
+    model = _sparse_model().train()
+    clouds = [_wall_scene(0), _wall_scene(1)[::2] + torch.tensor([0.0, -6.0, 0.0, 0.0])]
+    out = model(clouds, torch.Generator().manual_seed(0))
+    target = model.target_coords(clouds)
+    assert [s.level for s in out.stages] == [3, 2, 1, 0]
+    start = out.stages[0]
+    reach = target[contains(pooled_keys(start.coords, 0, start.shape),
+                            torch.cat([target[:, :1], target[:, 1:] >> 3], 1), start.shape)]
+    assert 0.5 * len(target) < len(reach) < len(target)  # masking leaves some positives out of reach
+    for s in out.stages[1:]:
+        cells = torch.unique(torch.cat([reach[:, :1], reach[:, 1:] >> s.level], 1), dim=0)
+        proposed = contains(pooled_keys(s.coords, 0, s.shape), cells, s.shape)
+        assert proposed.all(), f"level {s.level}: {int((~proposed).sum())} true cells in reach not proposed"
+    # children lie inside their parents' cells: every full-resolution proposal's level-1 cell was kept there
+    final, level1 = out.stages[-1], out.stages[-2]
+    parent = final.coords.clone()
+    parent[:, 1:] >>= 1
+    assert contains(pooled_keys(level1.coords, 0, level1.shape), parent, level1.shape).all()
+    assert out.loss.requires_grad and torch.isfinite(out.loss)
+
+
+def test_inference_prunes_below_the_threshold_and_within_the_budget():
+    model = _sparse_model(max_keep=300).eval()
+    clouds = [_wall_scene(0), _wall_scene(2)]
+    voxels = model.voxelizer()(clouds, training=False)
+    with torch.no_grad():
+        stages, final = model.decoder(*model.encode(voxels))
+    for i, s in enumerate(stages[:-1]):
+        for b in (0, 1):
+            kept = stages[i + 1].coords
+            parents = kept[kept[:, 0] == b].clone()
+            parents[:, 1:] >>= 1
+            assert len(torch.unique(parents, dim=0)) <= 300, f"level {s.level} sample {b} over the budget"
+    assert torch.equal(final.coords, stages[-1].coords)
+
+
+def test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publishes_it():
+    """Trained unmasked to reproduce one asymmetric scene, the published occupancy holds the wall at x = +12 m
+    and the post at (-7, -4) m, and nothing at their mirror images; the node's sparse path equals its grid path."""
+    model = _sparse_model()
+    model.config = model.config.merged({"masking": {"ratios": [0.0, 0.0, 0.0]}, "loss": {"supervise": "all"}})
+    scene = _wall_scene(0)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for step in range(60):
+        model.train()
+        out = model([scene], torch.Generator().manual_seed(step))
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+    recalibrate_batchnorm(model, [[scene]])  # as pretraining ends
+    model.eval()
+    predictor = OnlinePredictor(model, threshold=0.5, keep_input=False, encoder="float32")
+    res = predictor.process(scene.numpy())
+    xyz = res.occupied_xyz
+    assert len(xyz) > 100
+    on_wall = (np.abs(xyz[:, 0] - 12.0) < 0.8) & (xyz[:, 1] > 1.5) & (xyz[:, 1] < 9.5)
+    on_post = (np.hypot(xyz[:, 0] + 7.0, xyz[:, 1] + 4.0) < 0.8)
+    assert (on_wall | on_post).mean() > 0.9, "published voxels away from the scene's surfaces"
+    assert on_wall.sum() > 0.5 * len(torch.unique(model.target_coords([scene[scene[:, 0] > 10]]), dim=0))
+    x, y = xyz[:, 0], xyz[:, 1]
+    mirrored = ((np.abs(x + 12.0) < 1.0) & (np.abs(y - 5.5) < 3.5)) | ((np.abs(x - 12.0) < 1.0) & (np.abs(y + 5.5) < 3.5)) \
+        | (np.hypot(x - 7.0, y - 4.0) < 0.8) | (np.hypot(x - 7.0, y + 4.0) < 0.8)
+    assert not mirrored.any(), "voxels at a mirror image of the wall or the post"
+    assert res.grid[int((5.0 + 51.2) / 0.4), int((12.0 + 51.2) / 0.4)] >= 50  # grid[y, x]: the wall at x 12, y 5
+    # the node's sparse path and the grid path publish the same voxels and the same grid
+    grid_xyz, grid_p, grid = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
+    order = lambda a: a[np.lexsort(a.T)]
+    np.testing.assert_array_equal(order(grid_xyz), order(xyz))
+    np.testing.assert_array_equal(grid, res.grid)
+    kept = OnlinePredictor(model, threshold=0.5, keep_input=True, encoder="float32")
+    sparse_res = kept.process(scene.numpy())
+    dense_res = kept._occupancy(kept.occupancy_logits(scene.numpy()))
+    np.testing.assert_array_equal(order(dense_res[0]), order(sparse_res.occupied_xyz))
+    np.testing.assert_array_equal(dense_res[2], sparse_res.grid)
+
+
+def test_unproposed_voxels_are_empty_in_the_grid_and_the_checkpoint_round_trips(tmp_path):
+    model = _sparse_model().eval()
+    scene = _wall_scene(3)
+    voxels = model.voxelizer()([scene], training=False)
+    with torch.no_grad():
+        enc, multi = model.encode(voxels)
+        sparse = model.decode_sparse(enc, multi)
+        grid = model.decode(enc, multi)
+    assert grid.shape == model.grid_shape(1)
+    c = sparse.coords
+    assert torch.equal(grid[c[:, 0], c[:, 1], c[:, 2], c[:, 3]], sparse.logits)
+    assert int((grid != EMPTY_LOGIT).sum()) == len(torch.unique(c, dim=0))
+    save_atomic(model_checkpoint(model), tmp_path / "sparse.pth")
+    loaded, _ = load_model(tmp_path / "sparse.pth")
+    assert loaded.config.decoder.kind == "sparse"
+    with torch.no_grad():
+        again = loaded.decode_sparse(*loaded.encode(voxels))
+    assert torch.equal(again.coords, sparse.coords) and torch.allclose(again.logits, sparse.logits)
+
+
+def test_it_takes_grids_the_dense_decoder_cannot():
+    """30 layers and an x extent that is not a multiple of 8 voxels: the dense decoder refuses, the sparse one
+    trains and predicts."""
+    grid = {"voxel": {"point_cloud_range": [-20.0, -16.0, -3.0, 30.4, 16.0, 3.0], "voxel_size": [0.4, 0.4, 0.2]}}
+    with pytest.raises(ConfigError, match="40 voxels high"):
+        preset("realtime").merged(grid)
+    config = preset("realtime").with_decoder("sparse").merged(grid)
+    assert config.voxel.grid_size == (126, 80, 30)
+    model = OccupancyMAE(config)
+    out = model([_wall_scene(0)], torch.Generator().manual_seed(0))
+    out.loss.backward()
+    assert torch.isfinite(out.loss)
+    model.eval()
+    res = OnlinePredictor(model, threshold=0.01, encoder="float32").process(_wall_scene(1).numpy())
+    assert res.grid.shape == (80, 126)
+
+
+def test_config_names_what_the_sparse_decoder_does_not_take():
+    with pytest.raises(ConfigError, match="decoder.shortcut"):
+        preset("realtime").merged({"decoder": {"kind": "sparse"}})
+    with pytest.raises(ConfigError, match="masked_and_free"):
+        preset("realtime").with_decoder("sparse").merged({"loss": {"supervise": "masked"}})
+    with pytest.raises(ConfigError, match="choose dense or sparse"):
+        preset("realtime").merged({"decoder": {"kind": "octree"}})
