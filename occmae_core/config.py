@@ -330,6 +330,9 @@ PRESETS: dict[str, OccMAEConfig] = {
     # 360 degrees for online use: 0.4 m cells over +-51.2 m, 0.2 m high (see README for the measured trade-off)
     "realtime": _preset("realtime", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.4, 0.4, 0.2), 5, 30000, 30000,
                         ["intensity"]),
+    # the same volume at 0.2 m cells: 8x the grid, for the sparse decoder (its cost grows with occupied voxels)
+    "realtime_fine": _preset("realtime_fine", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.2, 0.2, 0.2), 5, 60000, 60000,
+                             ["intensity"]),
 }
 
 

@@ -1,7 +1,10 @@
 """``occupancy_node``: PointCloud2 in; predicted occupancy, a bird's-eye grid and backbone features out.
 
-The subscription callback only stores the newest cloud; a worker loop processes it. Clouds that arrive while
-the worker is busy replace the waiting one and are counted as dropped. The worker runs on the main thread and
+The subscription takes the serialized message (``raw=True``): the executor thread parses its header and layout
+in place (no copy of the point data, no Python message built) and stores the newest cloud; a worker loop decodes
+and processes it. Clouds that arrive while the worker is busy replace the waiting one and are counted as
+dropped. (rclpy's own deserialization of a 5.8 MB cloud copies its data into a Python array on the executor
+thread, competing with the model for the two cores: measured in ``benchmarks/bench_pipeline.py``.) The worker runs on the main thread and
 the executor on a second one: spconv and torch run this model about 1.8 times slower from a secondary Python
 thread on these CPUs (130 ms against 250 ms per 64-beam scan, measured), and the executor only waits. A cloud that cannot be decoded is
 rejected with one warning that names the problem; the node goes on with the next one.
@@ -31,6 +34,7 @@ from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
 from occmae_core.sources import scale_intensity
+from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
 
 INPUT_QOS = {
@@ -121,7 +125,7 @@ class OccupancyNode(Node):
         self._subscribe()
 
         self._lock = threading.Lock()
-        self._pending: PointCloud2 | None = None
+        self._pending: SerializedCloud | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.received = self.processed = self.dropped = self.rejected = self.lost_in_transport = 0
@@ -198,7 +202,7 @@ class OccupancyNode(Node):
         events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
                                             message_lost=self._on_message_lost)
         self.sub = self.create_subscription(PointCloud2, "points", self._on_cloud, INPUT_QOS[self.qos_name],
-                                            event_callbacks=events)
+                                            event_callbacks=events, raw=True)
 
     def _count_transport_losses(self, info: dict) -> None:
         """Count the clouds the middleware lost before this callback (its subscription queue overflowing while the
@@ -213,19 +217,20 @@ class OccupancyNode(Node):
             with self._lock:
                 self.lost_in_transport += seq - last - 1
 
-    def _on_cloud(self, msg: PointCloud2, info: dict) -> None:
+    def _on_cloud(self, raw: bytes, info: dict) -> None:
         self._count_transport_losses(info)
         # the layout is checked here, without decoding (every size, the fields the model needs): a malformed
         # cloud must never displace a valid one that waits for the worker
+        msg = None
         try:
+            msg = parse_cdr_pointcloud2(raw)
             self._check_layout(msg)
-        except (PointCloudLayoutError, ValueError, OverflowError) as exc:
+        except (PointCloudLayoutError, WireFormatError, ValueError, OverflowError) as exc:
             with self._lock:
                 self.received += 1
                 self.rejected += 1
                 self._last_rejection = str(exc)
-            self.get_logger().warning(f"rejected cloud (stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}, "
-                                      f"frame {msg.header.frame_id!r}): {exc}", throttle_duration_sec=1.0)
+            self.get_logger().warning(f"rejected cloud ({_describe_cloud(msg)}): {exc}", throttle_duration_sec=1.0)
             return
         with self._lock:
             self.received += 1
@@ -235,12 +240,12 @@ class OccupancyNode(Node):
             self._pending = msg
         self._wake.set()
 
-    def _check_layout(self, msg: PointCloud2) -> None:
+    def _check_layout(self, msg: SerializedCloud) -> None:
         """Raise PointCloudLayoutError unless ``msg``'s sizes are consistent and it has the model's fields."""
         structured_view(msg)
         self._model_fields(msg)
 
-    def _model_fields(self, msg: PointCloud2) -> list[str]:
+    def _model_fields(self, msg: SerializedCloud) -> list[str]:
         """The cloud's field names for the model's channels (intensity renamed); PointCloudLayoutError naming a
         missing one."""
         names = [f.name for f in msg.fields]
@@ -266,14 +271,13 @@ class OccupancyNode(Node):
             except (PointCloudLayoutError, ValueError, KeyError) as exc:
                 self.rejected += 1
                 self._last_rejection = str(exc)
-                self.get_logger().warning(f"rejected cloud (stamp {msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}, "
-                                          f"frame {msg.header.frame_id!r}): {exc}")
+                self.get_logger().warning(f"rejected cloud ({_describe_cloud(msg)}): {exc}")
             except Exception as exc:  # the node must not die on one message
                 self.rejected += 1
                 self._last_rejection = f"{type(exc).__name__}: {exc}"
                 self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
 
-    def _features(self, msg: PointCloud2) -> np.ndarray:
+    def _features(self, msg: SerializedCloud) -> np.ndarray:
         pts = decode(msg, self._model_fields(msg)).points
         if "intensity" in self.channels:
             scale_intensity(pts[:, self.channels.index("intensity")],
@@ -281,7 +285,7 @@ class OccupancyNode(Node):
         return pts
 
     # ------------------------------------------------------------------ processing and output
-    def _process(self, msg: PointCloud2) -> None:
+    def _process(self, msg: SerializedCloud) -> None:
         t0 = time.perf_counter()
         pts = self._features(msg)
         with self._lock:
@@ -289,7 +293,7 @@ class OccupancyNode(Node):
         active = {k: on and self._subscribed(k) for k, on in publish.items()}
         res = predictor.process(pts, want_bev_features=active["bev_features"],
                                 want_occupancy=active["occupancy"] or active["grid"] or active["markers"])
-        header = msg.header
+        header = messages.header_of(msg.header.stamp, msg.header.frame_id)
         if active["occupancy"]:
             self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities))
         if active["grid"]:
@@ -337,6 +341,13 @@ class OccupancyNode(Node):
     def stop_worker(self) -> None:
         self._stop.set()
         self._wake.set()
+
+
+def _describe_cloud(msg: SerializedCloud | None) -> str:
+    if msg is None:
+        return "not a PointCloud2 message"
+    stamp = msg.header.stamp
+    return f"stamp {stamp // 1_000_000_000}.{stamp % 1_000_000_000:09d}, frame {msg.header.frame_id!r}"
 
 
 def _spin(executor) -> None:

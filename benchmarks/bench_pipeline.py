@@ -1,0 +1,221 @@
+"""The node's pipeline stage by stage, occmae's against the reference, with OctoMap as the peer, on real scans.
+
+    python benchmarks/bench_pipeline.py [--presets realtime realtime_fine kitti] [--repeats 5]
+        [--dense-checkpoint CKPT] [--sparse-checkpoint CKPT] [--threads 2]
+
+Per preset, on real 64-beam KITTI scans in an Ouster-like 48-byte layout with 10 % NaN rows (5.8 MB clouds):
+
+- reference: spconv's encoder and the dense decoder (the paper's), occupancy read from the full grid;
+- occmae: the gather-GEMM encoder (bfloat16 where the CPU has it) and the sparse decoder, occupancy read from
+  its proposals;
+
+each timed per stage (decode of the message, voxelize, encode, decode, occupancy, publish = building the ROS
+messages of ~/occupancy, ~/occupancy_grid and ~/features) and in total, with the ratio reference / occmae. Then
+the decoders alone (forward, and a training step: forward, loss and backward) and OctoMap (``pyoctomap``, its C++
+core) inserting the same scans at the preset's voxel size, discretized, from a fresh tree, with occmae's node time
+over OctoMap's. Checkpoints: ``--dense-checkpoint`` / ``--sparse-checkpoint`` for the weights (what the decoder
+proposes, and so its cost, depends on them); without, untrained weights of the preset (stated in the output).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import REALDATA, table  # noqa: E402
+
+from occmae_core.checkpoint import load_model  # noqa: E402
+from occmae_core.config import preset  # noqa: E402
+from occmae_core.model.losses import focal_loss  # noqa: E402
+from occmae_core.model.occmae import OccupancyMAE  # noqa: E402
+from occmae_core.online import OnlinePredictor  # noqa: E402
+from occmae_core.pointcloud2 import decode, encode  # noqa: E402
+
+OUSTER = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
+                   "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+                   "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48})
+STAGES = ("decode msg", "voxelize", "encode", "decode", "occupancy", "publish")
+
+
+def ouster_clouds(scans: list[np.ndarray]) -> list:
+    """Each scan as an Ouster-like 48-byte cloud with 10 % NaN rows (no return), as such drivers send them."""
+    out = []
+    for s in scans:
+        arr = np.zeros(len(s) + len(s) // 9, OUSTER)
+        for j, name in enumerate(("x", "y", "z", "intensity")):
+            arr[name][:len(s)] = s[:, j]
+            arr[name][len(s):] = np.nan if j < 3 else 0.0
+        out.append(encode(arr))
+    return out
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def pipeline(predictor: OnlinePredictor, msg, header) -> dict[str, float]:
+    """One cloud through the node's steps, timed; what ``OccupancyNode._process`` does, stage by stage."""
+    from occmae_ros import messages
+
+    model = predictor.model
+    t = {}
+    t0 = time.perf_counter()
+    pts = decode(msg, ["x", "y", "z", "intensity"]).points
+    pts[:, 3] /= 255.0 if pts[:, 3].max() > 1 else 1.0
+    t["decode msg"] = _ms(t0)
+    t0 = time.perf_counter()
+    pts = predictor.in_range(pts)
+    voxels = model.visible_voxels([torch.from_numpy(pts)], False, None, (0.0,))
+    t["voxelize"] = _ms(t0)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        enc, multi = model.encode(voxels, predictor.fast_encoder)
+        t["encode"] = _ms(t0)
+        t0 = time.perf_counter()
+        if model.sparse:
+            out = model.decode_sparse(enc, multi)
+        else:
+            out = model.decode(enc, multi)
+        t["decode"] = _ms(t0)
+    t0 = time.perf_counter()
+    if model.sparse:
+        xyz, p, grid = predictor._sparse_occupancy(out, pts)
+    else:
+        xyz, p, grid = predictor._occupancy(predictor._final_logits(out[0], pts))
+    feats, fxyz = enc.features.numpy(), predictor._stride8_centres(enc.indices)
+    t["occupancy"] = _ms(t0)
+    t0 = time.perf_counter()
+    messages.xyz_cloud(xyz, header, probability=p)
+    messages.occupancy_grid(grid, predictor.grid_resolution, predictor.grid_origin, header)
+    messages.feature_cloud(fxyz, feats, header)
+    t["publish"] = _ms(t0)
+    t["total"] = sum(t[s] for s in STAGES)
+    t["published"] = len(xyz)
+    return t
+
+
+def decoder_times(model: OccupancyMAE, scans: list[np.ndarray], repeats: int) -> tuple[float, float]:
+    """Median (forward, training step) ms of the decoder alone on masked training inputs."""
+    fwd, step = [], []
+    model.train()
+    for r in range(repeats):
+        pts = [torch.from_numpy(scans[r % len(scans)])]
+        seen = model.visible_voxels(pts, True, torch.Generator().manual_seed(r))
+        with torch.no_grad():
+            enc, multi = model.encode(seen)
+        enc = enc.replace_feature(enc.features.detach().requires_grad_())
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            model.decode_sparse(enc, multi) if model.sparse else model.decode(enc, multi)
+        fwd.append(_ms(t0))
+        t0 = time.perf_counter()
+        if model.sparse:
+            target = model.target_coords(pts)
+            stages, _ = model.decoder(enc, multi, target)
+            loss = model.sparse_loss(stages, target, seen.coords.long())
+        else:
+            logits = model.decode(enc, multi)
+            target = model.occupancy(pts)
+            visible = model.dense(seen.coords, 1)
+            loss = focal_loss(logits, target, 0.25, 2.0, model.supervision(visible, target & ~visible))
+        loss.backward()
+        model.zero_grad(set_to_none=True)
+        step.append(_ms(t0))
+        loss = logits = target = None
+    model.eval()
+    return float(np.median(fwd)), float(np.median(step))
+
+
+def octomap_ms(scans: list[np.ndarray], resolution: float, max_range: float) -> float:
+    import pyoctomap
+
+    times = []
+    for s in scans:
+        xyz = np.ascontiguousarray(s[:, :3], dtype=np.float64)
+        xyz = xyz[np.hypot(xyz[:, 0], xyz[:, 1]) <= max_range]
+        tree = pyoctomap.OcTree(resolution)
+        t0 = time.perf_counter()
+        tree.insertPointCloud(xyz, np.zeros(3), discretize=True)
+        times.append(_ms(t0))
+    return float(np.median(times[1:] if len(times) > 1 else times))
+
+
+def model_for(name: str, kind: str, checkpoint: str | None) -> tuple[OccupancyMAE, str]:
+    if checkpoint:
+        model, _ = load_model(checkpoint)
+        if model.config.decoder.kind != kind:
+            sys.exit(f"{checkpoint} has the {model.config.decoder.kind} decoder; --{kind}-checkpoint needs {kind}")
+        return model.eval(), checkpoint
+    torch.manual_seed(0)
+    return OccupancyMAE(preset(name).with_decoder(kind)).eval(), "untrained"
+
+
+def main() -> None:
+    from occmae_ros import messages
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", nargs="+", default=["realtime", "realtime_fine", "kitti"])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--dense-checkpoint", help="weights for the reference rows of the checkpoint's preset")
+    ap.add_argument("--sparse-checkpoint", help="weights for occmae's rows of the checkpoint's preset")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    files = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
+    if not files:
+        sys.exit(f"real KITTI scans not found under {REALDATA}/kitti_sequence (set OCCMAE_REALDATA)")
+    scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in files]
+    clouds = ouster_clouds(scans)
+    header = messages.header_of(0, "os_sensor")
+    print(f"{args.threads} threads; {len(scans)} real KITTI scans ({np.mean([len(s) for s in scans]):.0f} points), "
+          f"Ouster-like 48-byte clouds of {np.mean([len(c.data) for c in clouds]) / 1e6:.1f} MB; median of "
+          f"{args.repeats}; times in ms")
+    stage_rows, decoder_rows, peer_rows = [], [], []
+    for name in args.presets:
+        cfg = preset(name)
+        ck = {"dense": args.dense_checkpoint, "sparse": args.sparse_checkpoint}
+        results, weights = {}, {}
+        for kind, encoder in (("dense", "spconv"), ("sparse", "auto")):
+            chosen = ck[kind] if ck[kind] and load_model(ck[kind])[0].config.name == name else None
+            model, weights[kind] = model_for(name, kind, chosen)
+            thr = model.config.train.node_threshold
+            predictor = OnlinePredictor(model, threshold=thr, max_range=200.0, encoder=encoder)
+            if kind == "dense" and name == "kitti":
+                runs = [pipeline(predictor, clouds[0], header)]  # the dense decoder's grid: ~10 s a scan
+            else:
+                pipeline(predictor, clouds[0], header)
+                runs = [pipeline(predictor, clouds[r % len(clouds)], header) for r in range(args.repeats)]
+            results[kind] = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+            results[kind]["encoder"] = predictor.encoder_kind
+            reps = 1 if (kind == "dense" and name == "kitti") else args.repeats
+            fwd, step = decoder_times(model, scans, reps)
+            decoder_rows.append([name, kind, weights[kind], f"{fwd:.0f}", f"{step:.0f}"])
+        ref, occ = results["dense"], results["sparse"]
+        for label, r in (("reference (spconv + dense)", ref), (f"occmae ({occ['encoder']} + sparse)", occ)):
+            stage_rows.append([name, label, *[f"{r[s]:.1f}" for s in STAGES], f"{r['total']:.0f}",
+                               f"{r['published']:.0f}"])
+        stage_rows.append([name, "ratio reference / occmae",
+                           *[f"{ref[s] / max(occ[s], 1e-3):.1f}x" for s in STAGES],
+                           f"{ref['total'] / occ['total']:.1f}x", ""])
+        d, s = decoder_rows[-2], decoder_rows[-1]
+        decoder_rows.append([name, "ratio dense / sparse", "", f"{float(d[3]) / float(s[3]):.1f}x",
+                             f"{float(d[4]) / float(s[4]):.1f}x"])
+        octo = octomap_ms(scans[:args.repeats + 1], cfg.voxel.voxel_size[0], 200.0)
+        peer_rows.append([name, f"{cfg.voxel.voxel_size[0]:g}", f"{octo:.0f}", f"{occ['total']:.0f}",
+                          f"{occ['total'] / octo:.2f}"])
+        print(f"{name}: done (weights dense {weights['dense']}, sparse {weights['sparse']})", flush=True)
+    print("\nthe node's pipeline per cloud, stage by stage")
+    print(table(["preset", "pipeline", *STAGES, "total", "published voxels"], stage_rows))
+    print("\nthe decoders alone: forward (inference) and training step (forward, loss, backward) on masked inputs")
+    print(table(["preset", "decoder", "weights", "forward", "training step"], decoder_rows))
+    print("\nthe peer: OctoMap inserting the same scans (discretized, fresh tree) at the preset's voxel size")
+    print(table(["preset", "voxel m", "OctoMap insert", "occmae node pipeline", "occmae / OctoMap"], peer_rows))
+
+
+if __name__ == "__main__":
+    main()
