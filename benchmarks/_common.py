@@ -67,3 +67,19 @@ def kitti_cloud_bodies(n: int) -> list:
             arr[name] = s[:, j]
         out.append(encode(arr))
     return out
+
+
+def ouster_like(scan, nan_share: float = 0.1):
+    """(N, 4) x, y, z, intensity as an Ouster-like 48-byte structured array with ``nan_share`` more rows of NaN
+    (no return), as organized drivers send them."""
+    import numpy as np
+
+    dtype = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
+                      "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
+                      "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48})
+    n = len(scan)
+    arr = np.zeros(n + int(round(n * nan_share / (1 - nan_share))), dtype)
+    for j, name in enumerate(("x", "y", "z", "intensity")):
+        arr[name][:n] = scan[:, j]
+        arr[name][n:] = np.nan if j < 3 else 0.0
+    return arr

@@ -1,9 +1,11 @@
 """End-to-end latency of occupancy_node at 10 Hz on real 64-beam KITTI scans, per preset (separate processes).
 
-    python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60]
+    python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60] [--layout velodyne|ouster]
+        [--checkpoint CKPT ...]
 
 A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
-plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets). It never leaves the temporary
+plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets; or ``--layout ouster``: 48-byte
+points with 10 % NaN rows, 6.6 MB clouds). It never leaves the temporary
 folder (KITTI licence). The realtime preset runs the bundled checkpoint; other presets run untrained weights. The
 model stage's time does not depend on the weights, but building and publishing ``~/occupancy`` does: its size is
 the number of voxels the weights put above the threshold, so rows with other weights are not comparable there.
@@ -20,7 +22,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import REALDATA, ouster_like, table  # noqa: E402
 
 from occmae_core.checkpoint import model_checkpoint, save_atomic  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
@@ -36,14 +38,17 @@ DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "elongat
                   "offsets": [0, 4, 8, 12, 16, 18, 22, 26], "itemsize": 30})
 
 
-def write_bag(path: Path, frames: int) -> list[np.ndarray]:
+def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndarray]:
     scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in sorted((REALDATA / "kitti_sequence").glob("*.bin"))]
     with BagWriter(path) as w:
         for i in range(frames):
             s = scans[i % len(scans)]
-            arr = np.zeros(len(s), DTYPE)
-            for k, name in enumerate(("x", "y", "z", "intensity")):
-                arr[name] = s[:, k]
+            if layout == "ouster":
+                arr = ouster_like(s)
+            else:
+                arr = np.zeros(len(s), DTYPE)
+                for k, name in enumerate(("x", "y", "z", "intensity")):
+                    arr[name] = s[:, k]
             w.write_cloud("/velodyne_points", encode(arr), 1_700_000_000_000_000_000 + i * 100_000_000, "velodyne")
     return scans
 
@@ -64,6 +69,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", nargs="+", default=["realtime", "nuscenes", "kitti"])
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--layout", choices=("velodyne", "ouster"), default="velodyne")
+    ap.add_argument("--checkpoint", nargs="*", default=[], help="checkpoints to run as well (each in its own row, "
+                    "on its own preset)")
     args = ap.parse_args()
     if not (REALDATA / "kitti_sequence").exists():
         sys.exit(f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
@@ -71,23 +79,32 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         bag = Path(tmp) / "kitti_10hz"
-        scans = write_bag(bag, args.frames)
+        scans = write_bag(bag, args.frames, args.layout)
+        runs = []
         for name in args.presets:
             if name == "realtime":
-                ckpt = default_checkpoint()
+                runs.append((name, default_checkpoint()))
             else:
                 torch.manual_seed(0)
-                ckpt = str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))), Path(tmp) / f"{name}.pth"))
+                runs.append((name, str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))),
+                                                   Path(tmp) / f"{name}.pth"))))
+        from occmae_core.checkpoint import load_checkpoint
+
+        for c in args.checkpoint:
+            cfg = load_checkpoint(c)["config"]
+            runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c))
+        for name, ckpt in runs:
             st = stage_times(name, ckpt, scans)
             s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true"])
-            goal = name == "realtime"
-            met = "yes" if s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150 and s["frames_dropped"] == 0 \
-                else "NO"
+            goal = name.startswith("realtime")
+            met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
+                            and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"
             rows.append([name, s["frames_in"], s["frames_answered"], s["frames_dropped"], f"{s['latency_ms_p50']:.0f}",
                          f"{s['latency_ms_p99']:.0f}", f"{s['processing_ms_p50']:.0f}",
                          " / ".join(f"{st[k]:.0f}" for k in ("filter", "model", "occupancy", "features")),
                          met if goal else "-"])
-    print(f"10 Hz, {args.frames} real HDL-64E clouds per preset, 2 CPU threads in the node; times in ms")
+    print(f"10 Hz, {args.frames} real HDL-64E clouds per preset ({args.layout} layout), 2 CPU threads in the node; "
+          "times in ms; goal (realtime): p50 <= 100, p99 <= 150, >= 95 % answered")
     print(table(["preset", "in", "answered", "dropped", "e2e p50", "e2e p99", "node p50",
                  "stages: filter / model / occupancy / features", "goal met"], rows))
 

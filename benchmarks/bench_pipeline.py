@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import REALDATA, ouster_like, table  # noqa: E402
 
 from occmae_core.checkpoint import load_model  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
@@ -36,22 +36,12 @@ from occmae_core.model.occmae import OccupancyMAE  # noqa: E402
 from occmae_core.online import OnlinePredictor  # noqa: E402
 from occmae_core.pointcloud2 import decode, encode  # noqa: E402
 
-OUSTER = np.dtype({"names": ["x", "y", "z", "intensity", "t", "reflectivity", "ring", "ambient", "range"],
-                   "formats": ["<f4", "<f4", "<f4", "<f4", "<u4", "<u2", "<u2", "<u2", "<u4"],
-                   "offsets": [0, 4, 8, 16, 20, 24, 26, 28, 32], "itemsize": 48})
 STAGES = ("decode msg", "voxelize", "encode", "decode", "occupancy", "publish")
 
 
 def ouster_clouds(scans: list[np.ndarray]) -> list:
     """Each scan as an Ouster-like 48-byte cloud with 10 % NaN rows (no return), as such drivers send them."""
-    out = []
-    for s in scans:
-        arr = np.zeros(len(s) + len(s) // 9, OUSTER)
-        for j, name in enumerate(("x", "y", "z", "intensity")):
-            arr[name][:len(s)] = s[:, j]
-            arr[name][len(s):] = np.nan if j < 3 else 0.0
-        out.append(encode(arr))
-    return out
+    return [encode(ouster_like(s)) for s in scans]
 
 
 def _ms(t0: float) -> float:
@@ -116,7 +106,7 @@ def decoder_times(model: OccupancyMAE, scans: list[np.ndarray], repeats: int) ->
         t0 = time.perf_counter()
         if model.sparse:
             target = model.target_coords(pts)
-            stages, _ = model.decoder(enc, multi, target)
+            stages, _ = model.sparse_stages(enc, multi, target)
             loss = model.sparse_loss(stages, target, seen.coords.long())
         else:
             logits = model.decode(enc, multi)

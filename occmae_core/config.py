@@ -75,7 +75,7 @@ class MaskingConfig:
 class DecoderConfig:
     """kind: "dense" (the paper's three transposed 3D convolutions, a logit for every voxel of the grid) or "sparse"
         (:class:`~occmae_core.model.decoders.SparseDecoder`: coarse to fine over the proposed voxels only, for any
-        grid; it takes no shortcut, its skip connections carry the visible voxels);
+        grid; the shortcut is added to its full-resolution proposals);
     prior_probability: initial occupancy probability of every voxel (the last layer's bias, focal-loss style);
     zero_init: the last layer's weights start at zero, so the untrained decoder adds the same logit everywhere
         instead of noise;
@@ -90,7 +90,7 @@ class DecoderConfig:
     zero_init: bool = True
     shortcut: bool = True
     shortcut_init: float = 2.0
-    keep_threshold: float = 0.05
+    keep_threshold: float = 0.1
     max_keep: int = 200_000
 
 
@@ -190,9 +190,6 @@ class OccMAEConfig:
         if d.kind == "dense":
             self._check_dense_decoder()
             return self
-        if d.shortcut:
-            raise ConfigError("decoder.shortcut is for the dense decoder; set it to false with decoder.kind sparse "
-                              "(its skip connections carry the visible voxels)")
         if self.loss.supervise == "masked":
             raise ConfigError("loss.supervise 'masked' needs the dense decoder's full grid; with decoder.kind sparse "
                               "choose all or masked_and_free")
@@ -203,8 +200,8 @@ class OccMAEConfig:
         return self
 
     def with_decoder(self, kind: str) -> "OccMAEConfig":
-        """A copy with decoder ``kind``, the shortcut on for dense and off for sparse."""
-        return self.merged({"decoder": {"kind": kind, "shortcut": kind == "dense"}})
+        """A copy with decoder ``kind``."""
+        return self.merged({"decoder": {"kind": kind}})
 
     def _check_dense_decoder(self) -> None:
         nx, ny, nz = self.voxel.grid_size

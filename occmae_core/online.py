@@ -6,6 +6,7 @@ stride-8 encoder voxels and, on request, the dense BEV feature map.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
@@ -100,8 +101,9 @@ class OnlinePredictor:
         t0 = time.perf_counter()
         pts = self.in_range(points)
         t1 = time.perf_counter()
-        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
-                                  encoder=self.fast_encoder, sparse_output=True)
+        with self._precision():
+            pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
+                                      encoder=self.fast_encoder, sparse_output=True)
         t2 = time.perf_counter()
         if want_occupancy and pred.sparse is not None:
             xyz, p, grid = self._sparse_occupancy(pred.sparse, pts)
@@ -142,8 +144,16 @@ class OnlinePredictor:
         """[nz, ny, nx] logits of what :meth:`process` publishes (the input's voxels at ``OBSERVED_LOGIT`` when
         ``keep_input``); a voxel is published where its logit is at least ``logit(threshold)``."""
         pts = self.in_range(points)
-        pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder)
-        return self._final_logits(pred.logits[0], pts)
+        with self._precision():
+            pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder)
+        return self._final_logits(pred.logits[0].float(), pts)
+
+    def _precision(self):
+        """bfloat16 autocast for the sparse decoder when the encoder runs in bfloat16 (its gathers and matrix
+        products: 2x faster, measured); float32 otherwise."""
+        if self.encoder_kind == "bfloat16" and self.model.sparse:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     def _final_logits(self, logits: torch.Tensor, pts: np.ndarray) -> torch.Tensor:
         """The range's layers of [41, ny, nx] ``logits`` (modified in place), the input's own voxels set to
@@ -176,7 +186,7 @@ class OnlinePredictor:
         """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume: the input's
         voxels join them at ``OBSERVED_LOGIT`` (when ``keep_input``), every other voxel is empty."""
         nz, ny, nx = self.model.config.voxel.sparse_shape
-        coords, logits = proposals.coords[:, 1:].long(), proposals.logits
+        coords, logits = proposals.coords[:, 1:].long(), proposals.logits.float()
         if self.keep_input and len(pts):
             seen = occupied_coords(torch.from_numpy(pts[:, :3]), self.model.config.voxel).long()
             keys = torch.cat([(coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2],

@@ -60,7 +60,7 @@ def test_inference_prunes_below_the_threshold_and_within_the_budget():
     clouds = [_wall_scene(0), _wall_scene(2)]
     voxels = model.voxelizer()(clouds, training=False)
     with torch.no_grad():
-        stages, final = model.decoder(*model.encode(voxels))
+        stages, final = model.sparse_stages(*model.encode(voxels))
     for i, s in enumerate(stages[:-1]):
         for b in (0, 1):
             kept = stages[i + 1].coords
@@ -122,6 +122,16 @@ def test_unproposed_voxels_are_empty_in_the_grid_and_the_checkpoint_round_trips(
     c = sparse.coords
     assert torch.equal(grid[c[:, 0], c[:, 1], c[:, 2], c[:, 3]], sparse.logits)
     assert int((grid != EMPTY_LOGIT).sum()) == len(torch.unique(c, dim=0))
+    # untrained (last head zero): each proposal's logit is the prior plus shortcut_init per visible voxel among its
+    # 26 neighbours and itself, as with the dense decoder
+    dc = model.config.decoder
+    prior = float(torch.logit(torch.tensor(dc.prior_probability)))
+    visible = torch.zeros(model.grid_shape(1), dtype=torch.bool)
+    v = voxels.coords.long()
+    visible[v[:, 0], v[:, 1], v[:, 2], v[:, 3]] = True
+    count = torch.nn.functional.conv3d(visible.float()[:, None], torch.ones(1, 1, 3, 3, 3), padding=1)[:, 0]
+    want = prior + dc.shortcut_init * count[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+    assert torch.allclose(sparse.logits, want, atol=1e-4)
     save_atomic(model_checkpoint(model), tmp_path / "sparse.pth")
     loaded, _ = load_model(tmp_path / "sparse.pth")
     assert loaded.config.decoder.kind == "sparse"
@@ -148,9 +158,31 @@ def test_it_takes_grids_the_dense_decoder_cannot():
 
 
 def test_config_names_what_the_sparse_decoder_does_not_take():
-    with pytest.raises(ConfigError, match="decoder.shortcut"):
-        preset("realtime").merged({"decoder": {"kind": "sparse"}})
     with pytest.raises(ConfigError, match="masked_and_free"):
         preset("realtime").with_decoder("sparse").merged({"loss": {"supervise": "masked"}})
     with pytest.raises(ConfigError, match="choose dense or sparse"):
         preset("realtime").merged({"decoder": {"kind": "octree"}})
+
+
+def test_the_online_loss_trains_every_level_and_the_shortcut_the_node_adds():
+    """The online stage's sparse loss reaches every level's head and the shortcut: inference adds the shortcut,
+    so a loss without it trains a decoder the node never runs (found: ECE 0.13 on held-out drives)."""
+    from occmae_core.train.online import sparse_online_loss
+    from occmae_core.truth import OccupancyTruth, voxel_hits
+
+    model = _sparse_model().eval()
+    scene = _wall_scene(0)
+    observed = voxel_hits(scene[::2], model.config.voxel)  # half the points in, the whole scene the truth
+    occupied = voxel_hits(scene, model.config.voxel)
+    free = torch.zeros_like(occupied)
+    free[:, :, : free.shape[2] // 2] = True
+    free &= ~occupied
+    voxels = model.visible_voxels([scene[::2]], training=False, ratios=(0.0,))
+    with torch.no_grad():
+        encoded, multi = model.encode(voxels)
+    model.decoder.train()
+    loss = sparse_online_loss(model, encoded, multi, OccupancyTruth(occupied, free, 3), observed)
+    loss.backward()
+    assert model.shortcut.weight.grad is not None and model.shortcut.weight.grad.abs().sum() > 0
+    for head in model.decoder.heads:
+        assert head.bias.grad is not None and head.bias.grad.abs().sum() > 0

@@ -152,7 +152,7 @@ class SparseDecoder(nn.Module):
     skip_channels = (64, 64, 32, 16)  # x_conv4, x_conv3, x_conv2, x_conv1
 
     def __init__(self, in_channels: int, prior_probability: float, zero_init: bool, sparse_shape, height: int,
-                 keep_threshold: float = 0.05, max_keep: int = 200_000):
+                 keep_threshold: float = 0.1, max_keep: int = 200_000):
         super().__init__()
         self.sparse_shape, self.height = tuple(sparse_shape), height
         self.keep_logit = math.log(keep_threshold / (1.0 - keep_threshold))
@@ -175,13 +175,15 @@ class SparseDecoder(nn.Module):
         self.register_buffer("child_offsets", torch.cartesian_prod(*[torch.arange(2)] * 3), persistent=False)
 
     def forward(self, encoded: spconv.SparseConvTensor, multi: dict[str, spconv.SparseConvTensor],
-                target: torch.Tensor | None = None) -> tuple[list[Stage], SparseLogits]:
+                target: torch.Tensor | None = None, shortcut=None) -> tuple[list[Stage], SparseLogits]:
         """The proposals of every level and the full-resolution logits.
 
         Args:
             encoded, multi: the encoder's outputs.
             target: (T, 4) int (b, z, y, x) full-resolution occupied voxels, kept at every level (training); None
                 in inference.
+            shortcut: a :class:`~occmae_core.model.occmae.VisibleShortcut` whose learned 3 x 3 x 3 filter over the
+                visible voxels is added to the full-resolution logits (the same as with the dense decoder).
         """
         from occmae_core.model.fast_encoder import LevelIndex, submanifold_map
 
@@ -220,6 +222,8 @@ class SparseDecoder(nn.Module):
                 neighbours = submanifold_map(LevelIndex(coords, shape, b), (3, 3, 3))
                 x = F.relu(self.refine_norm[r](x + self.refine[r](x, neighbours)))
             logits = self.heads[3 - level](x).squeeze(1)
+            if level == 0 and shortcut is not None:
+                logits = logits + shortcut.at(coords, visible, (b, *self.sparse_shape))
             stages.append(Stage(coords, logits, shape, level))
             if level == 0:
                 break

@@ -31,35 +31,38 @@ DENSE_TABLE_LIMIT = 1 << 24
 
 
 class LevelIndex:
-    """The voxels of one grid level: look up the row of a voxel from its key ((b * nz + z) * ny + y) * nx + x.
+    """The voxels of one grid level: look up the row of a voxel from its key.
 
-    A dense int32 table where the grid has at most ``DENSE_TABLE_LIMIT`` cells (batch included) (one read per
-    lookup), a sorted search otherwise. ``missing`` (= the number of voxels) is the row of an absent voxel: the
+    Keys live on the grid padded by one cell on every side, ``((b * (nz + 2) + z + 1) * (ny + 2) + y + 1) *
+    (nx + 2) + x + 1``: a kernel tap is then a constant key offset (one broadcast add per convolution, no
+    per-axis bounds checks), and a tap that reaches one cell off the grid lands on a padding cell, which holds no
+    voxel. A dense int32 table where the padded grid has at most ``DENSE_TABLE_LIMIT`` cells (batch included),
+    a sorted search otherwise. ``missing`` (= the number of voxels) is the row of an absent voxel: the
     convolutions append a zero row there.
     """
 
     def __init__(self, coords: torch.Tensor, shape: tuple[int, int, int], batch_size: int):
         self.coords, self.shape, self.batch_size = coords, tuple(int(v) for v in shape), batch_size
+        self.padded = tuple(n + 2 for n in self.shape)
         self.missing = len(coords)
-        nz, ny, nx = self.shape
+        pz, py, px = self.padded
         keys = self.keys(coords)
-        cells = batch_size * nz * ny * nx
+        cells = batch_size * pz * py * px
         if cells <= DENSE_TABLE_LIMIT:
-            # one more cell at the end: where every lookup outside the grid goes
-            self.table = torch.full((cells + 1,), self.missing, dtype=torch.int32)
+            self.table = torch.full((cells,), self.missing, dtype=torch.int32)
             self.table[keys] = torch.arange(len(coords), dtype=torch.int32)
             self.sorted_keys = self.order = None
         else:
             self.table = None
             self.sorted_keys, self.order = torch.sort(keys)
-        self.outside = cells
 
     def keys(self, c: torch.Tensor) -> torch.Tensor:
-        nz, ny, nx = self.shape
-        return ((c[..., 0] * nz + c[..., 1]) * ny + c[..., 2]) * nx + c[..., 3]
+        """Keys of (..., 4) (b, z, y, x) coordinates, each of z, y, x in -1 .. n."""
+        pz, py, px = self.padded
+        return ((c[..., 0] * pz + c[..., 1] + 1) * py + c[..., 2] + 1) * px + c[..., 3] + 1
 
     def rows(self, keys: torch.Tensor) -> torch.Tensor:
-        """Row of each key (``outside`` for a position off the grid), ``missing`` where there is no voxel."""
+        """Row of each key, ``missing`` where there is no voxel."""
         if self.table is not None:
             return self.table[keys]
         if not len(self.sorted_keys):
@@ -69,19 +72,24 @@ class LevelIndex:
 
     def tap_keys(self, coords: torch.Tensor, kernel, stride, padding) -> torch.Tensor:
         """(M, K) keys of the input voxels each tap of a convolution reads for outputs ``coords`` of this level's
-        next one: output o reads o * stride - padding + k per axis (``outside`` off the grid). Built from three
-        per-axis terms, broadcast: no (M, K, 3) temporaries."""
-        nz, ny, nx = self.shape
-        mult = (ny * nx, nx, 1)
-        terms = []
-        for axis, (size, k, s, p) in enumerate(zip(self.shape, kernel, stride, padding)):
-            pos = coords[:, axis + 1, None] * s - p + torch.arange(k, dtype=coords.dtype)  # (M, k)
-            # off the grid on any axis: a term of ``outside``, so the sum clamps to ``outside`` (one op, no masks)
-            terms.append(torch.where((pos >= 0) & (pos < size), pos * mult[axis], self.outside))
-        kz, ky, kx = kernel
-        key = (coords[:, 0, None, None, None] * (nz * ny * nx) + terms[0][:, :, None, None]
-               + terms[1][:, None, :, None] + terms[2][:, None, None, :])
-        return key.clamp_(max=self.outside).reshape(len(coords), kz * ky * kx)
+        next one: output o reads o * stride - padding + k per axis (kernel order kz, ky, kx)."""
+        for n, k, s, p in zip(self.shape, kernel, stride, padding):
+            n_out = (n + 2 * p - k) // s + 1
+            if p > 1 or (n_out - 1) * s - p + k - 1 > n:
+                raise ValueError(f"a convolution of kernel {kernel}, stride {stride}, padding {padding} reaches "
+                                 "more than one cell off the grid; the padded keys cannot hold it")
+        base = coords.clone()
+        base[:, 1:] = coords[:, 1:] * torch.tensor(stride, dtype=coords.dtype) - torch.tensor(padding,
+                                                                                              dtype=coords.dtype)
+        pz, py, px = self.padded
+        off = kernel_offsets(tuple(kernel)).to(coords.dtype)
+        delta = (off[:, 0] * py + off[:, 1]) * px + off[:, 2]
+        return self.keys(base)[:, None] + delta[None, :]
+
+
+def kernel_offsets(kernel: tuple[int, int, int]) -> torch.Tensor:
+    """(K, 3) offsets (kz, ky, kx) in the order of spconv's KRSC weight [out, kz, ky, kx, in]."""
+    return torch.cartesian_prod(*[torch.arange(k) for k in kernel]).reshape(-1, 3)
 
 
 def submanifold_map(index: LevelIndex, kernel: tuple[int, int, int]) -> torch.Tensor:
@@ -172,7 +180,7 @@ class FastEncoder:
     def __call__(self, features: torch.Tensor, coords: torch.Tensor, batch_size: int
                  ) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
         """Same contract as :meth:`VoxelBackBone8x.forward` (features (M, C_in), coords (M, 4) (b, z, y, x))."""
-        cells = batch_size * int(torch.tensor(self.sparse_shape).prod())
+        cells = batch_size * int((torch.tensor(self.sparse_shape) + 2).prod())  # the padded grid's keys
         # int32 keys where they fit: half the memory traffic of the index arithmetic
         index = LevelIndex(coords.to(torch.int32 if cells < 2 ** 31 - 1 else torch.int64), self.sparse_shape,
                            batch_size)

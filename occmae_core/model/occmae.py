@@ -104,6 +104,13 @@ class VisibleShortcut(nn.Module):
                                    (values * inside).to(logits.dtype).view(-1))
         return logits
 
+    def at(self, voxels: torch.Tensor, coords: torch.Tensor, shape: tuple[int, int, int, int]) -> torch.Tensor:
+        """(K,) what the shortcut of the visible voxels ``coords`` adds at (K, 4) ``voxels`` of a [B, nz, ny, nx]
+        grid (the sparse decoder's full-resolution proposals): the same scatter into a zero grid, then read."""
+        grid = self.add_to(torch.zeros(shape, device=coords.device), coords)
+        v = voxels.long()
+        return grid[v[:, 0], v[:, 1], v[:, 2], v[:, 3]]
+
 
 class OccupancyMAE(nn.Module):
     """The whole model for one configuration (see :class:`~occmae_core.config.OccMAEConfig`)."""
@@ -180,7 +187,13 @@ class OccupancyMAE(nn.Module):
                       target: torch.Tensor | None = None) -> SparseLogits:
         """The sparse decoder's full-resolution logits of the voxels it proposes (``target``: see
         :meth:`SparseDecoder.forward`)."""
-        return self.decoder(encoded, multi_scale, target)[1]
+        return self.sparse_stages(encoded, multi_scale, target)[1]
+
+    def sparse_stages(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor],
+                      target: torch.Tensor | None = None) -> tuple[list[Stage], SparseLogits]:
+        """The sparse decoder's proposals level by level and its full-resolution logits, the shortcut included
+        (every caller, training or inference, goes through here so that none leaves it out)."""
+        return self.decoder(encoded, multi_scale, target, self.shortcut)
 
     def encode(self, voxels: Voxels, encoder=None) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
         """The encoder's outputs for ``voxels``; ``encoder``: another implementation of the same contract (e.g. a
@@ -245,7 +258,7 @@ class OccupancyMAE(nn.Module):
 
     def _sparse_forward(self, seen: Voxels, target_points: list[torch.Tensor]) -> TrainOutput:
         target = self.target_coords(target_points)
-        stages, final = self.decoder(*self.encode(seen), target)
+        stages, final = self.sparse_stages(*self.encode(seen), target)
         visible = seen.coords.long()
         ignore = visible if self.config.loss.supervise == "masked_and_free" else None
         loss = self.sparse_loss(stages, target, ignore)

@@ -147,7 +147,7 @@ def recalibrate_decoder(model, samples: list) -> None:
         for points, truth, _ in samples:
             voxels = model.visible_voxels([points], training=False, ratios=(0.0,))
             if len(voxels.coords):
-                model.decoder(*model.encode(voxels), F.pad(torch.nonzero(truth.occupied), (1, 0)))
+                model.sparse_stages(*model.encode(voxels), F.pad(torch.nonzero(truth.occupied), (1, 0)))
     finally:
         for m, mom in zip(norms, momenta):
             m.momentum = mom
@@ -160,7 +160,7 @@ def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> 
     pretraining), over the known cells (a cell is known when any of its voxels is); at full resolution over the
     known voxels that are not input voxels, as for the dense decoder."""
     occupied = torch.nonzero(truth.occupied)
-    stages, _ = model.decoder(encoded, multi, F.pad(occupied, (1, 0)))
+    stages, _ = model.sparse_stages(encoded, multi, F.pad(occupied, (1, 0)))
     known = F.pad(truth.known, (0, 0, 0, 0, 0, model.config.voxel.sparse_shape[0] - truth.known.shape[0]))
     support = (known & ~F.pad(observed, (0, 0, 0, 0, 0, known.shape[0] - observed.shape[0]))).float()
     grids = [known.float()]
