@@ -63,7 +63,7 @@ def pipeline(predictor: OnlinePredictor, msg, header) -> dict[str, float]:
     voxels = model.visible_voxels([torch.from_numpy(pts)], False, None, (0.0,))
     t["voxelize"] = _ms(t0)
     t0 = time.perf_counter()
-    with torch.no_grad():
+    with torch.no_grad(), predictor._precision():  # the node's precision (bfloat16 autocast for the sparse decoder)
         enc, multi = model.encode(voxels, predictor.fast_encoder)
         t["encode"] = _ms(t0)
         t0 = time.perf_counter()
