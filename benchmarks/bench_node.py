@@ -53,11 +53,11 @@ def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndar
     return scans
 
 
-def stage_times(name: str, ckpt: str, scans: list[np.ndarray]) -> dict[str, float]:
+def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto") -> dict[str, float]:
     from occmae_core.checkpoint import load_model
 
     model, _ = load_model(ckpt)
-    pred = OnlinePredictor(model)
+    pred = OnlinePredictor(model, encoder=encoder)
     rows = []
     for s in scans[:3] * 2:
         pts = np.concatenate([s, np.zeros((len(s), model.config.features.num_features - 4), np.float32)], axis=1)
@@ -83,19 +83,21 @@ def main() -> None:
         runs = []
         for name in args.presets:
             if name == "realtime":
-                runs.append((name, default_checkpoint()))
+                # the reference first: the same node with spconv's encoder, then the default (fast encoder)
+                runs.append((f"{name} (encoder spconv)", default_checkpoint(), ["encoder:=spconv"]))
+                runs.append((name, default_checkpoint(), []))
             else:
                 torch.manual_seed(0)
                 runs.append((name, str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))),
-                                                   Path(tmp) / f"{name}.pth"))))
+                                                   Path(tmp) / f"{name}.pth")), []))
         from occmae_core.checkpoint import load_checkpoint
 
         for c in args.checkpoint:
             cfg = load_checkpoint(c)["config"]
-            runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c))
-        for name, ckpt in runs:
-            st = stage_times(name, ckpt, scans)
-            s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true"])
+            runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c, []))
+        for name, ckpt, extra in runs:
+            st = stage_times(name, ckpt, scans, "spconv" if "encoder:=spconv" in extra else "auto")
+            s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra])
             goal = name.startswith("realtime")
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
                             and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"
