@@ -31,6 +31,16 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     return "\n".join([line(cells[0]), "  ".join("-" * w for w in widths)] + [line(r) for r in cells[1:]])
 
 
+def odometry_sequences() -> Path:
+    """$OCCMAE_REALDATA/kitti_odometry/sequences; exits naming the folder when its drives are absent."""
+    import sys
+
+    seqs = REALDATA / "kitti_odometry" / "sequences"
+    if not (seqs / "00").is_dir():
+        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
+    return seqs
+
+
 def kitti_drives():
     """(name, KittiSequence, its frames) for every KITTI odometry drive under $OCCMAE_REALDATA; exits naming the
     folder when it is absent."""

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import REALDATA, odometry_sequences, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
 from occmae_core.evaluate import evaluate_checkpoint  # noqa: E402
@@ -43,9 +43,7 @@ def main() -> None:
     ap.add_argument("--out", help="keep the checkpoints here (default: a temporary folder, deleted)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    seqs = REALDATA / "kitti_odometry" / "sequences"
-    if not (seqs / "00").is_dir():
-        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
+    seqs = odometry_sequences()
     train = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + [str(seqs / s) for s in TRAIN_DRIVES]
     held = [str(seqs / s) for s in HELD_OUT]
     masked_rows, online_rows, cost_rows = [], [], []

@@ -24,7 +24,7 @@ import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, table  # noqa: E402
+from _common import REALDATA, odometry_sequences, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
 from occmae_core.evaluate_online import evaluate_online  # noqa: E402
@@ -56,9 +56,7 @@ def main() -> None:
     ap.add_argument("--out", help="keep the real checkpoint here (default: a temporary folder, deleted)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    seqs = REALDATA / "kitti_odometry" / "sequences"
-    if not (seqs / "00").is_dir():
-        sys.exit(f"the KITTI odometry drives are not under {seqs} (set OCCMAE_REALDATA)")
+    seqs = odometry_sequences()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out or tmp)
         from occmae_core.simulate import write_simulated_bag
