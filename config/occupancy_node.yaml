@@ -19,3 +19,4 @@ occupancy_node:
     max_markers: 20000
     input_qos: best_available   # best_available, sensor_data, reliable, system_default
     num_threads: 2
+    encoder: auto               # auto (bfloat16 gather-GEMM where the CPU has it, else float32; spconv on CUDA), spconv, float32, bfloat16
