@@ -89,7 +89,8 @@ MUTATIONS = [
     M("empty cloud reaches spconv", "occmae_core/model/occmae.py", "if len(voxels.coords) == 0:", "if False:",
       ("tests/test_model.py::test_predict_and_the_online_path_on_an_empty_or_out_of_range_cloud",
        "tests/test_ros_node.py::test_an_empty_cloud_gets_empty_outputs")),
-    M("output header not the input's", "occmae_ros/occupancy_node.py", "        header = msg.header\n",
+    M("output header not the input's", "occmae_ros/occupancy_node.py",
+      "        header = messages.header_of(msg.header.stamp, msg.header.frame_id)\n",
       "        header = messages.header_of(0, msg.header.frame_id)\n",
       ("tests/test_ros_node.py::test_outputs_land_where_the_walls_are_in_metres",)),
     # --- evaluation
@@ -154,7 +155,8 @@ MUTATIONS = [
       "idx[:, a] = torch.where(forward, plane, plane - 1).long()", "idx[:, a] = plane.long()", ("tests/test_truth.py",)),
     # --- reliability
     M("malformed clouds checked only by the worker", "occmae_ros/occupancy_node.py",
-      "        try:\n            self._check_layout(msg)\n", "        try:\n            pass\n",
+      "            msg = parse_cdr_pointcloud2(raw)\n            self._check_layout(msg)\n",
+      "            msg = parse_cdr_pointcloud2(raw)\n",
       ("tests/test_ros_node.py::test_malformed_clouds_never_displace_a_waiting_valid_one",)),
     M("executor thread not shielded from the shutdown", "occmae_ros/occupancy_node.py",
       "target=_spin, args=(executor,)", "target=executor.spin",
@@ -191,8 +193,8 @@ MUTATIONS = [
       ("tests/test_damaged_bags.py::test_a_compressed_bag_reads_without_its_metadata",)),
     # --- fast inference encoder and sparse decoder
     M("fast encoder: kernel taps read mirrored", "occmae_core/model/fast_encoder.py",
-      "pos = coords[:, axis + 1, None] * s - p + torch.arange(k, dtype=coords.dtype)",
-      "pos = coords[:, axis + 1, None] * s - p + torch.arange(k - 1, -1, -1, dtype=coords.dtype)", FAST),
+      "return torch.cartesian_prod(*[torch.arange(k) for k in kernel]).reshape(-1, 3)",
+      "return torch.cartesian_prod(*[torch.arange(k - 1, -1, -1) for k in kernel]).reshape(-1, 3)", FAST),
     M("fast encoder: BatchNorm folded without the mean", "occmae_core/model/fast_encoder.py",
       "bias = norm.bias.detach() - norm.running_mean * scale", "bias = norm.bias.detach()", FAST),
     M("fast encoder: strided outputs one voxel off", "occmae_core/model/fast_encoder.py",

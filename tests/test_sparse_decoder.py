@@ -11,6 +11,7 @@ from occmae_core.config import ConfigError, preset
 from occmae_core.model.decoders import contains, pooled_keys
 from occmae_core.model.occmae import EMPTY_LOGIT, OccupancyMAE, recalibrate_batchnorm
 from occmae_core.online import OnlinePredictor
+from occmae_core.voxelize import occupied_coords, voxel_centers
 
 
 def _wall_scene(seed: int = 0) -> torch.Tensor:
@@ -138,6 +139,19 @@ def test_unproposed_voxels_are_empty_in_the_grid_and_the_checkpoint_round_trips(
     with torch.no_grad():
         again = loaded.decode_sparse(*loaded.encode(voxels))
     assert torch.equal(again.coords, sparse.coords) and torch.allclose(again.logits, sparse.logits)
+    # the node's sparse path publishes the input's own voxels, which this decoder puts below 0.5 (a negative
+    # shortcut: every proposal below the prior), exactly as the grid path does
+    model.shortcut.weight.data.fill_(-1.0)
+    kept = OnlinePredictor(model, threshold=0.5, keep_input=True, encoder="float32").process(scene.numpy())
+    alone = OnlinePredictor(model, threshold=0.5, keep_input=False, encoder="float32").process(scene.numpy())
+    predictor = OnlinePredictor(model, threshold=0.5, keep_input=True, encoder="float32")
+    grid_xyz, _, grid2d = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
+    order = lambda a: a[np.lexsort(a.T)]
+    np.testing.assert_array_equal(order(kept.occupied_xyz), order(grid_xyz))
+    np.testing.assert_array_equal(kept.grid, grid2d)
+    inputs = voxel_centers(occupied_coords(scene[:, :3], model.config.voxel), model.config.voxel).numpy()
+    assert len(alone.occupied_xyz) == 0
+    np.testing.assert_allclose(order(kept.occupied_xyz), order(inputs), atol=1e-5)
 
 
 def test_it_takes_grids_the_dense_decoder_cannot():
