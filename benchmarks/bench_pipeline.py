@@ -107,7 +107,7 @@ def decoder_times(model: OccupancyMAE, scans: list[np.ndarray], repeats: int) ->
         if model.sparse:
             target = model.target_coords(pts)
             stages, _ = model.sparse_stages(enc, multi, target)
-            loss = model.sparse_loss(stages, target, seen.coords.long())
+            loss = model.sparse_loss(stages, seen.coords.long())
         else:
             logits = model.decode(enc, multi)
             target = model.occupancy(pts)

@@ -63,14 +63,11 @@ class OnlinePredictor:
                  encoder: str = "auto", fast_encoder: FastEncoder | None = None):
         self.model = model.eval()
         self.encoder_kind = self.resolve_encoder(encoder, model.device)
-        if fast_encoder is not None and fast_encoder.dtype != {"float32": torch.float32, "bfloat16": torch.bfloat16,
-                                                                "spconv": None}[self.encoder_kind]:
-            fast_encoder = None
-        if self.encoder_kind == "spconv":
-            self.fast_encoder = None
-        else:  # folding the weights costs a few ms: a caller that rebuilds the predictor hands the old one back
-            self.fast_encoder = fast_encoder or FastEncoder(
-                model.encoder, torch.bfloat16 if self.encoder_kind == "bfloat16" else torch.float32)
+        dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}.get(self.encoder_kind)
+        if dtype is not None and (fast_encoder is None or fast_encoder.dtype != dtype):
+            # folding the weights costs a few ms: a caller that rebuilds the predictor hands the old one back
+            fast_encoder = FastEncoder(model.encoder, dtype)
+        self.fast_encoder = fast_encoder if dtype is not None else None
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max

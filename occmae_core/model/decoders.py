@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from occmae_core.model.fast_encoder import LevelIndex, gather_rows, submanifold_map
+
 
 class DenseDecoder(nn.Module):
     """The paper's decoder: three dense transposed 3D convolutions (shapes as in the official code).
@@ -49,21 +51,27 @@ class DenseDecoder(nn.Module):
         return self.deconv3(self.deconv2(self.deconv1(x))).squeeze(1)
 
 
-
-
 # ---------------------------------------------------------------------------------------------------- sparse
 @dataclass
 class Stage:
     """One level of the sparse decoder: the voxels it proposed and their occupancy logits.
 
     coords: (K, 4) int (b, z, y, x) at this level (level 0 = full resolution, level l = 2^l voxels per cell and
-    axis); logits: (K,); shape: (nz, ny, nx) of the level's grid; level: l.
+    axis); logits: (K,); shape: (nz, ny, nx) of the level's grid; level: l; true: (K,) bool, whether each proposal
+    holds a voxel of the target (given a target, in training; None otherwise): the losses' labels.
     """
 
     coords: torch.Tensor
     logits: torch.Tensor
     shape: tuple[int, int, int]
     level: int
+    true: torch.Tensor | None = None
+
+
+def voxel_keys(coords: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Keys ((b * nz + z) * ny + y) * nx + x of (K, 4) (b, z, y, x) ``coords`` on a grid of ``shape``."""
+    nz, ny, nx = shape
+    return ((coords[:, 0] * nz + coords[:, 1]) * ny + coords[:, 2]) * nx + coords[:, 3]
 
 
 @dataclass
@@ -78,10 +86,8 @@ class SparseLogits:
     def dense(self, fill: float) -> torch.Tensor:
         """[B, nz + 1, ny, nx] grid (differentiable in ``logits``)."""
         b, nz, ny, nx = self.shape
-        c = self.coords
-        flat = ((c[:, 0] * nz + c[:, 1]) * ny + c[:, 2]) * nx + c[:, 3]
         grid = torch.full((b * nz * ny * nx,), fill, dtype=self.logits.dtype, device=self.logits.device)
-        return grid.index_put((flat,), self.logits).view(self.shape)
+        return grid.index_put((voxel_keys(self.coords, (nz, ny, nx)),), self.logits).view(self.shape)
 
 
 def pooled_keys(coords: torch.Tensor, level: int, shape: tuple[int, int, int]) -> torch.Tensor:
@@ -89,14 +95,12 @@ def pooled_keys(coords: torch.Tensor, level: int, shape: tuple[int, int, int]) -
     ``level`` (coordinates >> level) on a grid of ``shape``."""
     c = coords.long().clone()
     c[:, 1:] >>= level
-    nz, ny, nx = shape
-    return torch.unique(((c[:, 0] * nz + c[:, 1]) * ny + c[:, 2]) * nx + c[:, 3])
+    return torch.unique(voxel_keys(c, shape))
 
 
 def contains(sorted_keys: torch.Tensor, coords: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
     """(K,) bool: whether each of (K, 4) ``coords`` has its key in ``sorted_keys``."""
-    nz, ny, nx = shape
-    keys = ((coords[:, 0] * nz + coords[:, 1]) * ny + coords[:, 2]) * nx + coords[:, 3]
+    keys = voxel_keys(coords, shape)
     if not len(sorted_keys):
         return torch.zeros(len(keys), dtype=torch.bool, device=keys.device)
     pos = torch.searchsorted(sorted_keys, keys).clamp(max=len(sorted_keys) - 1)
@@ -115,9 +119,8 @@ class GatherConv(nn.Module):
     def forward(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
         if not len(neighbours):
             return features.new_zeros(0, len(self.weight))
-        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
-        gathered = torch.index_select(padded, 0, neighbours.reshape(-1)).reshape(len(neighbours), -1)
-        return gathered @ self.weight.reshape(len(self.weight), -1).t()
+        return gather_rows(features, neighbours).reshape(len(neighbours), -1) @ self.weight.reshape(
+            len(self.weight), -1).t()
 
 
 class SparseDecoder(nn.Module):
@@ -185,16 +188,13 @@ class SparseDecoder(nn.Module):
             shortcut: a :class:`~occmae_core.model.occmae.VisibleShortcut` whose learned 3 x 3 x 3 filter over the
                 visible voxels is added to the full-resolution logits (the same as with the dense decoder).
         """
-        from occmae_core.model.fast_encoder import LevelIndex, submanifold_map
-
         b = encoded.batch_size
         x4 = multi["x_conv4"]
         coords = x4.indices.long()
         enc_index = LevelIndex(encoded.indices.long(), tuple(encoded.spatial_shape), b)
         parent = coords.clone()
         parent[:, 1] = torch.clamp(coords[:, 1] // 2, max=encoded.spatial_shape[0] - 1)
-        enc_rows = enc_index.rows(enc_index.keys(parent))
-        enc_feats = torch.cat([encoded.features, encoded.features.new_zeros(1, encoded.features.shape[1])])[enc_rows]
+        enc_feats = gather_rows(encoded.features, enc_index.rows(enc_index.keys(parent)))
         x = F.relu(self.mix_norm(self.mix(torch.cat([x4.features, enc_feats], dim=1))))
         stages: list[Stage] = []
         skips = [multi["x_conv3"], multi["x_conv2"], multi["x_conv1"]]
@@ -214,41 +214,38 @@ class SparseDecoder(nn.Module):
                 x, coords = x[inside], coords[inside]
                 skip = skips[i]
                 skip_index = LevelIndex(skip.indices.long(), tuple(skip.spatial_shape), b)
-                rows = skip_index.rows(skip_index.keys(coords))
-                skip_feats = torch.cat([skip.features, skip.features.new_zeros(1, skip.features.shape[1])])
-                x = F.relu(self.norm[i](x + self.skip[i](torch.index_select(skip_feats, 0, rows))))
+                skip_feats = gather_rows(skip.features, skip_index.rows(skip_index.keys(coords)))
+                x = F.relu(self.norm[i](x + self.skip[i](skip_feats)))
             if level > 0:  # context: a 3 x 3 x 3 convolution over this level's voxels
                 r = 3 - level
                 neighbours = submanifold_map(LevelIndex(coords, shape, b), (3, 3, 3))
                 x = F.relu(self.refine_norm[r](x + self.refine[r](x, neighbours)))
             logits = self.heads[3 - level](x).squeeze(1)
-            if level == 0 and shortcut is not None:
-                logits = logits + shortcut.at(coords, visible, (b, *self.sparse_shape))
-            stages.append(Stage(coords, logits, shape, level))
+            if level == 0 and shortcut is not None:  # level 0's skip index holds exactly the visible voxels
+                logits = logits + shortcut.at(coords, skip_index)
+            true = contains(pooled_keys(target, level, shape), coords, shape) if target is not None else None
+            stages.append(Stage(coords, logits, shape, level, true))
             if level == 0:
                 break
-            keep = self._keep(logits.detach(), coords, level, shape, target, visible, b)
+            keep = self._keep(logits.detach(), coords, level, shape, true, visible, b)
             x, coords = x[keep], coords[keep]
         final = stages[-1]
         return stages, SparseLogits(final.coords, final.logits, (b, *self.sparse_shape))
 
-    def _keep(self, logits: torch.Tensor, coords: torch.Tensor, level: int, shape, target, visible: torch.Tensor,
-              batch_size: int) -> torch.Tensor:
+    def _keep(self, logits: torch.Tensor, coords: torch.Tensor, level: int, shape, true: torch.Tensor | None,
+              visible: torch.Tensor, batch_size: int) -> torch.Tensor:
         """Indices of the voxels that go on to the next level: the likely ones, the cells of the encoder's input
-        voxels (a cell holding a return is occupied at every level) and, in training, the true ones."""
+        voxels (a cell holding a return is occupied at every level) and, in training, the ``true`` ones."""
         keep = logits >= self.keep_logit
         keep |= contains(pooled_keys(visible, level, shape), coords, shape)
-        true = contains(pooled_keys(target, level, shape), coords, shape) if target is not None else None
+        score = logits
         if true is not None:
             keep |= true
-        score = logits.clone()
-        if true is not None:
-            score[true] = float("inf")
+            score = logits.masked_fill(true, float("inf"))
         out = []
         for s in range(batch_size):  # the budget is per sample
-            idx = torch.nonzero(keep & (coords[:, 0] == s)).squeeze(1) if batch_size > 1 else torch.nonzero(keep).squeeze(1)
+            idx = torch.nonzero(keep & (coords[:, 0] == s) if batch_size > 1 else keep).squeeze(1)
             if len(idx) > self.max_keep:
                 idx = idx[torch.topk(score[idx], self.max_keep).indices]
             out.append(idx)
         return torch.cat(out)
-

@@ -87,6 +87,13 @@ class LevelIndex:
         return self.keys(base)[:, None] + delta[None, :]
 
 
+def gather_rows(features: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``features`` (N, C) at ``rows`` (any shape, values 0 .. N; N = missing reads zeros) -> (*rows.shape, C).
+    index_select, not ``features[rows]``: 6x faster for these gathers (measured, 11k x 27 x 16 bfloat16)."""
+    padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
+    return torch.index_select(padded, 0, rows.reshape(-1)).reshape(*rows.shape, features.shape[1])
+
+
 def kernel_offsets(kernel: tuple[int, int, int]) -> torch.Tensor:
     """(K, 3) offsets (kz, ky, kx) in the order of spconv's KRSC weight [out, kz, ky, kx, in]."""
     return torch.cartesian_prod(*[torch.arange(k) for k in kernel]).reshape(-1, 3)
@@ -148,10 +155,7 @@ class FoldedConv:
         self.key = conv.indice_key
 
     def __call__(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
-        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
-        # index_select, not padded[neighbours]: 6x faster for this gather (measured, 11k x 27 x 16 bf16)
-        gathered = torch.index_select(padded, 0, neighbours.reshape(-1)).reshape(len(neighbours), -1)
-        out = torch.addmm(self.bias, gathered, self.weight)
+        out = torch.addmm(self.bias, gather_rows(features, neighbours).reshape(len(neighbours), -1), self.weight)
         return out.relu_()
 
 

@@ -11,6 +11,7 @@ the occupancy of the whole grid, and score it with a focal loss.
 """
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import spconv.pytorch as spconv
@@ -22,6 +23,7 @@ from occmae_core.config import OccMAEConfig, VoxelConfig
 from occmae_core.masking import band_index, horizontal_range, range_aware_mask
 from occmae_core.model.decoders import DenseDecoder, SparseDecoder, SparseLogits, Stage, contains, pooled_keys
 from occmae_core.model.encoder import VoxelBackBone8x
+from occmae_core.model.fast_encoder import LevelIndex
 from occmae_core.model.losses import focal_loss
 from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
 
@@ -104,12 +106,15 @@ class VisibleShortcut(nn.Module):
                                    (values * inside).to(logits.dtype).view(-1))
         return logits
 
-    def at(self, voxels: torch.Tensor, coords: torch.Tensor, shape: tuple[int, int, int, int]) -> torch.Tensor:
-        """(K,) what the shortcut of the visible voxels ``coords`` adds at (K, 4) ``voxels`` of a [B, nz, ny, nx]
-        grid (the sparse decoder's full-resolution proposals): the same scatter into a zero grid, then read."""
-        grid = self.add_to(torch.zeros(shape, device=coords.device), coords)
-        v = voxels.long()
-        return grid[v[:, 0], v[:, 1], v[:, 2], v[:, 3]]
+    def at(self, voxels: torch.Tensor, visible: LevelIndex) -> torch.Tensor:
+        """(K,) what :meth:`add_to` would add at (K, 4) ``voxels`` (the sparse decoder's full-resolution
+        proposals) for the visible voxels of ``visible``, read without a grid of the volume: each visible neighbour
+        u = v + offset gives the weight of u's band at that offset."""
+        rows = visible.rows(visible.tap_keys(voxels.long(), (3, 3, 3), (1, 1, 1), (1, 1, 1)))  # (K, 27)
+        band = band_index(horizontal_range(visible.coords, self.voxel), self.band_edges)
+        band = torch.cat([band, band.new_zeros(1)])[rows]  # a missing neighbour reads band 0, masked below
+        values = self.weight.reshape(len(self.weight), 27)[band, torch.arange(27)]
+        return (values * (rows != visible.missing)).sum(dim=1)
 
 
 class OccupancyMAE(nn.Module):
@@ -241,19 +246,17 @@ class OccupancyMAE(nn.Module):
                   for b, p in enumerate(points)]
         return torch.cat(coords) if coords else torch.zeros((0, 4), dtype=torch.long)
 
-    def sparse_loss(self, stages: list[Stage], target: torch.Tensor, ignore: torch.Tensor | None = None
-                    ) -> torch.Tensor:
-        """Sum over the sparse decoder's levels of the focal loss of each level's proposals against ``target``
-        ((T, 4) full-resolution voxels) pooled to that level; at full resolution the voxels in ``ignore``
-        ((I, 4), e.g. the visible ones under ``supervise: masked_and_free``) are left out."""
+    def sparse_loss(self, stages: list[Stage], ignore: torch.Tensor | None = None) -> torch.Tensor:
+        """Sum over the sparse decoder's levels of the focal loss of each level's proposals against their labels
+        (``Stage.true``: the target pooled to the level); at full resolution the voxels in ``ignore`` ((I, 4), e.g.
+        the visible ones under ``supervise: masked_and_free``) are left out."""
         lc = self.config.loss
         total = torch.zeros((), device=self.device)
         for s in stages:
-            labels = contains(pooled_keys(target, s.level, s.shape), s.coords, s.shape)
             weight = None
             if s.level == 0 and ignore is not None:
                 weight = (~contains(pooled_keys(ignore, 0, s.shape), s.coords, s.shape)).float()
-            total = total + focal_loss(s.logits, labels, lc.alpha, lc.gamma, weight)
+            total = total + focal_loss(s.logits, s.true, lc.alpha, lc.gamma, weight)
         return total
 
     def _sparse_forward(self, seen: Voxels, target_points: list[torch.Tensor]) -> TrainOutput:
@@ -261,15 +264,14 @@ class OccupancyMAE(nn.Module):
         stages, final = self.sparse_stages(*self.encode(seen), target)
         visible = seen.coords.long()
         ignore = visible if self.config.loss.supervise == "masked_and_free" else None
-        loss = self.sparse_loss(stages, target, ignore)
+        loss = self.sparse_loss(stages, ignore)
         with torch.no_grad():
             shape = stages[-1].shape
-            target_keys, visible_keys = pooled_keys(target, 0, shape), pooled_keys(visible, 0, shape)
+            visible_keys = pooled_keys(visible, 0, shape)
             masked_count = int((~contains(visible_keys, target, shape)).sum())  # target voxels are unique
             thr = float(torch.logit(torch.tensor(self.config.train.threshold)))
-            child_visible = contains(visible_keys, final.coords, shape)
-            pred = (final.logits >= thr) & ~child_visible
-            tp = int((pred & contains(target_keys, final.coords, shape)).sum())
+            pred = (final.logits >= thr) & ~contains(visible_keys, final.coords, shape)
+            tp = int((pred & stages[-1].true).sum())
             metrics = {"loss": float(loss.detach()), "masked_voxels": float(masked_count),
                        "masked_recall": tp / max(masked_count, 1), "masked_precision": tp / max(int(pred.sum()), 1),
                        "proposed_voxels": float(len(final.coords))}
@@ -319,6 +321,25 @@ class OccupancyMAE(nn.Module):
                                  f"has shape {tuple(p.shape)}")
 
 
+@contextlib.contextmanager
+def cumulative_batchnorm(module: nn.Module):
+    """Within the block, every BatchNorm of ``module`` is reset, in training mode, and averages the statistics of
+    every forward plainly (momentum None); afterwards the momenta and ``module``'s training mode come back."""
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    was_training = module.training
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    module.train()
+    try:
+        yield
+    finally:
+        for m, mom in zip(norms, momenta):
+            m.momentum = mom
+        module.train(was_training)
+
+
 @torch.no_grad()
 def recalibrate_batchnorm(model: OccupancyMAE, batches: list[list[torch.Tensor]],
                           generator: torch.Generator | None = None) -> None:
@@ -329,17 +350,6 @@ def recalibrate_batchnorm(model: OccupancyMAE, batches: list[list[torch.Tensor]]
     the trained weights; after a short pretraining run, evaluation in eval mode would otherwise use statistics
     of the initial weights.
     """
-    norms = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    momenta = [m.momentum for m in norms]
-    was_training = model.training
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None  # cumulative average
-    model.train()
-    try:
+    with cumulative_batchnorm(model):
         for batch in batches:
             model(batch, generator)
-    finally:
-        for m, mom in zip(norms, momenta):
-            m.momentum = mom
-        model.train(was_training)

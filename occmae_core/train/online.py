@@ -30,7 +30,7 @@ from tqdm import tqdm
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
 from occmae_core.evaluate_online import best_iou_threshold
 from occmae_core.features import point_features
-from occmae_core.model.decoders import contains, pooled_keys
+from occmae_core.model.occmae import cumulative_batchnorm
 from occmae_core.sources import expand_sources, frames_by_drive
 from occmae_core.sources.salvage import usable_sources
 from occmae_core.truth import fused_truth, voxel_hits
@@ -135,23 +135,15 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
 @torch.no_grad()
 def recalibrate_decoder(model, samples: list) -> None:
     """The sparse decoder's BatchNorm statistics as the plain average over the training frames, with the final
-    weights (a few hundred steps leave momentum-averaged statistics behind the weights)."""
-    norms = [m for m in model.decoder.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-    momenta = [m.momentum for m in norms]
-    for m in norms:
-        m.reset_running_stats()
-        m.momentum = None
+    weights (a few hundred steps leave momentum-averaged statistics behind the weights); the encoder stays in
+    eval mode, as in the online stage."""
     model.eval()
-    model.decoder.train()
-    try:
+    with cumulative_batchnorm(model.decoder):
         for points, truth, _ in samples:
             voxels = model.visible_voxels([points], training=False, ratios=(0.0,))
             if len(voxels.coords):
                 model.sparse_stages(*model.encode(voxels), F.pad(torch.nonzero(truth.occupied), (1, 0)))
-    finally:
-        for m, mom in zip(norms, momenta):
-            m.momentum = mom
-        model.eval()
+    model.eval()
 
 
 def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> torch.Tensor:
@@ -159,8 +151,7 @@ def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> 
     against the truth's occupied voxels pooled to the level (true occupied cells always kept, as in
     pretraining), over the known cells (a cell is known when any of its voxels is); at full resolution over the
     known voxels that are not input voxels, as for the dense decoder."""
-    occupied = torch.nonzero(truth.occupied)
-    stages, _ = model.sparse_stages(encoded, multi, F.pad(occupied, (1, 0)))
+    stages, _ = model.sparse_stages(encoded, multi, F.pad(torch.nonzero(truth.occupied), (1, 0)))
     known = F.pad(truth.known, (0, 0, 0, 0, 0, model.config.voxel.sparse_shape[0] - truth.known.shape[0]))
     support = (known & ~F.pad(observed, (0, 0, 0, 0, 0, known.shape[0] - observed.shape[0]))).float()
     grids = [known.float()]
@@ -171,8 +162,7 @@ def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> 
         c = s.coords
         grid = support if s.level == 0 else grids[s.level]
         weight = grid[c[:, 1], c[:, 2], c[:, 3]]
-        labels = contains(pooled_keys(F.pad(occupied, (1, 0)), s.level, s.shape), c, s.shape).float()
-        bce = F.binary_cross_entropy_with_logits(s.logits, labels, reduction="none")
+        bce = F.binary_cross_entropy_with_logits(s.logits, s.true.float(), reduction="none")
         total = total + (bce * weight).sum() / weight.sum().clamp(min=1.0)
     return total
 
