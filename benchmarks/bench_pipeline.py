@@ -135,6 +135,39 @@ def octomap_ms(scans: list[np.ndarray], resolution: float, max_range: float) -> 
     return float(np.median(times[1:] if len(times) > 1 else times))
 
 
+def agreement(model: OccupancyMAE, scans: list[np.ndarray], threshold: float) -> list[list[str]]:
+    """Per fast encoder type: the largest feature difference against spconv's encoder (share of the largest
+    feature, every stride) and the share of published voxels that differ from the spconv-encoder node path."""
+    from occmae_core.model.fast_encoder import FastEncoder
+
+    reference = OnlinePredictor(model, threshold=threshold, max_range=200.0, encoder="spconv")
+    rows = []
+    for kind, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        fast = FastEncoder(model.encoder, dtype)
+        predictor = OnlinePredictor(model, threshold=threshold, max_range=200.0, encoder=kind, fast_encoder=fast)
+        err, changed, published = 0.0, 0, 0
+        for scan in scans:
+            voxels = model.voxelizer()([torch.from_numpy(scan)], training=False)
+            with torch.no_grad():
+                ref_out, ref_multi = model.encode(voxels)
+            out, multi = fast(voxels.features, voxels.coords, 1)
+            for a, b in [(ref_out, out)] + [(ref_multi[k], multi[k]) for k in ref_multi]:
+                ka, kb = (voxel_order(t) for t in (a, b))
+                err = max(err, float((a.features[ka] - b.features[kb]).abs().max() / a.features.abs().max()))
+            want = {tuple(v) for v in np.round(reference.process(scan).occupied_xyz, 3).tolist()}
+            got = {tuple(v) for v in np.round(predictor.process(scan).occupied_xyz, 3).tolist()}
+            changed, published = changed + len(want ^ got), published + len(want)
+        rows.append([kind, f"{err:.1e}", f"{changed} of {published} ({changed / max(published, 1):.2%})"])
+    return rows
+
+
+def voxel_order(t) -> torch.Tensor:
+    """The rows of a sparse tensor sorted by voxel (the two encoders list voxels in different orders)."""
+    c = t.indices.long()
+    nz, ny, nx = t.spatial_shape
+    return torch.argsort(((c[:, 0] * nz + c[:, 1]) * ny + c[:, 2]) * nx + c[:, 3])
+
+
 def model_for(name: str, kind: str, checkpoint: str | None) -> tuple[OccupancyMAE, str]:
     if checkpoint:
         model, _ = load_model(checkpoint)
@@ -165,7 +198,7 @@ def main() -> None:
     print(f"{args.threads} threads; {len(scans)} real KITTI scans ({np.mean([len(s) for s in scans]):.0f} points), "
           f"Ouster-like 48-byte clouds of {np.mean([len(c.data) for c in clouds]) / 1e6:.1f} MB; median of "
           f"{args.repeats}; times in ms")
-    stage_rows, decoder_rows, peer_rows = [], [], []
+    stage_rows, decoder_rows, peer_rows, agree_rows = [], [], [], []
     for name in args.presets:
         cfg = preset(name)
         ck = {"dense": args.dense_checkpoint, "sparse": args.sparse_checkpoint}
@@ -198,6 +231,7 @@ def main() -> None:
         octo = octomap_ms(scans[:args.repeats + 1], cfg.voxel.voxel_size[0], 200.0)
         peer_rows.append([name, f"{cfg.voxel.voxel_size[0]:g}", f"{octo:.0f}", f"{occ['total']:.0f}",
                           f"{occ['total'] / octo:.2f}"])
+        agree_rows += [[name, *r] for r in agreement(model, scans[:2], model.config.train.node_threshold)]
         print(f"{name}: done (weights dense {weights['dense']}, sparse {weights['sparse']})", flush=True)
     print("\nthe node's pipeline per cloud, stage by stage")
     print(table(["preset", "pipeline", *STAGES, "total", "published voxels"], stage_rows))
@@ -205,6 +239,9 @@ def main() -> None:
     print(table(["preset", "decoder", "weights", "forward", "training step"], decoder_rows))
     print("\nthe peer: OctoMap inserting the same scans (discretized, fresh tree) at the preset's voxel size")
     print(table(["preset", "voxel m", "OctoMap insert", "occmae node pipeline", "occmae / OctoMap"], peer_rows))
+    print("\nthe fast encoder against spconv's (sparse decoder's weights, 2 scans): largest feature difference over "
+          "every stride, as a share of the largest feature; published voxels that differ from the spconv path")
+    print(table(["preset", "encoder", "feature difference", "published voxels changed"], agree_rows))
 
 
 if __name__ == "__main__":

@@ -200,3 +200,26 @@ def test_the_online_loss_trains_every_level_and_the_shortcut_the_node_adds():
     assert model.shortcut.weight.grad is not None and model.shortcut.weight.grad.abs().sum() > 0
     for head in model.decoder.heads:
         assert head.bias.grad is not None and head.bias.grad.abs().sum() > 0
+
+
+def test_the_shortcut_without_a_grid_equals_the_grid_it_replaces(monkeypatch):
+    """On volumes beyond DENSE_TABLE_LIMIT cells the shortcut is read at the proposals through the visible voxels'
+    index; with different weights per band and offset it must give exactly what add_to's grid holds there."""
+    from occmae_core.model import occmae as occmae_module
+    from occmae_core.model.fast_encoder import LevelIndex
+
+    model = _sparse_model().eval()
+    with torch.no_grad():
+        model.shortcut.weight.copy_(torch.randn(model.shortcut.weight.shape, generator=torch.Generator().manual_seed(1)))
+    far = _wall_scene(0) + torch.tensor([30.0, 10.0, 0.0, 0.0])  # the wall crosses the 30 m and 50 m band edges
+    voxels = model.voxelizer()([torch.cat([_wall_scene(0), far])], training=False)
+    with torch.no_grad():
+        _, final = model.sparse_stages(*model.encode(voxels))
+    index = LevelIndex(voxels.coords.long(), model.config.voxel.sparse_shape, 1)
+    c = final.coords
+    grid = model.shortcut.add_to(torch.zeros(model.grid_shape(1)), voxels.coords)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+    monkeypatch.setattr(occmae_module, "DENSE_TABLE_LIMIT", 0)
+    with torch.no_grad():
+        without_grid = model.shortcut.at(c, index)
+    assert (grid != 0).sum() > 100
+    assert torch.allclose(without_grid, grid, atol=1e-5)

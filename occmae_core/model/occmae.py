@@ -12,6 +12,7 @@ the occupancy of the whole grid, and score it with a focal loss.
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 
 import spconv.pytorch as spconv
@@ -23,7 +24,7 @@ from occmae_core.config import OccMAEConfig, VoxelConfig
 from occmae_core.masking import band_index, horizontal_range, range_aware_mask
 from occmae_core.model.decoders import DenseDecoder, SparseDecoder, SparseLogits, Stage, contains, pooled_keys
 from occmae_core.model.encoder import VoxelBackBone8x
-from occmae_core.model.fast_encoder import LevelIndex
+from occmae_core.model.fast_encoder import DENSE_TABLE_LIMIT, LevelIndex
 from occmae_core.model.losses import focal_loss
 from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
 
@@ -107,10 +108,17 @@ class VisibleShortcut(nn.Module):
         return logits
 
     def at(self, voxels: torch.Tensor, visible: LevelIndex) -> torch.Tensor:
-        """(K,) what :meth:`add_to` would add at (K, 4) ``voxels`` (the sparse decoder's full-resolution
-        proposals) for the visible voxels of ``visible``, read without a grid of the volume: each visible neighbour
-        u = v + offset gives the weight of u's band at that offset."""
-        rows = visible.rows(visible.tap_keys(voxels.long(), (3, 3, 3), (1, 1, 1), (1, 1, 1)))  # (K, 27)
+        """(K,) what :meth:`add_to` adds at (K, 4) ``voxels`` (the sparse decoder's full-resolution proposals) for
+        the visible voxels of ``visible``. On a small volume (at most ``DENSE_TABLE_LIMIT`` cells) by
+        :meth:`add_to` into a zero grid, read at ``voxels`` (6 ms on the realtime grid); on a larger one without a
+        grid of the volume (the kitti grid's would be 370 MB a forward): each visible neighbour u = v + offset gives
+        the weight of u's band at that offset (21 ms on the realtime grid, measured)."""
+        v = voxels.long()
+        shape = (visible.batch_size, *visible.shape)
+        if math.prod(shape) <= DENSE_TABLE_LIMIT:
+            grid = self.add_to(torch.zeros(shape, device=v.device), visible.coords)
+            return grid[v[:, 0], v[:, 1], v[:, 2], v[:, 3]]
+        rows = visible.rows(visible.tap_keys(v, (3, 3, 3), (1, 1, 1), (1, 1, 1)))  # (K, 27)
         band = band_index(horizontal_range(visible.coords, self.voxel), self.band_edges)
         band = torch.cat([band, band.new_zeros(1)])[rows]  # a missing neighbour reads band 0, masked below
         values = self.weight.reshape(len(self.weight), 27)[band, torch.arange(27)]
