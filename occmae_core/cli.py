@@ -132,7 +132,7 @@ def _train_online(args: argparse.Namespace) -> int:
     from occmae_core.train.online import train_online
 
     path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window, args.min_sweeps,
-                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad)
+                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad, target=args.target)
     print(f"checkpoint: {path}")
     return 0
 
@@ -272,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0, help="seed of order and dropout")
     q.add_argument("--poses", choices=("given", "estimate"), default="given", help="the drives' own poses, or "
                    "KISS-ICP estimates")
+    q.add_argument("--target", choices=("sweeps", "scene"), default="sweeps", help="sweeps: the multi-sweep "
+                   "occupancy; scene: simulated drives only, the scene's exact occupancy over the voxels the sweeps "
+                   "made known")
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")

@@ -25,7 +25,7 @@ from tqdm import tqdm
 from occmae_core.evaluate import BANDS, band_grid, dilate, threshold_counts
 from occmae_core.sources import expand_sources, frames_by_drive
 from occmae_core.sources.salvage import usable_sources
-from occmae_core.truth import OccupancyTruth, fused_truth, voxel_hits
+from occmae_core.truth import OccupancyTruth, fused_truth, scene_truth, voxel_hits
 
 log = logging.getLogger(__name__)
 METHODS = ("model", "input", "dilation")
@@ -181,16 +181,6 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
                         title=f"{Path(checkpoint).name}: reliability over known voxels near the input "
                               f"(ECE model {results['model']['ece']:.3f})")
     return results
-
-
-def scene_truth(sim, index: int, voxel) -> OccupancyTruth:
-    """The simulated scene's own truth at sweep ``index``: every surface voxel occupied, all else free (an exact
-    judge: it also holds what no sweep saw, so its recall is lower than against the multi-sweep truth)."""
-    nx, ny, nz = voxel.grid_size
-    occ = torch.zeros((nz, ny, nx), dtype=torch.bool)
-    c = torch.from_numpy(sim.true_occupancy(index, voxel.point_cloud_range, voxel.voxel_size)).long()
-    occ[c[:, 0], c[:, 1], c[:, 2]] = True
-    return OccupancyTruth(occ, ~occ, 1)
 
 
 def best_iou_threshold(prob_grids: list[torch.Tensor], truths: list[OccupancyTruth], bins: int = 200) -> float:

@@ -155,3 +155,21 @@ def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_s
         used += 1
     occupied = own | (others >= min_sweeps)
     return OccupancyTruth(occupied, crossed & ~occupied, used)
+
+
+def scene_truth(sim, index: int, voxel) -> OccupancyTruth:
+    """The simulated scene's own truth at sweep ``index``: every surface voxel occupied, all else free (an exact
+    judge: it also holds what no sweep saw, so its recall is lower than against the multi-sweep truth)."""
+    nx, ny, nz = voxel.grid_size
+    occ = torch.zeros((nz, ny, nx), dtype=torch.bool)
+    c = torch.from_numpy(sim.true_occupancy(index, voxel.point_cloud_range, voxel.voxel_size)).long()
+    occ[c[:, 0], c[:, 1], c[:, 2]] = True
+    return OccupancyTruth(occ, ~occ, 1)
+
+
+def scene_target(scene: OccupancyTruth, sweeps: OccupancyTruth) -> OccupancyTruth:
+    """The simulated scene's exact occupancy as a training target, over the voxels the sweeps made known (the
+    rest stays unknown: what no ray reached is not the node's to publish): no smear of moving objects, no
+    surface voxel called free because a grazing ray crossed it, no voxel called occupied by range noise alone."""
+    known = sweeps.known
+    return OccupancyTruth(scene.occupied & known, known & ~scene.occupied, sweeps.sweeps)

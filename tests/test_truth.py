@@ -123,3 +123,65 @@ def test_real_drive_truth_adds_structure_the_sweep_did_not_see(realdata):
     assert truth.occupied.sum() > 1.3 * own.sum()  # the other sweeps add what this one did not see
     assert truth.free.sum() > 5 * truth.occupied.sum()
     assert 0.02 < float(truth.known.float().mean()) < 0.5  # most of the grid is unknown (above, behind, far)
+
+
+def test_scene_target_relabels_known_voxels_only():
+    """The scene's exact occupancy replaces the sweeps' labels where the sweeps made space known; what no ray
+    reached stays unknown even where the scene has a surface (a 1 x 2 x 3 grid, every case once)."""
+    from occmae_core.truth import OccupancyTruth, scene_target
+
+    # voxel (z, y, x):          (0,0,0) (0,0,1) (0,0,2) (0,1,0) (0,1,1) (0,1,2)
+    sweeps_occ = torch.tensor([[[True, False, False], [True, False, False]]])
+    sweeps_free = torch.tensor([[[False, True, True], [False, False, False]]])
+    scene = torch.tensor([[[True, True, False], [False, False, True]]])
+    out = scene_target(OccupancyTruth(scene, ~scene, 1), OccupancyTruth(sweeps_occ, sweeps_free, 11))
+    # (0,0,0) both occupied; (0,0,1) swept free but a surface: occupied; (0,0,2) free in both;
+    # (0,1,0) a return where the scene has none (noise, smear): free; (0,1,1), (0,1,2) unknown, whatever the scene
+    assert out.occupied.tolist() == [[[True, True, False], [False, False, False]]]
+    assert out.free.tolist() == [[[False, False, True], [True, False, False]]]
+    assert out.sweeps == 11
+
+
+def test_scene_target_needs_a_simulated_drive(sim_bag, tmp_path):
+    import shutil
+
+    import yaml
+
+    from occmae_core.train.online import train_online
+
+    plain = tmp_path / "recorded"
+    shutil.copytree(sim_bag, plain)
+    meta = yaml.safe_load((plain / "metadata.yaml").read_text())
+    meta["rosbag2_bagfile_information"]["custom_data"] = {}
+    (plain / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    from occmae_ros.occupancy_node import default_checkpoint
+
+    with pytest.raises(ValueError, match=f"target scene: {plain} is not a simulated drive"):
+        train_online(default_checkpoint(), [str(plain)], tmp_path / "out", epochs=1, window=1, target="scene",
+                     progress=False)
+    with pytest.raises(ValueError, match="target 'exact'; choose one of sweeps, scene"):
+        train_online(default_checkpoint(), [str(sim_bag)], tmp_path / "out", target="exact", progress=False)
+
+
+def test_online_samples_take_the_scene_target_from_the_drives_own_simulation(sim_bag):
+    from occmae_core.config import preset
+    from occmae_core.evaluate_online import scene_truth
+    from occmae_core.simulate import simulation_of
+    from occmae_core.sources import frames_by_drive
+    from occmae_core.train.online import online_samples
+
+    config = preset("realtime")
+    groups = frames_by_drive([str(sim_bag)], None, list(config.features.extra), "given", set())
+    frames = groups[str(sim_bag)]
+    sweeps = online_samples(groups, config, 1, 2, "sweeps")
+    scene = online_samples(groups, config, 1, 2, "scene")
+    sim = simulation_of(sim_bag)
+    for t in (0, 3):
+        multi = fused_truth(frames, t, config.voxel, 1, 2)
+        exact = scene_truth(sim, t, config.voxel).occupied
+        assert torch.equal(sweeps[t][1].occupied, multi.occupied) and torch.equal(sweeps[t][1].free, multi.free)
+        assert torch.equal(scene[t][1].occupied, exact & multi.known)
+        assert torch.equal(scene[t][1].known, multi.known)
+        # the two targets really differ (grazing rays, range noise): on about 5 % of the known voxels here
+        changed = int((scene[t][1].occupied != multi.occupied).sum())
+        assert 0 < changed < 0.1 * int(multi.known.sum())

@@ -9,7 +9,9 @@ times the learning rate, as in pretraining) on:
     input   the whole sweep; optionally a random 0-``dropout`` share of its points removed (default none:
             measured on held-out real drives, dropout 0.3 changed IoU by 0.001, and it teaches that the
             neighbours of returns are occupied, which an unmasked sweep never shows)
-    target  the multi-sweep ground truth (:func:`~occmae_core.truth.fused_truth`): occupied and known free
+    target  the multi-sweep ground truth (:func:`~occmae_core.truth.fused_truth`): occupied and known free;
+            or, with ``target="scene"`` on simulated drives, the scene's exact occupancy over the voxels that
+            truth makes known (:func:`~occmae_core.truth.scene_target`)
     loss    binary cross-entropy, mean over the known voxels that are not input voxels (those are published as
             observed whatever the decoder says; unknown voxels are left out). Plain cross-entropy, not focal:
             its minimum is the calibrated probability, which is what a planner reads.
@@ -31,11 +33,14 @@ from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
 from occmae_core.evaluate_online import best_iou_threshold
 from occmae_core.features import point_features
 from occmae_core.model.occmae import cumulative_batchnorm
+from occmae_core.simulate import simulation_of
 from occmae_core.sources import expand_sources, frames_by_drive
 from occmae_core.sources.salvage import usable_sources
-from occmae_core.truth import fused_truth, voxel_hits
+from occmae_core.truth import OccupancyTruth, fused_truth, scene_target, scene_truth, voxel_hits
 
 log = logging.getLogger(__name__)
+#: What ``train_online(target=...)`` accepts.
+TARGETS = ("sweeps", "scene")
 
 
 def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float) -> torch.Tensor:
@@ -48,10 +53,13 @@ def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float)
 
 def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epochs: int = 4, lr: float = 1e-3,
                  window: int = 5, min_sweeps: int = 2, dropout: float = 0.0, seed: int = 0, topic: str | None = None,
-                 poses: str = "given", progress: bool = True, skip_bad: bool = False) -> Path:
+                 poses: str = "given", progress: bool = True, skip_bad: bool = False, target: str = "sweeps") -> Path:
     """Train ``checkpoint``'s decoder for the online task on ``sources`` (drives with poses); writes
-    ``out_dir/online.pth`` (atomically) and returns its path. A damaged bag stops it before any training unless
-    ``skip_bad`` (then its readable frames are used)."""
+    ``out_dir/online.pth`` (atomically) and returns its path. ``target``: "sweeps" (the multi-sweep truth) or
+    "scene" (simulated drives only: the scene's exact occupancy where the sweeps made space known). A damaged bag
+    stops it before any training unless ``skip_bad`` (then its readable frames are used)."""
+    if target not in TARGETS:
+        raise ValueError(f"target {target!r}; choose one of {', '.join(TARGETS)}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model, ckpt = load_model(checkpoint)
@@ -62,12 +70,8 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
-    samples = []
     t0 = time.perf_counter()
-    for path, frames in tqdm(groups.items(), desc="ground truth", unit="drive", disable=not progress):
-        for t, f in enumerate(frames):
-            truth = fused_truth(frames, t, voxel, window, min_sweeps)
-            samples.append((torch.from_numpy(point_features(f, config.features)), truth, str(f.origin)))
+    samples = online_samples(groups, config, window, min_sweeps, target, progress)
     log.info("ground truth of %d frames in %.1f s", len(samples), time.perf_counter() - t0)
     if not samples:
         raise ValueError(f"no frames in {sources}")
@@ -126,10 +130,31 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     save_atomic(model_checkpoint(model, online={"init": str(checkpoint), "sources": [str(s) for s in sources],
                                                 "epochs": epochs, "lr": lr, "window": window,
                                                 "min_sweeps": min_sweeps, "dropout": dropout, "seed": seed,
+                                                "target": target,
                                                 "frames": len(samples)},
                                  sources=ckpt.get("sources")), path)
     (out / "config.yaml").write_text(model.config.to_yaml())
     return path
+
+
+def online_samples(groups: dict[str, list], config, window: int, min_sweeps: int, target: str = "sweeps",
+                   progress: bool = False) -> list[tuple[torch.Tensor, "OccupancyTruth", str]]:
+    """(point features (N, C), ground truth, frame name) of every frame of ``groups`` (drive -> its frames,
+    as :func:`~occmae_core.sources.frames_by_drive` gives them): the multi-sweep truth, or for ``target="scene"``
+    the simulated scene's exact occupancy over the voxels it makes known (ValueError for a recorded drive)."""
+    voxel = config.voxel
+    samples = []
+    for path, frames in tqdm(groups.items(), desc="ground truth", unit="drive", disable=not progress):
+        sim = simulation_of(path) if target == "scene" else None
+        if target == "scene" and sim is None:
+            raise ValueError(f"target scene: {path} is not a simulated drive (its metadata.yaml names no "
+                             "simulation); use target sweeps for recorded drives")
+        for t, f in enumerate(frames):
+            truth = fused_truth(frames, t, voxel, window, min_sweeps)
+            if sim is not None:
+                truth = scene_target(scene_truth(sim, f.origin.index, voxel), truth)
+            samples.append((torch.from_numpy(point_features(f, config.features)), truth, str(f.origin)))
+    return samples
 
 
 @torch.no_grad()
