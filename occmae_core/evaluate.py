@@ -161,8 +161,7 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     model, _ = load_model(checkpoint)
     config = model.config
     thr = config.train.threshold if threshold is None else threshold
-    usable = usable_sources(expand_sources(sources), topic, skip_bad)
-    usable.announce()
+    usable = usable_sources(expand_sources(sources), topic, skip_bad, announce=True)
     frames = list(iter_frames(usable.paths, topic, fields=list(config.features.extra), salvage=usable.salvage))
     if not frames:
         raise ValueError(f"no frames in {sources}")

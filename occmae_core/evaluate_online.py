@@ -129,8 +129,7 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     thr = config.train.node_threshold if threshold is None else threshold
     predictor = OnlinePredictor(model, threshold=thr)
     voxel = config.voxel
-    usable = usable_sources(expand_sources(sources), topic, skip_bad)
-    usable.announce()
+    usable = usable_sources(expand_sources(sources), topic, skip_bad, announce=True)
     groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
     nx, ny, nz = voxel.grid_size
     bands = band_grid(voxel, (nz, ny, nx))

@@ -389,8 +389,9 @@ class UsableSources:
             print(line)
 
 
-def usable_sources(paths: Iterable[Path], topic: str | None, skip_bad: bool) -> UsableSources:
-    """Check every bag among ``paths`` before a run reads any of it.
+def usable_sources(paths: Iterable[Path], topic: str | None, skip_bad: bool, announce: bool = False
+                   ) -> UsableSources:
+    """Check every bag among ``paths`` before a run reads any of it; ``announce``: print and log the report.
 
     Whole bags pass. Without ``skip_bad`` a damaged bag stops the run here with a
     :class:`~occmae_core.sources.SourceError` that names each damaged file, what is wrong and how many frames are
@@ -411,4 +412,7 @@ def usable_sources(paths: Iterable[Path], topic: str | None, skip_bad: bool) -> 
     if not kept:
         raise SourceError("--skip-bad: no source has a readable frame: "
                           + " | ".join(h.describe() for h in damaged))
-    return UsableSources(kept, frozenset(h.path for h in damaged if h.readable > 0), damaged, skipped)
+    usable = UsableSources(kept, frozenset(h.path for h in damaged if h.readable > 0), damaged, skipped)
+    if announce:
+        usable.announce()
+    return usable

@@ -127,9 +127,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     # the run's own values, so that config.yaml and every checkpoint say what ran
     config = config.merged({"train": {"epochs": epochs, "batch_size": batch}})
     shards = world * opts.accumulate
-    usable = usable_sources(expand_sources(opts.sources), opts.topic, opts.skip_bad)
-    if rank == 0:
-        usable.announce()
+    usable = usable_sources(expand_sources(opts.sources), opts.topic, opts.skip_bad, announce=rank == 0)
     sources = [str(p) for p in usable.paths]
     salvage = usable.salvage
     total = sum(count_frames(usable.paths, opts.topic, salvage))

@@ -65,8 +65,7 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     model, ckpt = load_model(checkpoint)
     config = model.config
     voxel = config.voxel
-    usable = usable_sources(expand_sources(sources), topic, skip_bad)
-    usable.announce()
+    usable = usable_sources(expand_sources(sources), topic, skip_bad, announce=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
