@@ -46,17 +46,17 @@ _KITTI_GROUP = {"car": 3, "bicycle": 3, "motorcycle": 3, "truck": 3, "other-vehi
 _KITTI_LUT = np.array([_KITTI_GROUP[c] for c in CLASSES] + [-1])  # training id -1 (ignore) -> -1
 _SIM_GROUP = {Label.ROAD: 0, Label.SIDEWALK: 0, Label.CURB: 0, Label.VEGETATION: 1, Label.BUILDING: 2, Label.CAR: 3,
               Label.PEDESTRIAN: 4, Label.CYCLIST: 4, Label.POLE: 5}
+_SIM_LUT = np.full(max(Label) + 1, -1)  # simulator label -> group (0: no label)
+for _label, _group in _SIM_GROUP.items():
+    _SIM_LUT[_label] = _group
 
 
-def point_groups(frame, source: str) -> np.ndarray:
-    """(N,) class group index of each point of ``frame`` (-1: unlabelled)."""
-    if "label" in frame.channels:  # the simulator's field
-        lab = frame.points[:, frame.channels.index("label")].astype(int)
-        return np.array([_SIM_GROUP.get(Label(v), -1) if v else -1 for v in lab])
-    bins = sorted((Path(source) / "velodyne").glob("*.bin"))
-    raw = np.fromfile(str(bins[frame.origin.index]).replace("velodyne", "labels").replace(".bin", ".label"),
-                      np.uint32)
-    return _KITTI_LUT[training_labels(raw)]
+def point_groups(frame, label_files: list[Path] | None) -> np.ndarray:
+    """(N,) class group index of each point of ``frame`` (-1: unlabelled): from the simulator's ``label`` field,
+    else from the SemanticKITTI ``.label`` file of the frame's index in ``label_files``."""
+    if label_files is None:
+        return _SIM_LUT[frame.points[:, frame.channels.index("label")].astype(int)]
+    return _KITTI_LUT[training_labels(np.fromfile(label_files[frame.origin.index], np.uint32))]
 
 
 def statistics(source: str, every: int) -> list[dict]:
@@ -66,7 +66,9 @@ def statistics(source: str, every: int) -> list[dict]:
     voxel = config.voxel
     nx, ny, nz = voxel.grid_size
     bands = band_grid(voxel, (nz, ny, nx))
-    fields = list(config.features.extra) + (["label"] if simulation_of(source) is not None else [])
+    simulated = simulation_of(source) is not None
+    fields = list(config.features.extra) + (["label"] if simulated else [])
+    label_files = None if simulated else sorted((Path(source) / "labels").glob("*.label"))
     groups = frames_by_drive([source], None, fields, "given", set())
     acc = np.zeros((len(BANDS), 9 + len(GROUPS)))
     sweeps = 0
@@ -76,7 +78,7 @@ def statistics(source: str, every: int) -> list[dict]:
             truth = fused_truth(frames, t, voxel, 5, 2)
             pts = point_features(f, config.features)
             observed = voxel_hits(pts, voxel)
-            grp = point_groups(f, source)
+            grp = point_groups(f, label_files)
             r = np.hypot(f.points[:, 0], f.points[:, 1])
             o = observed.float()[None, None]
             near = {"all": dilate(observed),

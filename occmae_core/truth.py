@@ -18,12 +18,16 @@ without the per-ray loop) and the entered voxels set in one flat bitmap.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from occmae_core.config import VoxelConfig
 from occmae_core.voxelize import occupied_coords
+
+if TYPE_CHECKING:
+    from occmae_core.simulate import Simulation
 
 
 @dataclass
@@ -157,7 +161,7 @@ def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_s
     return OccupancyTruth(occupied, crossed & ~occupied, used)
 
 
-def scene_truth(sim, index: int, voxel) -> OccupancyTruth:
+def scene_truth(sim: "Simulation", index: int, voxel: VoxelConfig) -> OccupancyTruth:
     """The simulated scene's own truth at sweep ``index``: every surface voxel occupied, all else free (an exact
     judge: it also holds what no sweep saw, so its recall is lower than against the multi-sweep truth)."""
     nx, ny, nz = voxel.grid_size
