@@ -1,6 +1,11 @@
 """Reliability: the node under overload and under publisher faults, and training under crashes and a full disk.
 
     python benchmarks/bench_reliability.py [--seconds 60] [--factors 2 5] [--kills 10] [--no-training]
+        [--dds-defaults]
+
+Every process runs with occmae's Fast DDS large-data profile (``occmae_ros.dds_profile``: the node applies it
+itself, and this script gives it to its publishers, as a user gives it to the driver), or with ``--dds-defaults``
+Fast DDS's default transports in all of them. The answers are taken serialized (only their stamps are read).
 
 1. Overload. The occupancy node (bundled checkpoint, defaults) in its own process; this process publishes 64-beam
    clouds (real KITTI scans from $OCCMAE_REALDATA, else simulated HDL-64E sweeps) at ``factor`` x the node's
@@ -111,15 +116,19 @@ class Client:
         self.answers: dict[int, float] = {}  # stamp s -> arrival time
         self.diag: dict[str, str] = {}
         self.lock = threading.Lock()
-        self.node.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occ, qos)
+        # raw: this process only needs the answer's stamp, and must not add its own deserialization to the latency
+        self.node.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occ, qos, raw=True)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, qos)
         self.ex = SingleThreadedExecutor()
         self.ex.add_node(self.node)
         threading.Thread(target=self.ex.spin, daemon=True).start()
 
-    def _on_occ(self, msg):
+    def _on_occ(self, raw: bytes):
+        from occmae_core.sources.wire import parse_cdr_pointcloud2
+
+        arrived = time.time_ns()
         with self.lock:
-            self.answers[msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec] = time.time_ns()
+            self.answers[parse_cdr_pointcloud2(raw).header.stamp] = arrived
 
     def _on_diag(self, msg):
         for st in msg.status:
@@ -339,8 +348,15 @@ def main() -> None:
                     "capacity (none: skip the overload part)")
     ap.add_argument("--kills", type=int, default=10)
     ap.add_argument("--no-training", action="store_true", help="skip the training faults")
+    ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in every process "
+                    "(default: occmae's large-data profile in the node and in this script's publishers, the drivers)")
     args = ap.parse_args()
+    from occmae_ros.dds_profile import apply_large_data_profile
     from occmae_ros.live_run import stop_process
+
+    if args.dds_defaults:
+        os.environ["OCCMAE_DDS_PROFILE"] = "default"
+    print(f"transport: {apply_large_data_profile()}")  # inherited by the node and the publisher processes
 
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

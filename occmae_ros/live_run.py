@@ -20,10 +20,6 @@ from pathlib import Path
 import numpy as np
 
 
-def _stamp(msg) -> int:
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
-
-
 def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = False) -> str:
     """SIGTERM ``proc`` (a text-mode Popen with stdout piped), SIGKILL it after ``timeout`` s; its output.
 
@@ -55,6 +51,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     from sensor_msgs.msg import PointCloud2
     from std_msgs.msg import Float32
 
+    from occmae_core.sources.wire import parse_cdr_pointcloud2
+
     bindir = Path(sys.executable).parent
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
@@ -73,16 +71,18 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     last = {}
     lock = threading.Lock()
 
-    def on_occ(msg):
+    def on_occ(raw: bytes):
+        # serialized: only the stamp is needed, and deserializing a 0.5-2 MB cloud here would add to the latency
+        arrived = time.time_ns()
+        stamp = parse_cdr_pointcloud2(raw).header.stamp
         with lock:
-            answers[_stamp(msg)] = (time.time_ns() - _stamp(msg)) / 1e6
-            last["occupancy"] = msg
+            answers[stamp] = (arrived - stamp) / 1e6
 
     def on_grid(msg):
         with lock:
             last["grid"] = msg
 
-    node.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occ, qos)
+    node.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occ, qos, raw=True)
     node.create_subscription(OccupancyGrid, "/occupancy_node/occupancy_grid", on_grid, qos)
     node.create_subscription(Float32, "/occupancy_node/processing_time_ms", lambda m: proc_ms.append(m.data), 10)
     ex = SingleThreadedExecutor()
