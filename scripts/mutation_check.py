@@ -251,6 +251,17 @@ MUTATIONS = [
     M("point_step beyond numpy's itemsize not refused", "occmae_core/pointcloud2.py",
       "    if point_step > MAX_POINT_STEP:\n", "    if False:\n",
       ("tests/test_pointcloud2.py::test_fuzzed_clouds_decode_exactly_or_raise_the_named_error",)),
+    # --- transport and training faults
+    M("DDS profile: a message limit above the segment (Fast DDS refuses the transport)",
+      "occmae_ros/config/fastdds_large_data.xml", "<maxMessageSize>8388608</maxMessageSize>",
+      "<maxMessageSize>33554432</maxMessageSize>", ("tests/test_dds_profile.py",)),
+    M("DDS profile: a misspelt segment size (Fast DDS keeps 512 KB)", "occmae_ros/config/fastdds_large_data.xml",
+      "<segment_size>16777216</segment_size>", "<segmentSize>16777216</segmentSize>", ("tests/test_dds_profile.py",)),
+    M("DDS profile overrides the user's own", "occmae_ros/dds_profile.py", "    if chosen:\n", "    if False:\n",
+      ("tests/test_dds_profile.py",)),
+    M("resume forgets the learning-rate schedule", "occmae_core/train/loop.py",
+      "        sched.load_state_dict(ckpt[\"scheduler\"])\n", "",
+      ("tests/test_train.py::test_sigterm_saves_a_checkpoint_exits_cleanly_and_resume_matches_an_uninterrupted_run",)),
 ]
 
 

@@ -208,11 +208,13 @@ def test_checkpoints_written_before_the_shortcut_load_as_they_were_built(tmp_pat
         load_model(tmp_path / "mismatch.pth")
 
 
-def test_sigterm_saves_a_checkpoint_and_exits_cleanly(small_bag, tmp_path):
+def test_sigterm_saves_a_checkpoint_exits_cleanly_and_resume_matches_an_uninterrupted_run(small_bag, tmp_path):
     out = tmp_path / "run"
+    # one thread: spconv's CPU kernels are bitwise deterministic only there, and the resumed run is compared
     proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",
                                       "--batch-size", "1", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
     deadline = time.time() + 120
     while time.time() < deadline and not ((out / "metrics.csv").exists()
                                           and len((out / "metrics.csv").read_text().splitlines()) >= 3):
@@ -222,7 +224,30 @@ def test_sigterm_saves_a_checkpoint_and_exits_cleanly(small_bag, tmp_path):
     assert proc.returncode == 0, stderr[-2000:]
     assert "interrupted by SIGTERM" in stdout and "Traceback" not in stderr
     ckpt = load_checkpoint(out / "last.pth")
-    assert ckpt["global_step"] >= 2 and not (out / "final.pth").exists()
+    stopped = ckpt["global_step"]
+    assert stopped >= 2 and not (out / "final.pth").exists()
+
+    # --resume from there gives the same next losses and weights as a run that was never interrupted
+    def opts(folder, resume):
+        return PretrainOptions(sources=[str(small_bag)], out_dir=folder, epochs=50, batch_size=1, resume=resume,
+                               max_steps=stopped + 2, progress=False, device="cpu")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        pretrain(preset("realtime"), opts(out, True))
+        pretrain(preset("realtime"), opts(tmp_path / "straight", False))
+    finally:
+        torch.set_num_threads(threads)
+    import csv
+
+    def rows(folder):  # every column but the wall-clock rate
+        with open(folder / "metrics.csv") as f:
+            return [{k: v for k, v in r.items() if k != "frames_per_s"} for r in csv.DictReader(f)]
+    resumed, straight = rows(out), rows(tmp_path / "straight")
+    assert len(straight) == stopped + 2 and resumed[-2:] == straight[-2:]
+    assert "loss" in straight[-1] and resumed[-1]["global_step"] == str(stopped + 2)
+    a, b = params(out / "last.pth"), params(tmp_path / "straight" / "last.pth")
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 _WRITER = """
