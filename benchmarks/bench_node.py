@@ -14,6 +14,7 @@ Goal for the realtime preset on 2 CPU cores: p50 <= 100 ms, p99 <= 150 ms, no gr
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -72,7 +73,11 @@ def main() -> None:
     ap.add_argument("--layout", choices=("velodyne", "ouster"), default="velodyne")
     ap.add_argument("--checkpoint", nargs="*", default=[], help="checkpoints to run as well (each in its own row, "
                     "on its own preset)")
+    ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in the node and the "
+                    "bag player (default: occmae's large-data profile, occmae_ros.dds_profile)")
     args = ap.parse_args()
+    if args.dds_defaults:
+        os.environ["OCCMAE_DDS_PROFILE"] = "default"  # inherited by the node and the player
     if not (REALDATA / "kitti_sequence").exists():
         sys.exit(f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
     torch.set_num_threads(2)

@@ -8,6 +8,9 @@ Per preset, on real 64-beam KITTI scans in an Ouster-like 48-byte layout with 10
 - reference: spconv's encoder and the dense decoder (the paper's), occupancy read from the full grid;
 - occmae: the gather-GEMM encoder (bfloat16 where the CPU has it) and the sparse decoder, occupancy read from
   its proposals;
+- occmae with the dense decoder (not on kitti, whose dense grid takes seconds): the gather-GEMM encoder and the
+  dense decoder with its BatchNorm folded (``FoldedDenseDecoder``), what the node runs for a dense checkpoint such
+  as the bundled one;
 
 each timed per stage (decode of the message, voxelize, encode, decode, occupancy, publish = building the ROS
 messages of ~/occupancy, ~/occupancy_grid and ~/features) and in total, with the ratio reference / occmae. Then
@@ -48,8 +51,9 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
-def pipeline(predictor: OnlinePredictor, msg, header) -> dict[str, float]:
-    """One cloud through the node's steps, timed; what ``OccupancyNode._process`` does, stage by stage."""
+def pipeline(predictor: OnlinePredictor, msg, header, folded: bool = True) -> dict[str, float]:
+    """One cloud through the node's steps, timed; what ``OccupancyNode._process`` does, stage by stage.
+    ``folded``: the dense decoder as the node runs it (BatchNorm folded), else the module (the reference)."""
     from occmae_ros import messages
 
     model = predictor.model
@@ -70,7 +74,7 @@ def pipeline(predictor: OnlinePredictor, msg, header) -> dict[str, float]:
         if model.sparse:
             out = model.decode_sparse(enc, multi)
         else:
-            out = model.decode(enc, multi)
+            out = model.decode(enc, multi, predictor.fast_decoder if folded else None)
         t["decode"] = _ms(t0)
     t0 = time.perf_counter()
     if model.sparse:
@@ -209,12 +213,18 @@ def main() -> None:
             thr = model.config.train.node_threshold
             predictor = OnlinePredictor(model, threshold=thr, max_range=200.0, encoder=encoder)
             if kind == "dense" and name == "kitti":
-                runs = [pipeline(predictor, clouds[0], header)]  # the dense decoder's grid: ~10 s a scan
+                runs = [pipeline(predictor, clouds[0], header, False)]  # the dense decoder's grid: ~10 s a scan
             else:
-                pipeline(predictor, clouds[0], header)
-                runs = [pipeline(predictor, clouds[r % len(clouds)], header) for r in range(args.repeats)]
+                pipeline(predictor, clouds[0], header, False)
+                runs = [pipeline(predictor, clouds[r % len(clouds)], header, False) for r in range(args.repeats)]
             results[kind] = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
             results[kind]["encoder"] = predictor.encoder_kind
+            if kind == "dense" and name != "kitti":  # the node's path for this dense checkpoint
+                node_path = OnlinePredictor(model, threshold=thr, max_range=200.0)
+                pipeline(node_path, clouds[0], header)
+                runs = [pipeline(node_path, clouds[r % len(clouds)], header) for r in range(args.repeats)]
+                results["folded"] = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+                results["folded"]["encoder"] = node_path.encoder_kind
             reps = 1 if (kind == "dense" and name == "kitti") else args.repeats
             fwd, step = decoder_times(model, scans, reps)
             decoder_rows.append([name, kind, weights[kind], f"{fwd:.0f}", f"{step:.0f}"])
@@ -225,6 +235,13 @@ def main() -> None:
         stage_rows.append([name, "ratio reference / occmae",
                            *[f"{ref[s] / max(occ[s], 1e-3):.1f}x" for s in STAGES],
                            f"{ref['total'] / occ['total']:.1f}x", ""])
+        if "folded" in results:
+            fo = results["folded"]
+            stage_rows.append([name, f"occmae ({fo['encoder']} + dense, BatchNorm folded)",
+                               *[f"{fo[s]:.1f}" for s in STAGES], f"{fo['total']:.0f}", f"{fo['published']:.0f}"])
+            stage_rows.append([name, "ratio reference / occmae dense",
+                               *[f"{ref[s] / max(fo[s], 1e-3):.1f}x" for s in STAGES],
+                               f"{ref['total'] / fo['total']:.1f}x", ""])
         d, s = decoder_rows[-2], decoder_rows[-1]
         decoder_rows.append([name, "ratio dense / sparse", "", f"{float(d[3]) / float(s[3]):.1f}x",
                              f"{float(d[4]) / float(s[4]):.1f}x"])

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from occmae_core.model.decoders import SparseLogits
+from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
 from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE
 from occmae_core.voxelize import occupied_coords, voxel_centers
@@ -68,6 +68,8 @@ class OnlinePredictor:
             # folding the weights costs a few ms: a caller that rebuilds the predictor hands the old one back
             fast_encoder = FastEncoder(model.encoder, dtype)
         self.fast_encoder = fast_encoder if dtype is not None else None
+        # BatchNorm folded into the dense decoder's convolutions (a third less time, same logits within 1e-5)
+        self.fast_decoder = None if model.sparse else FoldedDenseDecoder(model.decoder)
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
@@ -100,7 +102,7 @@ class OnlinePredictor:
         t1 = time.perf_counter()
         with self._precision():
             pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
-                                      encoder=self.fast_encoder, sparse_output=True)
+                                      encoder=self.fast_encoder, sparse_output=True, decoder=self.fast_decoder)
         t2 = time.perf_counter()
         if want_occupancy and pred.sparse is not None:
             xyz, p, grid = self._sparse_occupancy(pred.sparse, pts)
@@ -142,7 +144,8 @@ class OnlinePredictor:
         ``keep_input``); a voxel is published where its logit is at least ``logit(threshold)``."""
         pts = self.in_range(points)
         with self._precision():
-            pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder)
+            pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder,
+                                      decoder=self.fast_decoder)
         return self._final_logits(pred.logits[0].float(), pts)
 
     def _precision(self):

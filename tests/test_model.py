@@ -513,3 +513,58 @@ def test_predict_and_the_online_path_on_an_empty_or_out_of_range_cloud():
         assert res.features.shape == (0, 128) and res.feature_xyz.shape == (0, 3)
         assert res.bev_features.shape == (256, 32, 32) and not res.bev_features.any()
         assert res.grid.shape == (256, 256) and res.grid.max() == 0
+
+
+def _trained_like(decoder) -> None:
+    """Give a DenseDecoder BatchNorm statistics and affine terms far from the identity, and a nonzero last layer
+    (zero_init leaves it zero): folding mistakes then show in the logits."""
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for norm in (decoder.deconv1[1], decoder.deconv2[1]):
+            n = len(norm.running_mean)
+            norm.running_mean.copy_(torch.randn(n, generator=g))
+            norm.running_var.copy_(torch.rand(n, generator=g) * 3 + 0.2)
+            norm.running_var[:2] = 1e-4  # a near-constant channel: there BatchNorm's eps matters
+            norm.weight.copy_(torch.randn(n, generator=g))
+            norm.bias.copy_(torch.randn(n, generator=g))
+        decoder.deconv3.weight.copy_(torch.randn(decoder.deconv3.weight.shape, generator=g) * 0.3)
+
+
+def test_folded_dense_decoder_equals_the_module_with_its_batchnorm_statistics():
+    import spconv.pytorch as spconv
+
+    from occmae_core.model.decoders import DenseDecoder, FoldedDenseDecoder
+
+    decoder = DenseDecoder().eval()
+    _trained_like(decoder)
+    # two samples on an asymmetric grid (ny / 8 = 5, nx / 8 = 7), the second with other voxels than the first
+    g = torch.Generator().manual_seed(0)
+    cells = torch.cartesian_prod(torch.arange(2), torch.arange(2), torch.arange(5), torch.arange(7))
+    keep = torch.rand(len(cells), generator=g) < 0.4
+    indices = cells[keep].int()
+    encoded = spconv.SparseConvTensor(torch.randn(len(indices), 128, generator=g), indices, [2, 5, 7], 2)
+    with torch.no_grad():
+        want = decoder(encoded)
+    got = FoldedDenseDecoder(decoder)(encoded)
+    assert got.shape == want.shape == (2, 41, 40, 56)
+    assert torch.allclose(got, want, atol=1e-4 * float(want.abs().max()), rtol=0)
+    assert not torch.allclose(want[0], want[1])  # the samples differ: a mix-up of the batch would show
+
+
+def test_the_online_path_runs_the_folded_decoder_and_publishes_what_the_module_would():
+    from occmae_core.model.decoders import FoldedDenseDecoder
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OnlinePredictor
+
+    model = OccupancyMAE(preset("realtime")).eval()
+    _trained_like(model.decoder)
+    predictor = OnlinePredictor(model, threshold=0.5, encoder="float32")
+    assert isinstance(predictor.fast_decoder, FoldedDenseDecoder)
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([rng.uniform([-30, -20, -2, 0], [40, 25, 1, 1], (3000, 4)),
+                          rng.uniform([5, 8, -2, 0], [9, 9, 1, 1], (500, 4))]).astype(np.float32)  # a wall
+    got = predictor.occupancy_logits(pts)
+    module = model.predict([torch.from_numpy(pts)], encoder=predictor.fast_encoder).logits[0]
+    want = predictor._final_logits(module, predictor.in_range(pts))
+    assert torch.allclose(got, want, atol=1e-4 * float(want.abs().max()), rtol=0)
+    assert float(got.std()) > 0.1  # the decoder's output is not flat: the comparison has something to compare

@@ -51,6 +51,37 @@ class DenseDecoder(nn.Module):
         return self.deconv3(self.deconv2(self.deconv1(x))).squeeze(1)
 
 
+class FoldedDenseDecoder:
+    """Inference-only twin of a trained :class:`DenseDecoder`: each BatchNorm (eval statistics) folded into its
+    transposed convolution's weight and a bias, ReLU in place. The same convolutions, without the two BatchNorm
+    passes over the large intermediate grids: 30 -> 20 ms on the realtime preset's grid on 2 threads
+    (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``). Build it again
+    after the weights change."""
+
+    def __init__(self, decoder: DenseDecoder):
+        self.layers = []
+        for block, relu in ((decoder.deconv1, True), (decoder.deconv2, True), (decoder.deconv3, False)):
+            conv, norm = (block[0], block[1]) if isinstance(block, nn.Sequential) else (block, None)
+            w = conv.weight.detach()  # [in, out, kz, ky, kx]
+            bias = conv.bias.detach() if conv.bias is not None else torch.zeros(w.shape[1], device=w.device)
+            if norm is not None:
+                scale = norm.weight.detach() / torch.sqrt(norm.running_var + norm.eps)
+                w = w * scale[None, :, None, None, None]
+                bias = norm.bias.detach() + (bias - norm.running_mean) * scale
+            self.layers.append((w.contiguous(), bias.contiguous(), conv.stride, conv.padding, conv.output_padding,
+                                relu))
+
+    @torch.no_grad()
+    def __call__(self, encoded: spconv.SparseConvTensor) -> torch.Tensor:
+        """[B, 41, ny, nx] occupancy logits, as :meth:`DenseDecoder.forward`."""
+        x = encoded.dense()
+        for w, bias, stride, padding, output_padding, relu in self.layers:
+            x = F.conv_transpose3d(x, w, bias, stride, padding, output_padding)
+            if relu:
+                x = x.relu_()
+        return x.squeeze(1)
+
+
 # ---------------------------------------------------------------------------------------------------- sparse
 @dataclass
 class Stage:

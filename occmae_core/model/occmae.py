@@ -187,13 +187,15 @@ class OccupancyMAE(nn.Module):
     def sparse(self) -> bool:
         return isinstance(self.decoder, SparseDecoder)
 
-    def decode(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor]
-               ) -> torch.Tensor:
+    def decode(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor],
+               decoder=None) -> torch.Tensor:
         """[B, 41, ny, nx] occupancy logits from the encoder's outputs (:meth:`encode`); the sparse decoder's
-        unproposed voxels get ``EMPTY_LOGIT`` (use :meth:`decode_sparse` to skip the grid)."""
+        unproposed voxels get ``EMPTY_LOGIT`` (use :meth:`decode_sparse` to skip the grid). ``decoder``: another
+        implementation of the dense decoder's contract (a
+        :class:`~occmae_core.model.decoders.FoldedDenseDecoder` of this model's), default the model's own."""
         if self.sparse:
             return self.decode_sparse(encoded, multi_scale).dense(EMPTY_LOGIT)
-        logits = self.decoder(encoded)
+        logits = (decoder or self.decoder)(encoded)
         return logits if self.shortcut is None else self.shortcut.add_to(logits, multi_scale["x_conv1"].indices)
 
     def decode_sparse(self, encoded: spconv.SparseConvTensor, multi_scale: dict[str, spconv.SparseConvTensor],
@@ -298,13 +300,13 @@ class OccupancyMAE(nn.Module):
     @torch.no_grad()
     def predict(self, points: list[torch.Tensor], mask_ratios: tuple[float, ...] | None = None,
                 generator: torch.Generator | None = None, decode: bool = True, encoder=None,
-                sparse_output: bool = False) -> Prediction:
+                sparse_output: bool = False, decoder=None) -> Prediction:
         """Inference: occupancy logits and backbone features.
 
         ``mask_ratios`` None or all zeros encodes every voxel (online use); the paper's ratios reproduce the
         pretraining task for evaluation. ``decode=False`` skips the decoder (backbone features only; ``logits``
-        is then None). ``encoder``: as in :meth:`encode`. ``sparse_output`` with the sparse decoder: its
-        proposals in ``Prediction.sparse`` and no grid.
+        is then None). ``encoder``: as in :meth:`encode`; ``decoder``: as in :meth:`decode`. ``sparse_output`` with
+        the sparse decoder: its proposals in ``Prediction.sparse`` and no grid.
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
@@ -319,7 +321,7 @@ class OccupancyMAE(nn.Module):
         encoded, multi = self.encode(voxels, encoder)
         if sparse:
             return Prediction(None, encoded, multi, voxels, self.decode_sparse(encoded, multi))
-        return Prediction(self.decode(encoded, multi) if decode else None, encoded, multi, voxels)
+        return Prediction(self.decode(encoded, multi, decoder) if decode else None, encoded, multi, voxels)
 
     def _check_features(self, points: list[torch.Tensor]) -> None:
         want = self.config.features.channels
