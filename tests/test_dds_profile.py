@@ -100,7 +100,9 @@ while pub.get_subscription_count() == 0 and time.time() < end:
     time.sleep(0.05)
 time.sleep(0.5)
 pub.publish(msg)
-time.sleep(3.0)
+time.sleep(3.0)  # RELIABLE: stay until the listener has it all
+node.destroy_node()
+rclpy.shutdown()
 """
 
 
@@ -134,8 +136,11 @@ def test_a_3_mb_cloud_crosses_processes_whole_through_the_large_segment():
         assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (123, 456)
         assert np.array_equal(np.frombuffer(bytes(msg.data), np.uint8), expected)
     finally:
-        proc.kill()
-        proc.wait()
+        try:  # a clean exit: a SIGKILLed participant leaves its shared-memory ports for others to time out on
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
