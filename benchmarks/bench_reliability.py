@@ -1,11 +1,12 @@
 """Reliability: the node under overload and under publisher faults, and training under crashes and a full disk.
 
     python benchmarks/bench_reliability.py [--seconds 60] [--factors 2 5] [--kills 10] [--no-training]
-        [--dds-defaults]
+        [--dds-defaults | --driver-defaults]
 
 Every process runs with occmae's Fast DDS large-data profile (``occmae_ros.dds_profile``: the node applies it
 itself, and this script gives it to its publishers, as a user gives it to the driver), or with ``--dds-defaults``
-Fast DDS's default transports in all of them. The answers are taken serialized (only their stamps are read).
+Fast DDS's default transports in all of them, or with ``--driver-defaults`` in the publishers only (a driver that
+was not given the profile). The answers are taken serialized (only their stamps are read).
 
 1. Overload. The occupancy node (bundled checkpoint, defaults) in its own process; this process publishes 64-beam
    clouds (real KITTI scans from $OCCMAE_REALDATA, else simulated HDL-64E sweeps) at ``factor`` x the node's
@@ -348,22 +349,29 @@ def main() -> None:
                     "capacity (none: skip the overload part)")
     ap.add_argument("--kills", type=int, default=10)
     ap.add_argument("--no-training", action="store_true", help="skip the training faults")
-    ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in every process "
-                    "(default: occmae's large-data profile in the node and in this script's publishers, the drivers)")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in every process "
+                       "(default: occmae's large-data profile in the node and in this script's publishers, the "
+                       "drivers)")
+    which.add_argument("--driver-defaults", action="store_true", help="Fast DDS's default transports in this "
+                       "script's publishers only; the node applies its profile")
     args = ap.parse_args()
     from occmae_ros.dds_profile import apply_large_data_profile
     from occmae_ros.live_run import stop_process
 
-    if args.dds_defaults:
+    if args.dds_defaults or args.driver_defaults:
         os.environ["OCCMAE_DDS_PROFILE"] = "default"
-    print(f"transport: {apply_large_data_profile()}")  # inherited by the node and the publisher processes
+    print(f"transport of the publishers: {apply_large_data_profile()}")  # inherited by the publisher processes
 
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     bodies = kitti_cloud_bodies(6)
+    node_env = dict(os.environ)
+    if args.driver_defaults:
+        node_env.pop("OCCMAE_DDS_PROFILE")  # the node applies its profile, as it does by default
     node_proc = subprocess.Popen([str(Path(sys.executable).parent / "occupancy_node"), "--ros-args", "-r",
                                   f"points:={TOPIC}", "-p", "input_qos:=reliable"],
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                 env=node_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = Client()
     try:
         end = time.time() + 120
