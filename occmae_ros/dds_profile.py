@@ -56,6 +56,8 @@ def apply_large_data_profile(env: MutableMapping[str, str] | None = None, shm: s
                                     "'default' for Fast DDS's own transports)")
     else:
         path = bundled_profile()
+        if not path.is_file():  # an install that left out the package data
+            return f"Fast DDS default transports: the bundled profile {path} is missing"
         try:
             free = os.statvfs(shm).f_bavail * os.statvfs(shm).f_frsize
         except OSError:
