@@ -18,7 +18,7 @@ from sensor_msgs.msg import PointCloud2
 from occmae_core.sources import Bag
 from occmae_core.sources.bags import stamp_ns
 from occmae_core.sources.poses import PoseLookupError, read_poses
-from occmae_ros.dds_profile import apply_large_data_profile
+from occmae_ros.dds_profile import apply_or_exit
 from occmae_ros.messages import cloud_from_serialized, header_of
 
 
@@ -103,7 +103,7 @@ class BagPlayer(Node):
 
 
 def main(args=None) -> None:
-    transport = apply_large_data_profile()  # the player is the driver here: its clouds travel whole
+    transport = apply_or_exit("bag_player")  # the player is the driver here: its clouds travel whole
     rclpy.init(args=args)
     node = None
     try:

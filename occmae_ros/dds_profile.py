@@ -69,6 +69,16 @@ def apply_large_data_profile(env: MutableMapping[str, str] | None = None, shm: s
     return f"Fast DDS profile {path}"
 
 
+def apply_or_exit(program: str) -> str:
+    """For a program's ``main``: :func:`apply_large_data_profile`'s line for the log; a bad ``OCCMAE_DDS_PROFILE``
+    ends ``program`` with one line on stderr and exit status 2."""
+    try:
+        return f"transport: {apply_large_data_profile()}"
+    except FileNotFoundError as exc:
+        sys.stderr.write(f"{program}: error: {exc}\n")
+        raise SystemExit(2) from None
+
+
 if __name__ == "__main__":
     # the path, for a driver's environment: export FASTRTPS_DEFAULT_PROFILES_FILE=$(python -m occmae_ros.dds_profile)
     sys.stdout.write(f"{bundled_profile()}\n")

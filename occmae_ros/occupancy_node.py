@@ -36,7 +36,7 @@ from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_vi
 from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
-from occmae_ros.dds_profile import apply_large_data_profile
+from occmae_ros.dds_profile import apply_or_exit
 
 INPUT_QOS = {
     "best_available": qos_profile_best_available,
@@ -360,7 +360,7 @@ def _spin(executor) -> None:
 
 
 def main(args=None) -> None:
-    transport = apply_large_data_profile()  # before rclpy.init: Fast DDS reads it when the participant is made
+    transport = apply_or_exit("occupancy_node")  # before rclpy.init: Fast DDS reads it then
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
     node = None
     spinner = None

@@ -144,3 +144,14 @@ def test_a_3_mb_cloud_crosses_processes_whole_through_the_large_segment():
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize("program", ["occupancy_node", "bag_player"])
+def test_a_profile_that_is_not_there_stops_the_program_with_one_line(program, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
+    env["OCCMAE_DDS_PROFILE"] = str(tmp_path / "missing.xml")
+    out = subprocess.run([str(Path(sys.executable).parent / program)], env=env, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip() == f"{program}: error: OCCMAE_DDS_PROFILE={tmp_path / 'missing.xml'}: no such file " \
+                                 "(a Fast DDS XML profile, or 'default' for Fast DDS's own transports)"
