@@ -116,7 +116,8 @@ def main() -> None:
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bodies.pkl"
-        pickle.dump([(name, b) for name, b in sizes], open(path, "wb"))
+        with open(path, "wb") as f:
+            pickle.dump(sizes, f)
         for setting in ("default", str(bundled_profile())):
             env = {k: v for k, v in os.environ.items() if k not in ("FASTRTPS_DEFAULT_PROFILES_FILE",
                                                                     "FASTDDS_DEFAULT_PROFILES_FILE")}

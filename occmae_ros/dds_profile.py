@@ -1,8 +1,8 @@
 """The Fast DDS profile for multi-MB clouds: whole messages through shared memory instead of 64 KB fragments.
 
 Fast DDS cuts every message larger than its 512 KB shared-memory segment into fragments. Between two processes
-of this machine a 2.7 MB cloud then takes 17 ms p50 (32 ms p99) to arrive, against 5 ms (8 ms) with the bundled
-``config/fastdds_large_data.xml``, whose segment holds whole messages (measured by ``benchmarks/bench_transport.py``).
+of this machine a 2.7 MB cloud then takes 28 ms p50 (39 ms p99) there and back, against 8 ms (11 ms) with the
+bundled ``config/fastdds_large_data.xml``, whose segment holds whole messages (``benchmarks/bench_transport.py``).
 The profile acts on what a process sends, so the node's outputs gain from it by themselves; its input gains
 only when the driver runs with it too::
 
@@ -59,7 +59,8 @@ def apply_large_data_profile(env: MutableMapping[str, str] | None = None, shm: s
         if not path.is_file():  # an install that left out the package data
             return f"Fast DDS default transports: the bundled profile {path} is missing"
         try:
-            free = os.statvfs(shm).f_bavail * os.statvfs(shm).f_frsize
+            fs = os.statvfs(shm)
+            free = fs.f_bavail * fs.f_frsize
         except OSError:
             free = 0
         if free < 4 * SEGMENT_BYTES:

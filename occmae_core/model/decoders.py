@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from occmae_core.model.fast_encoder import LevelIndex, gather_rows, submanifold_map
+from occmae_core.model.fast_encoder import LevelIndex, fold_batchnorm, gather_rows, submanifold_map
 
 
 class DenseDecoder(nn.Module):
@@ -63,13 +63,9 @@ class FoldedDenseDecoder:
         for block, relu in ((decoder.deconv1, True), (decoder.deconv2, True), (decoder.deconv3, False)):
             conv, norm = (block[0], block[1]) if isinstance(block, nn.Sequential) else (block, None)
             w = conv.weight.detach()  # [in, out, kz, ky, kx]
-            bias = conv.bias.detach() if conv.bias is not None else torch.zeros(w.shape[1], device=w.device)
-            if norm is not None:
-                scale = norm.weight.detach() / torch.sqrt(norm.running_var + norm.eps)
-                w = w * scale[None, :, None, None, None]
-                bias = norm.bias.detach() + (bias - norm.running_mean) * scale
-            self.layers.append((w.contiguous(), bias.contiguous(), conv.stride, conv.padding, conv.output_padding,
-                                relu))
+            scale, bias = fold_batchnorm(norm, conv.bias, w.shape[1], w.device)
+            self.layers.append(((w * scale[None, :, None, None, None]).contiguous(), bias.contiguous(), conv.stride,
+                                conv.padding, conv.output_padding, relu))
 
     @torch.no_grad()
     def __call__(self, encoded: spconv.SparseConvTensor) -> torch.Tensor:

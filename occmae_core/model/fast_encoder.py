@@ -134,19 +134,24 @@ def strided_map(index: LevelIndex, kernel, stride, padding) -> tuple[LevelIndex,
     return out, index.rows(index.tap_keys(coords, kernel, stride, padding))
 
 
+def fold_batchnorm(norm: nn.modules.batchnorm._BatchNorm | None, conv_bias: torch.Tensor | None, channels: int,
+                   device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(scale, bias), (channels,) each, such that BatchNorm (its eval statistics) after a convolution with
+    ``conv_bias`` equals that convolution without bias, its output channels times ``scale``, plus ``bias``."""
+    b = conv_bias.detach() if conv_bias is not None else torch.zeros(channels, device=device)
+    if norm is None:
+        return torch.ones(channels, device=device), b
+    scale = norm.weight.detach() / torch.sqrt(norm.running_var + norm.eps)
+    return scale, norm.bias.detach() + (b - norm.running_mean) * scale
+
+
 class FoldedConv:
     """One convolution + BatchNorm (+ ReLU) as a (K * C_in, C_out) matrix and a bias, in ``dtype``."""
 
     def __init__(self, conv: nn.Module, norm: nn.BatchNorm1d | None, dtype: torch.dtype):
         w = conv.weight.detach().float()  # [out, kz, ky, kx, in]
         c_out = w.shape[0]
-        if norm is not None:
-            scale = norm.weight.detach() / torch.sqrt(norm.running_var + norm.eps)
-            bias = norm.bias.detach() - norm.running_mean * scale
-        else:
-            scale, bias = torch.ones(c_out), torch.zeros(c_out)
-        if getattr(conv, "bias", None) is not None:
-            bias = bias + conv.bias.detach() * scale
+        scale, bias = fold_batchnorm(norm, getattr(conv, "bias", None), c_out, w.device)
         self.weight = (w * scale[:, None, None, None, None]).reshape(c_out, -1).t().contiguous().to(dtype)
         self.bias = bias.to(dtype)
         self.kernel = tuple(conv.kernel_size)
