@@ -551,6 +551,40 @@ def test_folded_dense_decoder_equals_the_module_with_its_batchnorm_statistics():
     assert not torch.allclose(want[0], want[1])  # the samples differ: a mix-up of the batch would show
 
 
+def test_the_folded_decoder_decodes_only_the_columns_active_cells_reach_and_equals_the_whole_grid():
+    import spconv.pytorch as spconv
+
+    from occmae_core.model.decoders import DenseDecoder, FoldedDenseDecoder
+
+    decoder = DenseDecoder().eval()
+    _trained_like(decoder)
+    folded = FoldedDenseDecoder(decoder)
+    g = torch.Generator().manual_seed(3)
+    ny8, nx8 = 12, 9  # an asymmetric stride-8 grid: 96 x 72 voxels
+    # (b, z, y, x) of the active cells: one cell inside, the two extreme corners, an off-centre cluster, and
+    # a batch of two whose samples lie far apart
+    cases = {"one inside": [[0, 1, 6, 4]], "first corner": [[0, 0, 0, 0]], "last corner": [[0, 1, 11, 8]],
+             "cluster": [[0, 0, 2, 5], [0, 1, 3, 6], [0, 0, 4, 5]], "batch": [[0, 0, 1, 1], [1, 1, 9, 6]]}
+    for name, cells in cases.items():
+        indices = torch.tensor(cells, dtype=torch.int32)
+        batch = int(indices[:, 0].max()) + 1
+        encoded = spconv.SparseConvTensor(torch.randn(len(cells), 128, generator=g).abs(), indices, [2, ny8, nx8],
+                                          batch)
+        y0, y1, x0, x1 = folded.active_columns(encoded)
+        assert (y1 - y0) * (x1 - x0) < folded.FULL_SHARE * ny8 * nx8, name  # the cropped path runs
+        whole = folded._decode(encoded.dense())
+        got = folded(encoded)
+        assert got.shape == whole.shape == (batch, 41, 8 * ny8, 8 * nx8)
+        assert torch.allclose(got, whole, atol=1e-5 * float(whole.abs().max()), rtol=0), name
+        # what the cells change reaches beyond their own columns, so the comparison covers the crop's edges
+        empty = folded(spconv.SparseConvTensor(torch.zeros(0, 128), torch.zeros(0, 4, dtype=torch.int32),
+                                               [2, ny8, nx8], batch))
+        changed = (whole - empty).abs().amax(dim=(0, 1)) > 1e-4
+        rows = torch.nonzero(changed.any(1)).squeeze(1)
+        cell_rows = indices[:, 2].long() * 8
+        assert int(rows.min()) < int(cell_rows.min()) or int(cell_rows.min()) == 0, name
+
+
 def test_the_online_path_runs_the_folded_decoder_and_publishes_what_the_module_would():
     from occmae_core.model.decoders import FoldedDenseDecoder
     from occmae_core.model.occmae import OccupancyMAE

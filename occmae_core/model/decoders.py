@@ -56,7 +56,17 @@ class FoldedDenseDecoder:
     transposed convolution's weight and a bias, ReLU in place. The same convolutions, without the two BatchNorm
     passes over the large intermediate grids: 30 -> 20 ms on the realtime preset's grid on 2 threads
     (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``). Build it again
-    after the weights change."""
+    after the weights change.
+
+    Where the encoder's output leaves part of the bird's-eye view empty (a sparse sensor, an open scene), only the
+    rectangle of columns that an active cell can reach is decoded (with a margin); the rest is the decoder's output
+    for an all-zero input (computed once per grid), which is what it would compute there. Exact, not an
+    approximation: with kernel 3, padding 1 and stride 2 in y and x, stride-8 cell ``c`` reaches full-resolution
+    rows ``8 c - 7 .. 8 c + 7`` only (cells ``c - 1`` and ``c``), and a crop of the input aligns with the full output
+    at 8 rows per cell (``tests/test_model.py`` compares both on asymmetric inputs, at the grid's edges too)."""
+
+    #: decode the whole grid when the rectangle covers at least this share of the columns (a crop costs a copy)
+    FULL_SHARE = 0.85
 
     def __init__(self, decoder: DenseDecoder):
         self.layers = []
@@ -66,16 +76,44 @@ class FoldedDenseDecoder:
             scale, bias = fold_batchnorm(norm, conv.bias, w.shape[1], w.device)
             self.layers.append(((w * scale[None, :, None, None, None]).contiguous(), bias.contiguous(), conv.stride,
                                 conv.padding, conv.output_padding, relu))
+        self._background: dict[tuple[int, ...], torch.Tensor] = {}
 
-    @torch.no_grad()
-    def __call__(self, encoded: spconv.SparseConvTensor) -> torch.Tensor:
-        """[B, 41, ny, nx] occupancy logits, as :meth:`DenseDecoder.forward`."""
-        x = encoded.dense()
+    def _decode(self, x: torch.Tensor) -> torch.Tensor:
         for w, bias, stride, padding, output_padding, relu in self.layers:
             x = F.conv_transpose3d(x, w, bias, stride, padding, output_padding)
             if relu:
                 x = x.relu_()
         return x.squeeze(1)
+
+    def active_columns(self, encoded: spconv.SparseConvTensor) -> tuple[int, int, int, int]:
+        """(y0, y1, x0, x1), stride-8 cells, end exclusive: the columns whose output an active cell can reach."""
+        if len(encoded.indices) == 0:
+            return 0, 0, 0, 0
+        c = encoded.indices.long()
+        return (max(int(c[:, 2].min()) - 1, 0), int(c[:, 2].max()) + 1,
+                max(int(c[:, 3].min()) - 1, 0), int(c[:, 3].max()) + 1)
+
+    @torch.no_grad()
+    def __call__(self, encoded: spconv.SparseConvTensor) -> torch.Tensor:
+        """[B, 41, ny, nx] occupancy logits, as :meth:`DenseDecoder.forward`."""
+        x = encoded.dense()  # [B, C, 2, ny/8, nx/8]
+        y0, y1, x0, x1 = self.active_columns(encoded)
+        ny8, nx8 = x.shape[-2:]
+        if (y1 - y0) * (x1 - x0) >= self.FULL_SHARE * ny8 * nx8:
+            return self._decode(x)
+        key = tuple(x.shape[1:])
+        if key not in self._background:
+            self._background[key] = self._decode(x.new_zeros((1, *key)))
+        out = self._background[key].expand(x.shape[0], -1, -1, -1).clone()
+        if y1 > y0:
+            # one more cell on each side: the crop reads the background beyond its edges as zeros (it is not, after
+            # the first layer's bias), and that error reaches less than one cell inwards
+            cy0, cy1, cx0, cx1 = max(y0 - 1, 0), min(y1 + 1, ny8), max(x0 - 1, 0), min(x1 + 1, nx8)
+            s = 8  # full-resolution voxels per stride-8 cell in y and x
+            crop = self._decode(x[..., cy0:cy1, cx0:cx1])
+            out[:, :, y0 * s:y1 * s, x0 * s:x1 * s] = crop[:, :, (y0 - cy0) * s:(y1 - cy0) * s,
+                                                           (x0 - cx0) * s:(x1 - cx0) * s]
+        return out
 
 
 # ---------------------------------------------------------------------------------------------------- sparse
