@@ -75,6 +75,8 @@ def main() -> None:
     ap.add_argument("--backbone-lr-scale", type=float, default=1.0, help="the pretrained encoder's learning rate "
                     "as a multiple of the decoder's (scratch always trains its encoder at the full rate)")
     ap.add_argument("--out", default="label_efficiency.png")
+    ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
+                    "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
     seqs = REALDATA / "kitti_odometry" / "sequences"
     if not seqs.is_dir():
@@ -92,7 +94,7 @@ def main() -> None:
         print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)} "
               f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
-        for n in args.frames:
+        for n in ([] if args.probe_only else args.frames):
             for name, init in (("pretrained", str(ckpt)), ("scratch", "scratch")):
                 for seed in args.seeds:
                     run = tmp / f"{name}_{n}_{seed}"
@@ -108,12 +110,23 @@ def main() -> None:
             for seed in args.seeds:
                 final = train_segmentation(tune, tmp / f"probe_{name}_{seed}", init=init, seed=seed,
                                            frames=max(args.frames), steps=args.steps, freeze=True, progress=False)
-                probe[name].append(evaluate_segmentation(str(final), held, progress=False)["miou"])
+                r = evaluate_segmentation(str(final), held, progress=False)
+                probe[name].append(r["miou"])
+                print(f"  probe {name:10s} seed {seed}: mIoU {r['miou']:.3f}  ({time.time() - t0:.0f} s)", flush=True)
         absent = r["absent"]
 
     def cell(v: list[float]) -> str:
         return f"{100 * np.mean(v):.1f} ({100 * np.min(v):.1f}-{100 * np.max(v):.1f})"
 
+    probe_rows = [["pretrained features", cell(probe["pretrained"])], ["random features", cell(probe["random"])]]
+    if args.probe_only:
+        print(f"\nfrozen-backbone probe on all {max(args.frames)} scans, {args.steps} steps, seeds {args.seeds}; "
+              f"mIoU (%) on held-out drives {', '.join(HELD_OUT)}; classes absent there, left out: {', '.join(absent)}")
+        print(table(["frozen-backbone probe", "mIoU mean (min-max)"], probe_rows))
+        ahead = min(probe["pretrained"]) > max(probe["random"])
+        print(f"pretrained - random: {100 * (np.mean(probe['pretrained']) - np.mean(probe['random'])):+.1f}; "
+              f"beyond the spread: {'yes' if ahead else 'no'}  ({time.time() - t0:.0f} s)")
+        return
     rows = []
     for n in args.frames:
         p, s = results["pretrained"][n], results["scratch"][n]
@@ -129,8 +142,7 @@ def main() -> None:
     reach = [n for n in args.frames if np.mean(results["pretrained"][n]) >= full]
     print(f"scratch with all {max(args.frames)} scans: {100 * full:.1f}; the pretrained curve reaches it with "
           f"{reach[0] if reach else 'none'} of them")
-    print(table(["frozen-backbone probe (all scans)", "mIoU mean (min-max)"],
-                [["pretrained features", cell(probe["pretrained"])], ["random features", cell(probe["random"])]]))
+    print(table(["frozen-backbone probe (all scans)", "mIoU mean (min-max)"], probe_rows))
     out = curve_png(args.frames, results, Path(args.out), f"SemanticKITTI miniature: fine-tuned on drives 00-02, "
                     f"scored on 03-04 ({args.steps} steps, {len(args.seeds)} seeds)")
     print(f"curve: {out}  ({time.time() - t0:.0f} s)")
