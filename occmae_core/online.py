@@ -56,11 +56,14 @@ class OnlinePredictor:
             a return is an observation, and the decoder's job online is what the sweep did not see.
         encoder: one of ``ENCODERS`` (the fast paths agree with spconv within 1e-5 in float32 and 1e-2 of the
             largest feature in bfloat16: ``tests/test_fast_encoder.py``).
+        fast_encoder, fast_decoder: the inference twins of another predictor of the same model and weights, to
+            reuse (building them folds the weights; the decoder keeps its empty-grid output).
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
                  max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True,
-                 encoder: str = "auto", fast_encoder: FastEncoder | None = None):
+                 encoder: str = "auto", fast_encoder: FastEncoder | None = None,
+                 fast_decoder: FoldedDenseDecoder | None = None):
         self.model = model.eval()
         self.encoder_kind = self.resolve_encoder(encoder, model.device)
         dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}.get(self.encoder_kind)
@@ -69,7 +72,8 @@ class OnlinePredictor:
             fast_encoder = FastEncoder(model.encoder, dtype)
         self.fast_encoder = fast_encoder if dtype is not None else None
         # BatchNorm folded into the dense decoder's convolutions (a third less time, same logits within 1e-5)
-        self.fast_decoder = None if model.sparse else FoldedDenseDecoder(model.decoder)
+        # (a caller that rebuilds the predictor hands the old one back, with its warmed-up empty-grid output)
+        self.fast_decoder = None if model.sparse else (fast_decoder or FoldedDenseDecoder(model.decoder))
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
@@ -129,6 +133,24 @@ class OnlinePredictor:
         timings = dict(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
                        features=(t4 - t3) * 1e3)
         return OnlineResult(xyz, p, grid, fxyz, feats, bev, len(pts), timings)
+
+    def warm_up(self) -> float:
+        """Run the whole path on two synthetic sweeps (ground over the whole grid, then a small patch near the
+        sensor: the dense decoder's whole-grid and cropped paths) so that the first real clouds do not pay for
+        first-call allocations and the cropped decoder's empty-grid output (measured on the sample bag: the first
+        cloud 122 ms, the fifth 52 ms). Returns the time it took, in ms; the outputs are discarded."""
+        v = self.model.config.voxel
+        x0, y0, z0, x1, y1, _ = v.point_cloud_range
+        gx, gy = np.meshgrid(np.arange(x0 + 0.5, x1, 1.0), np.arange(y0 + 0.5, y1, 1.0))
+        ground = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, z0 + 0.25 * (v.point_cloud_range[5] - z0))], 1)
+        patch = ground[np.hypot(ground[:, 0], ground[:, 1]) < 10.0]
+        width = len(self.model.config.features.channels)
+        t0 = time.perf_counter()
+        for xyz in (ground, patch):
+            pts = np.zeros((len(xyz), width), np.float32)
+            pts[:, :3] = xyz
+            self.process(pts, want_bev_features=True)
+        return (time.perf_counter() - t0) * 1e3
 
     def _stride8_shape(self) -> tuple[int, int, int]:
         nz, ny, nx = self.model.config.voxel.sparse_shape

@@ -123,6 +123,8 @@ class OccupancyNode(Node):
             qos_name = "best_available"
         self.qos_name = qos_name
         self.sub = None
+        # before subscribing: the first clouds would otherwise pay for first-call allocations (2x slower)
+        self.get_logger().info(f"warmed up in {self.predictor.warm_up():.0f} ms")
         self._subscribe()
 
         self._lock = threading.Lock()
@@ -155,7 +157,7 @@ class OccupancyNode(Node):
         old = self.predictor
         self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
                                          float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")),
-                                         old.encoder_kind, old.fast_encoder)
+                                         old.encoder_kind, old.fast_encoder, old.fast_decoder)
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale

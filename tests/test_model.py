@@ -292,6 +292,30 @@ def test_online_predictor_outputs_and_the_features_only_mode(realdata):
     np.testing.assert_allclose(f.features[of], a.features[oa], rtol=1e-6, atol=1e-6)
 
 
+def test_warm_up_changes_no_output_and_leaves_the_first_small_cloud_nothing_to_build():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OnlinePredictor
+
+    model = OccupancyMAE(preset("realtime")).eval()
+    _trained_like(model.decoder)
+    warm = OnlinePredictor(model, threshold=0.5, encoder="float32")
+    cold = OnlinePredictor(model, threshold=0.5, encoder="float32", fast_encoder=warm.fast_encoder)
+    assert cold.fast_decoder is not warm.fast_decoder and not warm.fast_decoder._background
+    assert warm.warm_up() > 0
+    assert len(warm.fast_decoder._background) == 1  # the cropped path's empty-grid output, built once
+    # a rebuilt predictor (the node's parameter changes) keeps it
+    rebuilt = OnlinePredictor(model, threshold=0.4, encoder="float32", fast_encoder=warm.fast_encoder,
+                              fast_decoder=warm.fast_decoder)
+    assert rebuilt.fast_decoder is warm.fast_decoder
+    rng = np.random.default_rng(2)
+    pts = rng.uniform([-12, -5, -2, 0], [20, 9, 1, 1], (2500, 4)).astype(np.float32)  # a small, off-centre sweep
+    a, b = warm.process(pts, want_bev_features=True), cold.process(pts, want_bev_features=True)
+    assert len(a.occupied_xyz) > 0
+    assert sorted(map(tuple, a.occupied_xyz.tolist())) == sorted(map(tuple, b.occupied_xyz.tolist()))
+    np.testing.assert_array_equal(a.grid, b.grid)
+    np.testing.assert_allclose(a.bev_features, b.bev_features, rtol=0, atol=1e-6)
+
+
 def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_order_of_ties():
     from occmae_core.evaluate import average_precision
 
