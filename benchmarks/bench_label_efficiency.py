@@ -75,6 +75,8 @@ def main() -> None:
     ap.add_argument("--backbone-lr-scale", type=float, default=1.0, help="the pretrained encoder's learning rate "
                     "as a multiple of the decoder's (scratch always trains its encoder at the full rate)")
     ap.add_argument("--out", default="label_efficiency.png")
+    ap.add_argument("--keep-bn-stats", action="store_true", help="fine-tune the pretrained encoder with its BatchNorm "
+                    "statistics kept (scratch runs train theirs)")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
@@ -100,7 +102,8 @@ def main() -> None:
                     run = tmp / f"{name}_{n}_{seed}"
                     final = train_segmentation(tune, run, init=init, seed=seed, frames=n, steps=args.steps,
                                                progress=False, backbone_lr_scale=args.backbone_lr_scale
-                                               if name == "pretrained" else 1.0)
+                                               if name == "pretrained" else 1.0,
+                                               keep_bn_stats=args.keep_bn_stats and name == "pretrained")
                     r = evaluate_segmentation(str(final), held, progress=False)
                     results[name].setdefault(n, []).append(r["miou"])
                     print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
@@ -134,7 +137,8 @@ def main() -> None:
         beyond = "yes" if min(p) > max(s) else "no"
         rows.append([n, cell(p), cell(s), f"{gap:+.1f}", beyond])
     print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}, "
-          f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate; "
+          f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate"
+          f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}; "
           f"classes absent there, left out: {', '.join(absent)}")
     print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
                  "beyond the spread"], rows))

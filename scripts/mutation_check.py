@@ -258,6 +258,9 @@ MUTATIONS = [
     M("folded decoder: ReLU left out", "occmae_core/model/decoders.py",
       "            if relu:\n                x = x.relu_()", "            if False:\n                x = x.relu_()",
       ("tests/test_model.py::test_folded_dense_decoder_equals_the_module_with_its_batchnorm_statistics",)),
+    M("segment: --keep-bn-stats ignored (the encoder's statistics drift)", "occmae_core/train/segment.py",
+      "        if freeze or keep_bn_stats:", "        if freeze:",
+      ("tests/test_segment.py::test_training_is_seeded_starts_from_the_checkpoint_and_freezes",)),
     # the cropped decode: each bound of the reach of an active cell, and the crop's margin
     M("decoder crop: active cells do not reach the cell before them in y", "occmae_core/model/decoders.py",
       "max(int(c[:, 2].min()) - 1, 0)", "int(c[:, 2].min())",

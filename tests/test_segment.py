@@ -113,6 +113,14 @@ def test_training_is_seeded_starts_from_the_checkpoint_and_freezes(realdata, tmp
         torch.testing.assert_close(net.encoder.state_dict()[k], v, rtol=0, atol=0, msg=k)
     tuned, _ = load_segmentation(a)
     assert not torch.equal(tuned.encoder.conv1[0][0].weight, pretrained.encoder.conv1[0][0].weight)
+    assert not torch.equal(tuned.encoder.conv1[0][1].running_mean, pretrained.encoder.conv1[0][1].running_mean)
+    # keep_bn_stats: the encoder's weights train, its BatchNorm statistics stay the checkpoint's
+    kept, _ = load_segmentation(train_segmentation(src, tmp_path / "kept", init=str(BUNDLED), steps=2, frames=1,
+                                                   keep_bn_stats=True, progress=False))
+    assert not torch.equal(kept.encoder.conv1[0][0].weight, pretrained.encoder.conv1[0][0].weight)
+    for k, v in pretrained.encoder.state_dict().items():
+        if "running_" in k or "num_batches" in k:
+            torch.testing.assert_close(kept.encoder.state_dict()[k], v, rtol=0, atol=0, msg=k)
     scratch, _ = load_segmentation(train_segmentation(src, tmp_path / "s", init="scratch", steps=1, frames=1,
                                                       progress=False))
     assert not torch.allclose(scratch.encoder.conv_input[0].weight, pretrained.encoder.conv_input[0].weight)

@@ -109,13 +109,15 @@ def build(init: str, preset_name: str | None) -> tuple[SegmentationNet, str]:
 def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scratch", preset_name: str | None = None,
                        epochs: int = 10, seed: int = 0, frames: int | None = None, freeze: bool = False,
                        steps: int | None = None, batch_size: int = 1, lr: float = 3e-3, resume: bool = False,
-                       progress: bool = True, backbone_lr_scale: float = 1.0) -> Path:
+                       progress: bool = True, backbone_lr_scale: float = 1.0, keep_bn_stats: bool = False) -> Path:
     """Fine-tune and write ``out_dir/final.pth`` (and ``last.pth`` after each epoch); returns the final path.
 
     ``steps`` fixes the number of optimizer steps (the same budget whatever the number of frames); by default it
     is ``epochs`` passes over the frames. ``freeze`` trains the decoder and classifier on a fixed backbone (its
     BatchNorm statistics too): the probe of what the published features alone hold. ``backbone_lr_scale``
-    multiplies the encoder's learning rate (below 1: fine-tune a pretrained backbone gently).
+    multiplies the encoder's learning rate (below 1: fine-tune a pretrained backbone gently). ``keep_bn_stats``
+    fine-tunes the encoder's weights but keeps its BatchNorm statistics (eval mode), as detectors often fine-tune
+    with frozen BatchNorm: at batch 1 the running statistics otherwise drift to single-scan estimates.
     """
     out = Path(out_dir)
     torch.manual_seed(seed)
@@ -138,12 +140,14 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[m for _, m in groups], total_steps=total, pct_start=0.1)
     run = {"task": TASK, "sources": [str(s) for s in sources], "frames": [f.origin for f in data], "init": init_name,
            "seed": seed, "freeze": freeze, "total_steps": total, "batch_size": batch_size, "lr": lr,
-           "backbone_lr_scale": backbone_lr_scale}
+           "backbone_lr_scale": backbone_lr_scale, "keep_bn_stats": keep_bn_stats}
     start = 0
     last = out / "last.pth"
     if resume:
         ckpt = load_segmentation_checkpoint(last)
-        mismatch = {k: (ckpt["run"].get(k), v) for k, v in run.items() if ckpt["run"].get(k) != v}
+        # a key added after a checkpoint was written reads as its default
+        written = {"keep_bn_stats": False, **ckpt["run"]}
+        mismatch = {k: (written.get(k), v) for k, v in run.items() if written.get(k) != v}
         if mismatch:
             raise ValueError(f"--resume: {last} was written by another run: {mismatch}")
         net.load_state_dict(ckpt["model"])
@@ -172,7 +176,7 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
         batch = [LabelledFrame(augment(f.points, rng), f.labels, f.origin) for f in batch]
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
         net.train()
-        if freeze:
+        if freeze or keep_bn_stats:
             net.encoder.eval()
         vox, labels, _ = voxelized(net, batch, training=True, generator=gen)
         loss = segmentation_loss(net(vox.features, vox.coords, vox.batch_size), labels, weights)
