@@ -240,7 +240,7 @@ MUTATIONS = [
       "float(iou[present].mean()) if present.any()", "float(iou.mean()) if present.any()",
       ("tests/test_segment.py::test_scores_by_hand",)),
     M("frozen backbone keeps updating its BatchNorm statistics", "occmae_core/train/segment.py",
-      "        if freeze:\n            net.encoder.eval()\n", "",
+      "        if freeze or keep_bn_stats:\n            net.encoder.eval()\n", "",
       ("tests/test_segment.py::test_training_is_seeded_starts_from_the_checkpoint_and_freezes",)),
     M("segmentation resume restarts the step count", "occmae_core/train/segment.py",
       "start = int(ckpt[\"step\"])", "start = 0",
