@@ -57,19 +57,45 @@ def voxel_hits(points: np.ndarray | torch.Tensor, voxel: VoxelConfig) -> torch.T
     return grid
 
 
-def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = 8_000_000
-                   ) -> torch.Tensor:
+def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = 8_000_000,
+                   min_range: float = 0.0) -> torch.Tensor:
     """Bool grid [nz, ny, nx] of the voxels crossed by the rays from ``origin`` (3,) to each of (N, 3) ``points``,
     the returns' own voxels included (callers remove what is occupied).
 
     One ray per lattice cell holding returns (:func:`end_points`), clipped to the grid's box first, so rays that
     start or end outside still mark what they cross; ``chunk_samples`` bounds the crossings held at once.
+    ``min_range`` (m): only the part of each ray farther than this from ``origin`` horizontally (the rest costs
+    nothing: the node carves beyond 50 m only).
     """
     shape = _grid_shape(voxel)
-    nz, ny, nx = shape
-    grid = torch.zeros(nz * ny * nx, dtype=torch.bool)
+    grid = torch.zeros(shape[0] * shape[1] * shape[2], dtype=torch.bool)
+
+    def mark(flat: torch.Tensor) -> None:
+        grid[flat] = True
+
+    _traverse(origin, points, voxel, chunk_samples, min_range, mark)
+    return grid.view(shape)
+
+
+def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, min_range: float = 0.0
+                  ) -> torch.Tensor:
+    """The voxels :func:`ray_free_space` marks, as flat indices into [nz, ny, nx] (z-major; repeats possible),
+    without a grid of the volume: what the node uses when few rays count (``min_range``)."""
+    parts: list[torch.Tensor] = []
+    _traverse(origin, points, voxel, 8_000_000, min_range, parts.append)
+    return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
+
+
+def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int, min_range: float,
+              mark_flat) -> None:
+    """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time."""
+    nz, ny, nx = _grid_shape(voxel)
+    if min_range > 0 and len(points):
+        # the horizontal distance from the origin grows along every ray: a ray ending nearer never gets there
+        o_xy = np.asarray(origin, dtype=np.float64)[:2]
+        points = points[np.hypot(points[:, 0] - o_xy[0], points[:, 1] - o_xy[1]) > min_range]
     if len(points) == 0:
-        return grid.view(shape)
+        return
     lo = torch.tensor(voxel.point_cloud_range[:3], dtype=torch.float64)
     vs = torch.tensor(voxel.voxel_size, dtype=torch.float64)
     size = torch.tensor([nx, ny, nz], dtype=torch.float64)
@@ -86,6 +112,10 @@ def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, c
     inv = torch.where(u.abs() > 1e-12, 1.0 / u, torch.full_like(u, 1e12))
     t0, t1 = (0.0 - o) * inv, (size - o) * inv
     t_in = torch.minimum(t0, t1).amax(dim=1).clamp(min=0.0)
+    if min_range > 0:
+        # t is in voxel units along u; horizontally the ray covers |u_xy| (in metres) per unit of t
+        metres = torch.hypot(u[:, 0] * vs[0], u[:, 1] * vs[1])
+        t_in = torch.maximum(t_in, min_range / metres.clamp(min=1e-12))
     t_out = torch.minimum(torch.maximum(t0, t1).amin(dim=1), length)
     ok = t_out > t_in
     u, t_in, t_out = u[ok], t_in[ok], t_out[ok]
@@ -95,7 +125,7 @@ def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, c
 
     def mark(idx: torch.Tensor) -> None:
         idx = torch.minimum(torch.maximum(idx, torch.zeros_like(bound)), bound - 1)  # rounding at the box faces
-        grid[(idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0]] = True
+        mark_flat((idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0])
 
     mark(torch.floor(p_in).long())  # the voxel each ray starts in
     # every other voxel is entered through one integer plane x = k, y = k or z = k: enumerate the crossings
@@ -119,7 +149,6 @@ def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, c
             idx = torch.floor(o + u[ray] * t[:, None]).long()
             idx[:, a] = torch.where(forward, plane, plane - 1).long()  # the cell beyond the plane, exactly
             mark(idx)
-    return grid.view(shape)
 
 
 def end_points(points: torch.Tensor, lo: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:

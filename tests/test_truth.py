@@ -33,6 +33,35 @@ def test_a_ray_marks_the_voxels_it_crosses_in_metres():
     assert got == {(0, 0), (1, 0), (1, 1), (2, 1), (2, 2), (3, 2)}
 
 
+def test_min_range_keeps_only_the_part_of_a_ray_beyond_it_horizontally_in_metres():
+    # from (0.5, 0.5, 0.5) to (-8.5, 7.5, 0.5): 9 m in -x, 7 m in +y; horizontally 11.40 m long
+    o, e = np.array([0.5, 0.5, 0.5]), np.array([[-8.5, 7.5, 0.5]], np.float32)
+    whole = {tuple(i) for i in torch.nonzero(ray_free_space(o, e, GRID)).tolist()}
+    far = {tuple(i) for i in torch.nonzero(ray_free_space(o, e, GRID, min_range=6.0)).tolist()}
+    assert far < whole
+    for z, y, x in whole:  # each voxel's nearest and farthest horizontal distance from the origin
+        cx, cy = x - 10 + 0.5 - o[0], y - 5 + 0.5 - o[1]
+        near = np.hypot(max(abs(cx) - 0.5, 0), max(abs(cy) - 0.5, 0))
+        farthest = np.hypot(abs(cx) + 0.5, abs(cy) + 0.5)
+        if near > 6.0:
+            assert (z, y, x) in far  # wholly beyond 6 m: kept
+        if farthest < 6.0:
+            assert (z, y, x) not in far  # wholly nearer: left out
+    # the origin's own horizontal offset counts, not the grid's: from (3.5, 0.5) the same 6 m starts elsewhere
+    shifted = ray_free_space(np.array([3.5, 0.5, 0.5]), np.array([[-5.5, 7.5, 0.5]], np.float32), GRID,
+                             min_range=6.0)
+    assert {(z, y, x - 3) for z, y, x in torch.nonzero(shifted).tolist()} == far
+    # a steep ray (3.4 m up over 6.4 m): exactly the voxels of its part beyond 3 m horizontally (3.40 m along
+    # it, at z 0.095 m; 3 m along it would start below z = 0, in another voxel)
+    o, e = np.array([0.5, 0.5, -1.5]), np.array([-4.5, 4.5, 1.9])
+    start = o + (e - o) * 3.0 / np.hypot(*(e - o)[:2])
+    far = {tuple(i) for i in torch.nonzero(ray_free_space(o, e[None].astype(np.float32), GRID,
+                                                          min_range=3.0)).tolist()}
+    assert far == exact_walk(start, e, GRID)
+    # a ray that ends nearer than min_range marks nothing
+    assert not ray_free_space(o, np.array([[4.0, 3.0, 0.5]], np.float32), GRID, min_range=6.0).any()
+
+
 def test_rays_from_outside_the_grid_are_clipped_not_dropped():
     # from x = -30 m (outside) to x = -8.5 m: only the grid's voxels -10..-8 are marked
     free = ray_free_space(np.array([-30.0, 0.5, 0.5]), np.array([[-8.5, 0.5, 0.5]], np.float32), GRID)
