@@ -4,6 +4,8 @@ occupancy_node:
     # checkpoint: ""            # default: the bundled realtime checkpoint trained on simulator bags
     device: auto                # auto, cpu or cuda
     # threshold: 0.3            # probability published as occupied; default: the checkpoint's online threshold
+    # carve_beyond: 50.0        # metres: beyond it, voxels the cloud's own rays crossed are never published
+    #                           # (.inf: none); default: the checkpoint's (the bundled one: 50)
     keep_input: true            # publish the input's own voxels as occupied (probability 1)
     intensity_field: intensity  # e.g. reflectivity for Ouster
     intensity_scale: 0.0        # 0 = auto (1 for 0..1 drivers, 1/255 for 8-bit drivers)

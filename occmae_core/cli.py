@@ -64,9 +64,11 @@ def _eval_online(args: argparse.Namespace) -> int:
     from occmae_core.evaluate_online import METHODS, evaluate_online
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
-                          args.png, args.poses, skip_bad=args.skip_bad)
-    print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, ground truth from +-{args.window} sweeps "
-          f"(other sweeps need {args.min_sweeps} to agree); known voxels only")
+                          args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond)
+    carve = "nothing carved" if res["carve_beyond"] == float("inf") else f"own free space carved beyond " \
+        f"{res['carve_beyond']:g} m"
+    print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}, ground truth from "
+          f"+-{args.window} sweeps (other sweeps need {args.min_sweeps} to agree); known voxels only")
     for name in METHODS:
         for band, m in [("overall", res[name]["overall"])] + list(res[name]["bands"].items()):
             print(f"{name:9s} {band:8s} IoU {m['iou']:.3f}  P {m['precision']:.3f}  R {m['recall']:.3f}  "
@@ -82,7 +84,8 @@ def _eval_online(args: argparse.Namespace) -> int:
         out["per_source"] = res["per_source"]
         if "true_scene" in res:
             out["true_scene"] = res["true_scene"]
-        out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"], damaged=res["damaged"])
+        out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"], damaged=res["damaged"],
+                   carve_beyond=None if res["carve_beyond"] == float("inf") else res["carve_beyond"])  # JSON: no inf
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
                                                 res["preset"]))
     return 0
@@ -132,7 +135,8 @@ def _train_online(args: argparse.Namespace) -> int:
     from occmae_core.train.online import train_online
 
     path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window, args.min_sweeps,
-                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad, target=args.target)
+                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad, target=args.target,
+                        carve_beyond=args.carve_beyond)
     print(f"checkpoint: {path}")
     return 0
 
@@ -270,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "none; dropout teaches that the neighbours of returns are occupied, which unmasked input never "
                    "shows)")
     q.add_argument("--seed", type=int, default=0, help="seed of order and dropout")
+    q.add_argument("--carve-beyond", type=float, help="the node's default range (m) beyond which the voxels a "
+                   "cloud's own rays crossed are not published; inf: never (default: chosen per range band on "
+                   "these drives, stored as train.online_carve_beyond)")
     q.add_argument("--poses", choices=("given", "estimate"), default="given", help="the drives' own poses, or "
                    "KISS-ICP estimates")
     q.add_argument("--target", choices=("sweeps", "scene"), default="sweeps", help="sweeps: the multi-sweep "
@@ -302,6 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "unmasked input, the input's voxels kept, the node's threshold) against multi-sweep ground truth "
                    "of drives with poses, beside the input voxels and their dilation: precision, recall, F1, IoU, "
                    "published/true count and calibration (ECE) over known voxels")
+    q.add_argument("--carve-beyond", type=float, help="with --online: horizontal range (m) beyond which the voxels "
+                   "the sweep's own rays crossed are not published, as the node's carve_beyond; inf: none (default: "
+                   "the checkpoint's train.online_carve_beyond)")
     q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
                    "t - window .. t + window")
     q.add_argument("--min-sweeps", type=int, default=2, help="with --online: sweeps other than frame t that must "

@@ -6,6 +6,7 @@ metres, angles radians, times seconds unless a name says otherwise.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -118,6 +119,8 @@ class TrainConfig:
     """Reference optimiser settings (Adam one-cycle) and loop defaults; threshold: occupancy probability above
     which a voxel counts as occupied (pretraining replaces it with the masked-F1-optimal one); online_threshold:
     the node's threshold, IoU-optimal on the online task of the training drives (set by the online stage);
+    online_carve_beyond: horizontal range (m) beyond which the node drops completed voxels that its own sweep's
+    rays crossed (free space it saw), chosen per range band on the training drives by the online stage; None: never;
     on_nan: a non-finite loss "stop"s the run (the last good weights saved, the step and frames named) or
     "skip"s that step (no update; counted and reported); shortcut_lr_scale:
     the decoder shortcut's learning rate relative to ``lr`` (27 weights per band that Adam moves by about the
@@ -131,6 +134,7 @@ class TrainConfig:
     threshold: float = 0.5
     shortcut_lr_scale: float = 100.0
     online_threshold: float | None = None
+    online_carve_beyond: float | None = None
     on_nan: str = "stop"
 
     @property
@@ -138,6 +142,11 @@ class TrainConfig:
         """What the node publishes as occupied by default: ``online_threshold`` (calibrated on the online task
         against multi-sweep ground truth) where the checkpoint has one, else the masked-voxel ``threshold``."""
         return self.threshold if self.online_threshold is None else self.online_threshold
+
+    @property
+    def node_carve_beyond(self) -> float:
+        """What the node carves by default: ``online_carve_beyond`` in metres, infinity (nothing) where unset."""
+        return math.inf if self.online_carve_beyond is None else float(self.online_carve_beyond)
 
 
 @dataclass

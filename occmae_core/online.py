@@ -1,12 +1,14 @@
 """Online inference on one cloud at a time: what the ROS node computes, without ROS.
 
 points -> range filter -> predict (nothing masked) -> occupied voxels: the input's own voxels (observed: probability
-1) and every voxel the decoder puts at or above a threshold; a bird's-eye occupancy grid over a height band, the
-stride-8 encoder voxels and, on request, the dense BEV feature map.
+1) and every voxel the decoder puts at or above a threshold, except, beyond ``carve_beyond``, those the sweep's own
+rays crossed (space it saw free); a bird's-eye occupancy grid over a height band, the stride-8 encoder voxels and,
+on request, the dense BEV feature map.
 """
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -16,6 +18,7 @@ import torch
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
 from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE
+from occmae_core.truth import ray_crossings
 from occmae_core.voxelize import occupied_coords, voxel_centers
 
 #: What ``OnlinePredictor(encoder=...)`` accepts: spconv's own path, or the PyTorch gather-GEMM path in float32 or
@@ -58,12 +61,18 @@ class OnlinePredictor:
             largest feature in bfloat16: ``tests/test_fast_encoder.py``).
         fast_encoder, fast_decoder: the inference twins of another predictor of the same model and weights, to
             reuse (building them folds the weights; the decoder keeps its empty-grid output).
+        carve_beyond: horizontal range (m) beyond which a voxel that a ray of this sweep crossed on its way from
+            the sensor (the origin of the points' frame) to its return is never published, whatever the decoder
+            says: the sweep saw through it. Infinity: nothing carved. The decoder cannot see rays, only returns;
+            measured on real drives, its far completions land on such voxels often enough to fall below the
+            input beyond 50 m, while nearer, grazing rays cross ground the other sweeps hold occupied, so the
+            online stage picks the range per band on its training drives (``train.online_carve_beyond``).
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
                  max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True,
                  encoder: str = "auto", fast_encoder: FastEncoder | None = None,
-                 fast_decoder: FoldedDenseDecoder | None = None):
+                 fast_decoder: FoldedDenseDecoder | None = None, carve_beyond: float = math.inf):
         self.model = model.eval()
         self.encoder_kind = self.resolve_encoder(encoder, model.device)
         dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}.get(self.encoder_kind)
@@ -76,6 +85,7 @@ class OnlinePredictor:
         self.fast_decoder = None if model.sparse else (fast_decoder or FoldedDenseDecoder(model.decoder))
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
+        self.carve_beyond = carve_beyond
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
         v = model.config.voxel
         nz, ny, nx = v.sparse_shape
@@ -85,6 +95,7 @@ class OnlinePredictor:
         yc = v.point_cloud_range[1] + (np.arange(ny) + 0.5) * v.voxel_size[1]
         r = np.hypot(xc[None, :], yc[:, None])
         self._outside = (r < min_range) | (r > max_range)
+        self._column_range = torch.from_numpy(r)  # [ny, nx] horizontal range of each column's centre, m
 
     @staticmethod
     def resolve_encoder(name: str, device: torch.device) -> str:
@@ -109,9 +120,9 @@ class OnlinePredictor:
                                       encoder=self.fast_encoder, sparse_output=True, decoder=self.fast_decoder)
         t2 = time.perf_counter()
         if want_occupancy and pred.sparse is not None:
-            xyz, p, grid = self._sparse_occupancy(pred.sparse, pts)
+            xyz, p, grid = self._sparse_occupancy(pred.sparse, pts, self._input_voxels(pred, pts))
         elif want_occupancy:
-            xyz, p, grid = self._occupancy(self._final_logits(pred.logits[0], pts))
+            xyz, p, grid = self._occupancy(self._final_logits(pred.logits[0], pts, self._input_voxels(pred, pts)))
         else:
             xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
         t3 = time.perf_counter()
@@ -168,7 +179,7 @@ class OnlinePredictor:
         with self._precision():
             pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder,
                                       decoder=self.fast_decoder)
-        return self._final_logits(pred.logits[0].float(), pts)
+        return self._final_logits(pred.logits[0].float(), pts, self._input_voxels(pred, pts))
 
     def _precision(self):
         """bfloat16 autocast for the sparse decoder when the encoder runs in bfloat16 (its gathers and matrix
@@ -177,14 +188,62 @@ class OnlinePredictor:
             return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _final_logits(self, logits: torch.Tensor, pts: np.ndarray) -> torch.Tensor:
-        """The range's layers of [41, ny, nx] ``logits`` (modified in place), the input's own voxels set to
-        certain when ``keep_input``. The top layer (OpenPCDet's sparse shape is one voxel higher than the
-        point-cloud range) is left out: no point can fall there, and what the decoder says of it is an artefact."""
+    def _input_voxels(self, pred, pts: np.ndarray) -> torch.Tensor:
+        """(K, 3) long (z, y, x) of the voxels holding ``pts``: the encoder's own input voxels when the
+        voxelizer's cap left none out (the same float32 indices; computing them again costs 5 ms on a 64-beam
+        sweep), else every one of them again."""
+        v = None if pred is None else pred.voxels
+        if v is not None and len(v.coords) < self.model.config.voxel.max_voxels_test:
+            return v.coords[:, 1:].long()
+        return occupied_coords(torch.from_numpy(np.ascontiguousarray(pts[:, :3])), self.model.config.voxel).long()
+
+    def carved_indices(self, pts: np.ndarray, seen: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The voxels not to publish, as flat indices into [nz, ny, nx] (the range's layers; unique): beyond
+        ``carve_beyond`` horizontally (the voxel's centre), crossed by a ray of ``pts`` (N, >= 3, sensor frame,
+        m), holding no return (``seen``: (K, 3) (z, y, x) of the voxels holding ``pts``, if known). None when
+        nothing is carved. Only the rays that reach beyond the range are traversed, and no grid of the volume is
+        built."""
+        if not math.isfinite(self.carve_beyond) or len(pts) == 0:
+            return None
+        voxel = self.model.config.voxel
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        flat = ray_crossings(np.zeros(3), pts[r > self.carve_beyond, :3], voxel, min_range=self.carve_beyond)
+        flat = flat[self._column_range.view(-1)[flat % (ny * nx)] >= self.carve_beyond]
+        if len(flat) == 0:
+            return flat
+        if seen is None:
+            # returns in those voxels: a point lies at most half a voxel diagonal nearer than its voxel's centre
+            near = pts[r >= self.carve_beyond - 0.5 * float(np.hypot(*voxel.voxel_size[:2])), :3]
+            seen = occupied_coords(torch.from_numpy(np.ascontiguousarray(near)), voxel).long()
+        flat = torch.unique(flat)
+        return flat[~torch.isin(flat, (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2])]
+
+    def carved(self, pts: np.ndarray) -> torch.Tensor | None:
+        """:meth:`carved_indices` as a bool grid [nz, ny, nx]."""
+        flat = self.carved_indices(pts)
+        if flat is None:
+            return None
+        nz = self.model.config.voxel.grid_size[2]
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        grid = torch.zeros(nz * ny * nx, dtype=torch.bool)
+        grid[flat] = True
+        return grid.view(nz, ny, nx)
+
+    def _final_logits(self, logits: torch.Tensor, pts: np.ndarray, seen: torch.Tensor | None = None
+                      ) -> torch.Tensor:
+        """The range's layers of [41, ny, nx] ``logits`` (modified in place): the voxels :meth:`carved` names
+        certain empty, then the input's own voxels (``seen``, (K, 3) (z, y, x); default: those of ``pts``) certain
+        occupied when ``keep_input``. The top layer
+        (OpenPCDet's sparse shape is one voxel higher than the point-cloud range) is left out: no point can fall
+        there, and what the decoder says of it is an artefact."""
         logits = logits[:self.model.config.voxel.grid_size[2]]
-        if self.keep_input and len(pts):
-            c = occupied_coords(torch.from_numpy(pts[:, :3]), self.model.config.voxel).long()
-            logits[c[:, 0], c[:, 1], c[:, 2]] = OBSERVED_LOGIT
+        seen = self._input_voxels(None, pts) if seen is None else seen
+        carved = self.carved_indices(pts, seen)
+        if carved is not None:
+            logits.view(-1)[carved] = -OBSERVED_LOGIT
+        if self.keep_input and len(seen):
+            logits[seen[:, 0], seen[:, 1], seen[:, 2]] = OBSERVED_LOGIT
         return logits
 
     def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -203,20 +262,25 @@ class OnlinePredictor:
         grid[self._outside] = -1
         return xyz, p, grid
 
-    def _sparse_occupancy(self, proposals: SparseLogits, pts: np.ndarray
+    def _sparse_occupancy(self, proposals: SparseLogits, pts: np.ndarray, seen: torch.Tensor | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume: the input's
-        voxels join them at ``OBSERVED_LOGIT`` (when ``keep_input``), every other voxel is empty."""
+        voxels (``seen``, as in :meth:`_final_logits`) join them at ``OBSERVED_LOGIT`` (when ``keep_input``),
+        every other voxel is empty."""
         nz, ny, nx = self.model.config.voxel.sparse_shape
+        seen = self._input_voxels(None, pts) if seen is None else seen
         coords, logits = proposals.coords[:, 1:].long(), proposals.logits.float()
-        if self.keep_input and len(pts):
-            seen = occupied_coords(torch.from_numpy(pts[:, :3]), self.model.config.voxel).long()
+        if self.keep_input and len(seen):
             keys = torch.cat([(coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2],
                               (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2]])
             values = torch.cat([logits, torch.full((len(seen),), OBSERVED_LOGIT)])
             keys, inverse = torch.unique(keys, return_inverse=True)
             logits = torch.full((len(keys),), -float("inf")).scatter_reduce_(0, inverse, values, "amax")
             coords = torch.stack([keys // (ny * nx), keys // nx % ny, keys % nx], dim=1)
+        carved = self.carved_indices(pts, seen)
+        if carved is not None and len(carved):
+            hit = torch.isin((coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2], carved)  # z-major, as carved
+            logits = logits.masked_fill(hit, -float("inf"))
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         sel = logits >= t
         occ = coords[sel]

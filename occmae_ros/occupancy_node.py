@@ -53,7 +53,7 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "bev_z_min",
                    "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
                    "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "encoder",
-                   "threshold")
+                   "threshold", "carve_beyond")
 
 
 def default_checkpoint() -> str:
@@ -103,6 +103,9 @@ class OccupancyNode(Node):
         # default: the threshold the checkpoint was calibrated with at the end of its pretraining
         p("threshold", float(model.config.train.node_threshold),
           _describe("occupancy probability published as occupied (default: the checkpoint's)", 0.0, 1.0))
+        p("carve_beyond", float(model.config.train.node_carve_beyond),
+          _describe("horizontal range (m) beyond which voxels the cloud's own rays crossed are never published; "
+                    "inf: none (default: the checkpoint's)"))
         self.channels = model.config.features.channels
         self.intensity_auto = True
         self.predictor = OnlinePredictor(model, encoder=str(self.get_parameter("encoder").value))
@@ -157,7 +160,8 @@ class OccupancyNode(Node):
         old = self.predictor
         self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
                                          float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")),
-                                         old.encoder_kind, old.fast_encoder, old.fast_decoder)
+                                         old.encoder_kind, old.fast_encoder, old.fast_decoder,
+                                         float(get("carve_beyond")))
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale

@@ -316,6 +316,69 @@ def test_warm_up_changes_no_output_and_leaves_the_first_small_cloud_nothing_to_b
     np.testing.assert_allclose(a.bev_features, b.bev_features, rtol=0, atol=1e-6)
 
 
+def test_the_predictor_carves_what_its_own_rays_crossed_beyond_the_range_only_in_metres():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OBSERVED_LOGIT, OnlinePredictor
+    from occmae_core.truth import ray_free_space
+
+    model = OccupancyMAE(preset("realtime")).eval()
+    _trained_like(model.decoder)
+    v = model.config.voxel
+    # a far wall at x = -49 m, y 24..30 m (horizontally 54.6-57.5 m away, inside the grid's +-51.2 m square)
+    # and a near one at x = +12 m
+    yy, zz = np.meshgrid(np.arange(24.0, 30.0, 0.1), np.arange(-1.5, 0.5, 0.1))
+    far = np.c_[np.full(yy.size, -49.0), yy.ravel(), zz.ravel()]
+    yy, zz = np.meshgrid(np.arange(2.0, 6.0, 0.1), np.arange(-1.5, 0.5, 0.1))
+    near = np.c_[np.full(yy.size, 12.0), yy.ravel(), zz.ravel()]
+    pts = np.c_[np.r_[far, near], np.zeros(len(far) + len(near))].astype(np.float32)
+    plain = OnlinePredictor(model, threshold=0.5, encoder="float32")
+    carving = OnlinePredictor(model, threshold=0.5, encoder="float32", carve_beyond=50.0,
+                              fast_encoder=plain.fast_encoder, fast_decoder=plain.fast_decoder)
+    with torch.no_grad():
+        before, after = plain.occupancy_logits(pts), carving.occupancy_logits(pts)
+    changed = before != after
+    carved = carving.carved(pts)
+    assert torch.equal(changed, carved & (before != -OBSERVED_LOGIT)) and int(carved.sum()) > 100
+    assert bool((after[carved] == -OBSERVED_LOGIT).all())
+    assert not (carved & ~ray_free_space(np.zeros(3), pts[:, :3], v)).any()  # only what the rays crossed
+    z, y, x = torch.nonzero(carved).T
+    centre_x = v.point_cloud_range[0] + (x + 0.5) * v.voxel_size[0]
+    centre_y = v.point_cloud_range[1] + (y + 0.5) * v.voxel_size[1]
+    assert float(torch.hypot(centre_x, centre_y).min()) >= 50.0 and float(centre_x.max()) < 0  # the far wall's side
+
+    def at(x: float, y: float, z: float) -> tuple[int, int, int]:
+        c = occupied_coords(torch.tensor([[x, y, z]]), v)[0].long()
+        return int(c[0]), int(c[1]), int(c[2])
+
+    # on the ray to (-49, 27, -0.5): 95 % of the way (53.1 m out) carved; 80 % (44.8 m) and the mirror images not
+    assert carved[at(-49 * 0.95, 27 * 0.95, -0.5 * 0.95)]
+    assert not carved[at(-49 * 0.80, 27 * 0.80, -0.5 * 0.80)]
+    assert not carved[at(49 * 0.95, 27 * 0.95, -0.5 * 0.95)] and not carved[at(-49 * 0.95, -27 * 0.95, -0.5 * 0.95)]
+    assert float(after[at(-49.0, 27.0, -0.5)]) == OBSERVED_LOGIT  # the return itself stays observed
+    assert OnlinePredictor(model, carve_beyond=math.inf).carved(pts) is None
+
+
+def test_the_predictor_keeps_every_input_voxel_from_the_encoders_voxels_or_when_the_cap_cut_them_its_own():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OBSERVED_LOGIT, OnlinePredictor
+
+    rng = np.random.default_rng(5)
+    pts = np.c_[rng.uniform([-40, -20, -2.5], [30, 45, 1.5], (6000, 3)), rng.random(6000)].astype(np.float32)
+    pts[:200, :2] = np.round(pts[:200, :2] / 0.4) * 0.4  # on voxel faces, where float rounding decides
+    want = {tuple(c) for c in occupied_coords(torch.from_numpy(pts[:, :3]), preset("realtime").voxel).tolist()}
+    assert len(want) > 3000
+    for cap in (40000, 1000):  # the realtime preset's test cap; one that cuts most of the voxels
+        model = OccupancyMAE(preset("realtime").merged({"voxel": {"max_voxels_test": cap}})).eval()
+        predictor = OnlinePredictor(model, threshold=0.99, encoder="float32")
+        with torch.no_grad():
+            pred = model.predict([torch.from_numpy(pts)], encoder=predictor.fast_encoder,
+                                 decoder=predictor.fast_decoder)
+        assert (len(pred.voxels.coords) < len(want)) == (cap < len(want))
+        assert {tuple(c) for c in predictor._input_voxels(pred, pts).tolist()} == want
+        logits = predictor.occupancy_logits(pts)
+        assert {tuple(c) for c in torch.nonzero(logits == OBSERVED_LOGIT).tolist()} == want
+
+
 def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_order_of_ties():
     from occmae_core.evaluate import average_precision
 

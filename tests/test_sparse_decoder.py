@@ -109,6 +109,19 @@ def test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publish
     dense_res = kept._occupancy(kept.occupancy_logits(scene.numpy()))
     np.testing.assert_array_equal(order(dense_res[0]), order(sparse_res.occupied_xyz))
     np.testing.assert_array_equal(dense_res[2], sparse_res.grid)
+    # carving the sweep's own free space (here beyond 5 m, at a low threshold that publishes voxels in front of
+    # the wall): both paths drop the same voxels, and only voxels the rays crossed
+    low = OnlinePredictor(model, threshold=0.05, keep_input=True, encoder="float32")
+    carving = OnlinePredictor(model, threshold=0.05, keep_input=True, encoder="float32", carve_beyond=5.0)
+    uncarved, carved = low.process(scene.numpy()), carving.process(scene.numpy())
+    dense_carved = carving._occupancy(carving.occupancy_logits(scene.numpy()))
+    np.testing.assert_array_equal(order(dense_carved[0]), order(carved.occupied_xyz))
+    np.testing.assert_array_equal(dense_carved[2], carved.grid)
+    kept_set = set(map(tuple, carved.occupied_xyz.tolist()))
+    dropped = [p for p in map(tuple, uncarved.occupied_xyz.tolist()) if p not in kept_set]
+    assert len(dropped) >= 1 and len(kept_set) < len(uncarved.occupied_xyz)  # (one, in front of the post)
+    free = carving.carved(scene.numpy())
+    assert all(free[occupied_coords(torch.tensor([p]), model.config.voxel)[0].long().unbind()] for p in dropped)
 
 
 def test_unproposed_voxels_are_empty_in_the_grid_and_the_checkpoint_round_trips(tmp_path):

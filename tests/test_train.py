@@ -534,6 +534,18 @@ def test_a_run_records_the_options_it_ran_with_and_trains_the_last_partial_batch
     assert (ckpt["config"]["train"]["epochs"], ckpt["config"]["train"]["batch_size"]) == (1, 4)
 
 
+def test_carving_starts_at_the_nearest_band_from_which_it_raises_every_band_beyond():
+    from occmae_core.train.online import choose_carve_beyond
+
+    kept = [0.70, 0.50, 0.46]  # IoU per band 0-30, 30-50, > 50 m without carving
+    assert choose_carve_beyond(kept, [0.65, 0.49, 0.48]) == 50.0  # raises only the far band
+    assert choose_carve_beyond(kept, [0.65, 0.50, 0.48]) == 50.0  # no gain at 30-50 m is no reason to start there
+    assert choose_carve_beyond(kept, [0.60, 0.52, 0.48]) == 30.0
+    assert choose_carve_beyond(kept, [0.71, 0.52, 0.48]) == 0.0
+    assert choose_carve_beyond(kept, [0.71, 0.52, 0.45]) is None  # harms the far band: never, though it helps nearer
+    assert choose_carve_beyond(kept, [0.71, 0.49, 0.48]) == 50.0  # a band it harms stops it from starting nearer
+
+
 def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
     """pretrain -> train-online -> eval --online on a simulated drive with /tf: the JSON has the issue's layout,
     the node's default threshold becomes the online one, and the pictures are written."""
@@ -548,6 +560,9 @@ def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
     assert 0.0 < thr < 1.0 and ckpt["online"]["window"] == 1 and ckpt["online"]["frames"] == 5
     model, _ = load_model(tmp_path / "on" / "online.pth")
     assert model.config.train.node_threshold == thr != model.config.train.threshold
+    carve = ckpt["config"]["train"]["online_carve_beyond"]  # chosen on the training drive: a band edge or never
+    assert carve in (None, 0.0, 30.0, 50.0)
+    assert model.config.train.node_carve_beyond == (math.inf if carve is None else carve)
     out = tmp_path / "e.json"
     res = subprocess.run(OCCMAE + ["eval", "--online", str(tmp_path / "on" / "online.pth"), str(sim_bag), "--window",
                                    "1", "--json", str(out), "--png", str(tmp_path / "png")],
@@ -555,6 +570,7 @@ def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     data = json.loads(out.read_text())
     assert data["threshold"] == thr and data["frames"] == 5 and data["sources"] == [str(sim_bag)]
+    assert data["carve_beyond"] == carve  # the node's default, as JSON writes it (no infinity)
     assert data["checkpoint"] == str(tmp_path / "on" / "online.pth") and 0.0 <= data["ece"] <= 1.0
     for method in ("model", "input", "dilation"):
         block = data[method]

@@ -16,11 +16,15 @@ times the learning rate, as in pretraining) on:
             observed whatever the decoder says; unknown voxels are left out). Plain cross-entropy, not focal:
             its minimum is the calibrated probability, which is what a planner reads.
 
-At the end the node's threshold (``train.online_threshold``) is set IoU-optimal on the training drives.
+At the end the node's threshold (``train.online_threshold``) is set IoU-optimal on the training drives, and then
+the range beyond which the node carves its own sweep's free space (``train.online_carve_beyond``): the lower edge
+of the nearest range band from which carving raises IoU in that band and in every band beyond it, on the same
+drives (:func:`choose_carve_beyond`).
 """
 from __future__ import annotations
 
 import logging
+import math
 import time
 from pathlib import Path
 
@@ -30,7 +34,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
-from occmae_core.evaluate_online import best_iou_threshold
+from occmae_core.evaluate import BANDS, band_grid
+from occmae_core.evaluate_online import Counts, best_iou_threshold
 from occmae_core.features import point_features
 from occmae_core.model.occmae import cumulative_batchnorm
 from occmae_core.simulate import simulation_of
@@ -53,11 +58,14 @@ def _drop_points(points: torch.Tensor, rng: np.random.Generator, dropout: float)
 
 def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epochs: int = 4, lr: float = 1e-3,
                  window: int = 5, min_sweeps: int = 2, dropout: float = 0.0, seed: int = 0, topic: str | None = None,
-                 poses: str = "given", progress: bool = True, skip_bad: bool = False, target: str = "sweeps") -> Path:
+                 poses: str = "given", progress: bool = True, skip_bad: bool = False, target: str = "sweeps",
+                 carve_beyond: float | None = None) -> Path:
     """Train ``checkpoint``'s decoder for the online task on ``sources`` (drives with poses); writes
     ``out_dir/online.pth`` (atomically) and returns its path. ``target``: "sweeps" (the multi-sweep truth) or
-    "scene" (simulated drives only: the scene's exact occupancy where the sweeps made space known). A damaged bag
-    stops it before any training unless ``skip_bad`` (then its readable frames are used)."""
+    "scene" (simulated drives only: the scene's exact occupancy where the sweeps made space known).
+    ``carve_beyond``: the node's default carving range in metres (infinity: never); None: chosen on ``sources``
+    (:func:`calibrate_carving`). A damaged bag stops it before any training unless ``skip_bad`` (then its readable
+    frames are used)."""
     if target not in TARGETS:
         raise ValueError(f"target {target!r}; choose one of {', '.join(TARGETS)}")
     torch.manual_seed(seed)
@@ -123,13 +131,18 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
         recalibrate_decoder(model, samples)
     model.eval()
     threshold = calibrate_online_threshold(model, samples)
-    model.config = config.merged({"train": {"online_threshold": threshold}})
-    log.info("online threshold %.3f (IoU-optimal on %d training frames)", threshold, len(samples))
+    if carve_beyond is None:
+        carve = calibrate_carving(model, samples, threshold)
+    else:
+        carve = None if math.isinf(carve_beyond) else float(carve_beyond)
+    model.config = config.merged({"train": {"online_threshold": threshold, "online_carve_beyond": carve}})
+    log.info("online threshold %.3f (IoU-optimal on %d training frames); own free space carved beyond %s",
+             threshold, len(samples), "no range" if carve is None else f"{carve:g} m")
     path = out / "online.pth"
     save_atomic(model_checkpoint(model, online={"init": str(checkpoint), "sources": [str(s) for s in sources],
                                                 "epochs": epochs, "lr": lr, "window": window,
                                                 "min_sweeps": min_sweeps, "dropout": dropout, "seed": seed,
-                                                "target": target,
+                                                "target": target, "carve_beyond": carve_beyond,
                                                 "frames": len(samples)},
                                  sources=ckpt.get("sources")), path)
     (out / "config.yaml").write_text(model.config.to_yaml())
@@ -202,3 +215,43 @@ def calibrate_online_threshold(model, samples: list) -> float:
         probs.append(torch.sigmoid(predictor.occupancy_logits(points.numpy())))
         truths.append(truth)
     return best_iou_threshold(probs, truths)
+
+
+@torch.no_grad()
+def calibrate_carving(model, samples: list, threshold: float) -> float | None:
+    """``train.online_carve_beyond`` from ``samples`` at ``threshold``: see :func:`choose_carve_beyond`. Each
+    band is scored with the node's output as it is and with every voxel of the band that its own sweep's rays
+    crossed carved (:meth:`~occmae_core.online.OnlinePredictor.carved`)."""
+    from occmae_core.online import OnlinePredictor
+
+    voxel = model.config.voxel
+    nx, ny, nz = voxel.grid_size
+    bands = band_grid(voxel, (nz, ny, nx))
+    plain = OnlinePredictor(model, threshold=threshold)
+    carving = OnlinePredictor(model, threshold=threshold, carve_beyond=0.0, fast_encoder=plain.fast_encoder,
+                              fast_decoder=plain.fast_decoder)
+    kept = [Counts() for _ in BANDS]
+    carved = [Counts() for _ in BANDS]
+    for points, truth, _ in samples:
+        pts = points.numpy()
+        pred = plain.occupancy_logits(pts) >= float(torch.logit(torch.tensor(threshold)))
+        free = carving.carved(plain.in_range(pts))
+        after = pred & ~free if free is not None else pred
+        for k in range(len(BANDS)):
+            sel = truth.known & (bands == k)
+            kept[k].add(pred[sel], truth.occupied[sel])
+            carved[k].add(after[sel], truth.occupied[sel])
+    return choose_carve_beyond([c.metrics()["iou"] for c in kept], [c.metrics()["iou"] for c in carved])
+
+
+def choose_carve_beyond(iou_kept: list[float], iou_carved: list[float]) -> float | None:
+    """The lower edge (m) of the nearest of ``BANDS`` from which carving raises IoU in that band and in every
+    band beyond it (``iou_kept`` / ``iou_carved``: per band, without and with carving); None when carving does
+    not raise the farthest band's. One range rather than a choice per band: the node carves everything beyond it,
+    and a band nearer than a band that carving harms is left alone too."""
+    start = None
+    for k in reversed(range(len(BANDS))):
+        if iou_carved[k] <= iou_kept[k]:
+            break
+        start = BANDS[k][1]
+    return start
