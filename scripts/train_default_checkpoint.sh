@@ -17,8 +17,12 @@ for sensor in vlp16 hdl32 hdl64 os1-128; do
   seed=$((seed + 1))
 done
 .venv/bin/occmae pretrain "${bags[@]}" --preset realtime --epochs 4 --batch-size 2 --seed 0 --out "$work/run"
+# --carve-beyond 50: the simulator cannot choose the carving range itself. Over these 80 sweeps, 293 of the
+# completed voxels beyond 50 m that rays crossed are free, 319 occupied (rays graze its flat box walls), too few
+# to decide. On real drives 00, 01 and 03, carving raised IoU beyond 50 m and lowered it at 30-50 m (README,
+# "Carving the sweep's own free space"); 02 and 04 stay held out of that choice.
 .venv/bin/occmae train-online "$work/run/final.pth" "${bags[@]}" --epochs 3 --window 5 --dropout 0 --seed 0 \
-  --out "$work/online"
+  --carve-beyond 50 --out "$work/online"
 mkdir -p "$(dirname "$out")"
 cp "$work/online/online.pth" "$out"
 echo "wrote $out"
