@@ -1,16 +1,17 @@
 """What the node publishes against multi-sweep ground truth, per drive: the online task's targets in one run.
 
-    python benchmarks/bench_online.py [--bundled CKPT] [--window 5] [--out DIR]
+    python benchmarks/bench_online.py [--bundled CKPT] [--window 5] [--out DIR] [--masked CKPT]
 
 1. A checkpoint pretrained on real scans: ``occmae pretrain`` (realtime, 3 epochs, batch 1) on the 6 KITTI object
-   scans and KITTI odometry drives 00, 01, 03, then ``occmae train-online`` on drives 00, 01, 03 (3 epochs). It
-   stays in a temporary folder (KITTI licence).
+   scans and KITTI odometry drives 00, 01, 03 (or ``--masked``: that masked-stage checkpoint), then ``occmae
+   train-online`` on drives 00, 01, 03 (3 epochs). It stays in a temporary folder (KITTI licence).
 2. ``occmae eval --online``'s code for that checkpoint and the bundled one (simulator drives only), on each KITTI
    odometry drive separately (02 and 04 are held out of everything; 00, 01, 03 are the real checkpoint's training
    drives) and on a simulator drive that no training used (hdl64, seed 77).
 3. A table per checkpoint and drive: IoU of the node's output, the input voxels and their dilation, overall and
-   per band (bands with at least 1,000 true voxels count for the target), published / true voxels, ECE; then
-   whether each target holds: IoU above input and dilation overall and in every such band, published / true in
+   per band (bands with at least 1,000 true voxels count for the target), beyond 50 m also without carving the
+   sweep's own free space (the node's ``carve_beyond`` off), published / true voxels, ECE; then whether each
+   target holds: IoU above input and dilation overall and in every such band, published / true in
    0.7 .. 1.5, ECE at most 0.05.
 
 About 10 minutes on 2 cores.
@@ -54,6 +55,8 @@ def main() -> None:
     ap.add_argument("--bundled", default=default_checkpoint(), help="the shipped checkpoint to judge too")
     ap.add_argument("--window", type=int, default=5, help="ground truth from sweeps t - window .. t + window")
     ap.add_argument("--out", help="keep the real checkpoint here (default: a temporary folder, deleted)")
+    ap.add_argument("--masked", help="start the real checkpoint's online stage from this masked-stage checkpoint "
+                    "(e.g. an earlier run's OUT/masked/final.pth) instead of pretraining again")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     seqs = odometry_sequences()
@@ -64,8 +67,8 @@ def main() -> None:
         sim = write_simulated_bag(Path(tmp) / "sim_hdl64", "hdl64", 10, seed=77, progress=False)
         train = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + [str(seqs / s)
                                                                                     for s in TRAIN_DRIVES]
-        masked = pretrain(preset("realtime"), PretrainOptions(train, out / "masked", epochs=3, batch_size=1,
-                                                              progress=False))
+        masked = args.masked or pretrain(preset("realtime"), PretrainOptions(train, out / "masked", epochs=3,
+                                                                             batch_size=1, progress=False))
         real = train_online(str(masked), [str(seqs / s) for s in TRAIN_DRIVES], out / "online", epochs=3,
                             window=args.window, progress=False)
         rows, summary = [], []
@@ -73,6 +76,9 @@ def main() -> None:
             for drive in (*HELD_OUT, *TRAIN_DRIVES, "sim"):
                 source = str(sim) if drive == "sim" else str(seqs / drive)
                 res = evaluate_online(ckpt, [source], window=args.window, progress=False)
+                uncarved = evaluate_online(ckpt, [source], window=args.window, progress=False,
+                                           carve_beyond=float("inf"))["model"]["bands"]["50-inf"]["iou"] \
+                    if res["carve_beyond"] != float("inf") else None
                 role = "simulated, unseen" if drive == "sim" else ("held out" if drive in HELD_OUT else
                                                                    ("trained on" if name.startswith("real") else
                                                                     "unseen"))
@@ -80,9 +86,11 @@ def main() -> None:
                 m, i, d = res["model"], res["input"], res["dilation"]
                 rows.append([name, f"{drive} ({role})",
                              f"{m['overall']['iou']:.3f} / {i['overall']['iou']:.3f} / {d['overall']['iou']:.3f}",
-                             *[f"{m['bands'][b]['iou']:.3f} / {i['bands'][b]['iou']:.3f}"
+                             *[f"{m['bands'][b]['iou']:.4f} / {i['bands'][b]['iou']:.4f}"
                                + ("" if m["bands"][b]["true_voxels"] >= 1000 else " (<1k)") for b in BANDS],
+                             "-" if uncarved is None else f"{uncarved:.4f}",
                              f"{m['overall']['count_ratio']:.2f}", f"{m['ece']:.3f}", f"{res['threshold']:.3f}",
+                             "-" if res["carve_beyond"] == float("inf") else f"{res['carve_beyond']:g} m",
                              *cells])
                 if "true_scene" in res:
                     ts = res["true_scene"]
@@ -92,8 +100,9 @@ def main() -> None:
                 print(*rows[-1], flush=True)
     print(f"\nthe node's output against +-{args.window}-sweep ground truth, known voxels only "
           "(IoU model / input / dilation; per band model / input)")
-    print(table(["checkpoint", "drive", "IoU overall", "0-30 m", "30-50 m", "> 50 m", "published/true", "ECE",
-                 "threshold", "beats both", "count 0.7-1.5", "ECE <= 0.05"], rows))
+    print(table(["checkpoint", "drive", "IoU overall", "0-30 m", "30-50 m", "> 50 m", "> 50 m uncarved",
+                 "published/true", "ECE", "threshold", "carved beyond", "beats both", "count 0.7-1.5", "ECE <= 0.05"],
+                rows))
     print("\n".join(summary))
 
 
