@@ -2,6 +2,7 @@
 the colcon build and ros2-run lookup, real KITTI clouds through the bag player, bad clouds, parameters."""
 from __future__ import annotations
 
+import math
 import os
 import shutil
 import subprocess
@@ -367,7 +368,7 @@ def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros):
         assert "Traceback" not in out and "ExternalShutdownException" not in out, out[-3000:]
 
 
-def test_raising_the_threshold_publishes_fewer_voxels(node):
+def test_raising_the_threshold_or_carving_nearer_publishes_fewer_voxels(node):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
 
@@ -375,17 +376,21 @@ def test_raising_the_threshold_publishes_fewer_voxels(node):
     client = lst.node.create_client(SetParameters, "/occupancy_node/set_parameters")
     assert client.wait_for_service(timeout_sec=20)
     counts = []
-    for thr in (0.2, 0.6):
-        req = SetParameters.Request(parameters=[Parameter(name="threshold", value=ParameterValue(
-            type=ParameterType.PARAMETER_DOUBLE, double_value=thr))])
+    # (threshold, carve_beyond in m): the bundled checkpoint carves beyond 50 m; from 1 m on, the completions in
+    # front of the returns go too
+    for thr, carve in ((0.2, math.inf), (0.6, math.inf), (0.2, 1.0)):
+        req = SetParameters.Request(parameters=[
+            Parameter(name="threshold", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=thr)),
+            Parameter(name="carve_beyond", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                                double_value=carve))])
         fut = client.call_async(req)
-        assert lst.wait(lambda: fut.done(), timeout=20) and fut.result().results[0].successful
+        assert lst.wait(lambda: fut.done(), timeout=20) and all(r.successful for r in fut.result().results)
         n0 = lst.count("occupancy")
         lst.pub.publish(_good_cloud(seed=42))
         assert lst.wait(lambda: lst.count("occupancy") > n0, timeout=30)
         with lst.lock:
             counts.append(lst.got["occupancy"][-1].width)
-    assert counts[0] > counts[1], counts
+    assert counts[0] > counts[1] and counts[0] > counts[2], counts
     req = SetParameters.Request(parameters=[Parameter(name="device", value=ParameterValue(
         type=ParameterType.PARAMETER_STRING, string_value="cuda"))])
     fut = client.call_async(req)
