@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from typing import Sequence
 
@@ -65,8 +66,8 @@ def _eval_online(args: argparse.Namespace) -> int:
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
                           args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond)
-    carve = "nothing carved" if res["carve_beyond"] == float("inf") else f"own free space carved beyond " \
-        f"{res['carve_beyond']:g} m"
+    carves = math.isfinite(res["carve_beyond"])
+    carve = f"own free space carved beyond {res['carve_beyond']:g} m" if carves else "nothing carved"
     print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}, ground truth from "
           f"+-{args.window} sweeps (other sweeps need {args.min_sweeps} to agree); known voxels only")
     for name in METHODS:
@@ -85,7 +86,7 @@ def _eval_online(args: argparse.Namespace) -> int:
         if "true_scene" in res:
             out["true_scene"] = res["true_scene"]
         out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"], damaged=res["damaged"],
-                   carve_beyond=None if res["carve_beyond"] == float("inf") else res["carve_beyond"])  # JSON: no inf
+                   carve_beyond=res["carve_beyond"] if carves else None)  # JSON has no infinity
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
                                                 res["preset"]))
     return 0

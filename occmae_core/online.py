@@ -17,7 +17,7 @@ import torch
 
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
 from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
-from occmae_core.model.occmae import OccupancyMAE
+from occmae_core.model.occmae import OccupancyMAE, Prediction
 from occmae_core.truth import ray_crossings
 from occmae_core.voxelize import occupied_coords, voxel_centers
 
@@ -188,7 +188,7 @@ class OnlinePredictor:
             return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    def _input_voxels(self, pred, pts: np.ndarray) -> torch.Tensor:
+    def _input_voxels(self, pred: Prediction | None, pts: np.ndarray) -> torch.Tensor:
         """(K, 3) long (z, y, x) of the voxels holding ``pts``: the encoder's own input voxels when the
         voxelizer's cap left none out (the same float32 indices; computing them again costs 5 ms on a 64-beam
         sweep), else every one of them again."""
@@ -207,13 +207,13 @@ class OnlinePredictor:
             return None
         voxel = self.model.config.voxel
         _, ny, nx = self.model.config.voxel.sparse_shape
-        r = np.hypot(pts[:, 0], pts[:, 1])
-        flat = ray_crossings(np.zeros(3), pts[r > self.carve_beyond, :3], voxel, min_range=self.carve_beyond)
+        flat = ray_crossings(np.zeros(3), pts[:, :3], voxel, min_range=self.carve_beyond)
         flat = flat[self._column_range.view(-1)[flat % (ny * nx)] >= self.carve_beyond]
         if len(flat) == 0:
             return flat
         if seen is None:
             # returns in those voxels: a point lies at most half a voxel diagonal nearer than its voxel's centre
+            r = np.hypot(pts[:, 0], pts[:, 1])
             near = pts[r >= self.carve_beyond - 0.5 * float(np.hypot(*voxel.voxel_size[:2])), :3]
             seen = occupied_coords(torch.from_numpy(np.ascontiguousarray(near)), voxel).long()
         flat = torch.unique(flat)

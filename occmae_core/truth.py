@@ -57,7 +57,11 @@ def voxel_hits(points: np.ndarray | torch.Tensor, voxel: VoxelConfig) -> torch.T
     return grid
 
 
-def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = 8_000_000,
+#: crossings held in memory at once by the ray traversal (about 0.5 GB of temporaries)
+CHUNK_SAMPLES = 8_000_000
+
+
+def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = CHUNK_SAMPLES,
                    min_range: float = 0.0) -> torch.Tensor:
     """Bool grid [nz, ny, nx] of the voxels crossed by the rays from ``origin`` (3,) to each of (N, 3) ``points``,
     the returns' own voxels included (callers remove what is occupied).
@@ -82,7 +86,7 @@ def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, mi
     """The voxels :func:`ray_free_space` marks, as flat indices into [nz, ny, nx] (z-major; repeats possible),
     without a grid of the volume: what the node uses when few rays count (``min_range``)."""
     parts: list[torch.Tensor] = []
-    _traverse(origin, points, voxel, 8_000_000, min_range, parts.append)
+    _traverse(origin, points, voxel, CHUNK_SAMPLES, min_range, parts.append)
     return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
 
 

@@ -130,9 +130,10 @@ def train_online(checkpoint: str, sources: list[str], out_dir: str | Path, epoch
     if model.sparse:
         recalibrate_decoder(model, samples)
     model.eval()
-    threshold = calibrate_online_threshold(model, samples)
+    probs = node_probabilities(model, samples)
+    threshold = best_iou_threshold(probs, [truth for _, truth, _ in samples])
     if carve_beyond is None:
-        carve = calibrate_carving(model, samples, threshold)
+        carve = calibrate_carving(model, samples, probs, threshold)
     else:
         carve = None if math.isinf(carve_beyond) else float(carve_beyond)
     model.config = config.merged({"train": {"online_threshold": threshold, "online_carve_beyond": carve}})
@@ -205,37 +206,32 @@ def sparse_online_loss(model, encoded, multi, truth, observed: torch.Tensor) -> 
 
 
 @torch.no_grad()
-def calibrate_online_threshold(model, samples: list) -> float:
-    """IoU-optimal threshold of the node's output (input voxels kept) over the known voxels of ``samples``."""
+def node_probabilities(model, samples: list) -> list[torch.Tensor]:
+    """[nz, ny, nx] probabilities of the node's output (input voxels kept, nothing carved) for each of
+    ``samples``: what the threshold and the carving range are calibrated on."""
     from occmae_core.online import OnlinePredictor
 
     predictor = OnlinePredictor(model)
-    probs, truths = [], []
-    for points, truth, _ in samples:
-        probs.append(torch.sigmoid(predictor.occupancy_logits(points.numpy())))
-        truths.append(truth)
-    return best_iou_threshold(probs, truths)
+    return [torch.sigmoid(predictor.occupancy_logits(points.numpy())) for points, _, _ in samples]
 
 
 @torch.no_grad()
-def calibrate_carving(model, samples: list, threshold: float) -> float | None:
-    """``train.online_carve_beyond`` from ``samples`` at ``threshold``: see :func:`choose_carve_beyond`. Each
-    band is scored with the node's output as it is and with every voxel of the band that its own sweep's rays
-    crossed carved (:meth:`~occmae_core.online.OnlinePredictor.carved`)."""
+def calibrate_carving(model, samples: list, probs: list[torch.Tensor], threshold: float) -> float | None:
+    """``train.online_carve_beyond`` from ``samples`` and the node's probabilities for them
+    (:func:`node_probabilities`) at ``threshold``: see :func:`choose_carve_beyond`. Each band is scored with the
+    node's output as it is and with every voxel of the band that its own sweep's rays crossed carved
+    (:meth:`~occmae_core.online.OnlinePredictor.carved`)."""
     from occmae_core.online import OnlinePredictor
 
     voxel = model.config.voxel
     nx, ny, nz = voxel.grid_size
     bands = band_grid(voxel, (nz, ny, nx))
-    plain = OnlinePredictor(model, threshold=threshold)
-    carving = OnlinePredictor(model, threshold=threshold, carve_beyond=0.0, fast_encoder=plain.fast_encoder,
-                              fast_decoder=plain.fast_decoder)
+    carving = OnlinePredictor(model, threshold=threshold, carve_beyond=0.0)
     kept = [Counts() for _ in BANDS]
     carved = [Counts() for _ in BANDS]
-    for points, truth, _ in samples:
-        pts = points.numpy()
-        pred = plain.occupancy_logits(pts) >= float(torch.logit(torch.tensor(threshold)))
-        free = carving.carved(plain.in_range(pts))
+    for (points, truth, _), prob in zip(samples, probs):
+        pred = prob >= threshold
+        free = carving.carved(carving.in_range(points.numpy()))
         after = pred & ~free if free is not None else pred
         for k in range(len(BANDS)):
             sel = truth.known & (bands == k)
