@@ -77,6 +77,8 @@ def main() -> None:
     ap.add_argument("--out", default="label_efficiency.png")
     ap.add_argument("--keep-bn-stats", action="store_true", help="fine-tune the pretrained encoder with its BatchNorm "
                     "statistics kept (scratch runs train theirs)")
+    ap.add_argument("--probe-steps", type=int, default=0, help="fine-tune the pretrained encoder only after this many "
+                    "steps of training the head alone on it (probe, then fine-tune; scratch trains everything)")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
@@ -103,7 +105,8 @@ def main() -> None:
                     final = train_segmentation(tune, run, init=init, seed=seed, frames=n, steps=args.steps,
                                                progress=False, backbone_lr_scale=args.backbone_lr_scale
                                                if name == "pretrained" else 1.0,
-                                               keep_bn_stats=args.keep_bn_stats and name == "pretrained")
+                                               keep_bn_stats=args.keep_bn_stats and name == "pretrained",
+                                               probe_steps=args.probe_steps if name == "pretrained" else 0)
                     r = evaluate_segmentation(str(final), held, progress=False)
                     results[name].setdefault(n, []).append(r["miou"])
                     print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
@@ -138,7 +141,8 @@ def main() -> None:
         rows.append([n, cell(p), cell(s), f"{gap:+.1f}", beyond])
     print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}, "
           f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate"
-          f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}; "
+          f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}"
+          f"{f', after {args.probe_steps} steps of the head alone' if args.probe_steps else ''}; "
           f"classes absent there, left out: {', '.join(absent)}")
     print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
                  "beyond the spread"], rows))

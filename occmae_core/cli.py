@@ -147,7 +147,8 @@ def _segment_train(args: argparse.Namespace) -> int:
 
     path = train_segmentation(args.sources, args.out, args.init, args.preset, args.epochs, args.seed, args.frames,
                               args.freeze, args.steps, args.batch_size, args.lr, args.resume,
-                              backbone_lr_scale=args.backbone_lr_scale, keep_bn_stats=args.keep_bn_stats)
+                              backbone_lr_scale=args.backbone_lr_scale, keep_bn_stats=args.keep_bn_stats,
+                              probe_steps=args.probe_steps)
     print(f"checkpoint: {path}")
     return 0
 
@@ -351,6 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "of --lr (below 1 fine-tunes a pretrained backbone gently)")
     q.add_argument("--keep-bn-stats", action="store_true", help="fine-tune the encoder's weights but keep its "
                    "BatchNorm statistics (at batch 1 they otherwise drift to single-scan estimates)")
+    q.add_argument("--probe-steps", type=int, default=0, help="train only the decoder and classifier for the first N "
+                   "steps, then the whole network (probe, then fine-tune)")
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation, order and augmentation")
     q.add_argument("--out", required=True, help="run folder (created): config.yaml, metrics.csv, last.pth, final.pth")
     q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")

@@ -128,6 +128,41 @@ def test_training_is_seeded_starts_from_the_checkpoint_and_freezes(realdata, tmp
         train_segmentation(src, tmp_path / "k", init=str(BUNDLED), preset_name="kitti", steps=1, progress=False)
 
 
+def test_probe_steps_train_the_head_alone_then_the_encoder_too(realdata, tmp_path, one_thread):
+    import occmae_core.train.segment as seg
+    from occmae_core.checkpoint import load_model
+
+    src = [_drive(realdata, "00")]
+    pretrained = load_model(BUNDLED)[0].encoder.state_dict()
+    saved: dict[int, dict[str, torch.Tensor]] = {}
+    real_save = seg.save_atomic
+
+    def keep(obj, path):  # one frame, so a checkpoint after every step
+        saved[obj["step"]] = {k: v.clone() for k, v in obj["model"].items()}
+        real_save(obj, path)
+
+    seg.save_atomic = keep
+    try:
+        seg.train_segmentation(src, tmp_path / "p", init=str(BUNDLED), steps=3, frames=1, probe_steps=2,
+                               progress=False)
+    finally:
+        seg.save_atomic = real_save
+    for step in (1, 2):  # the probe: the encoder's weights and statistics stay the checkpoint's, the head trains
+        for k, v in pretrained.items():
+            torch.testing.assert_close(saved[step]["encoder." + k], v, rtol=0, atol=0, msg=f"step {step}: {k}")
+    head = [k for k in saved[1] if k.startswith("head.")]
+    assert head and not all(torch.equal(saved[1][k], saved[2][k]) for k in head)
+    weight, stats = "encoder.conv1.0.0.weight", "encoder.conv1.0.1.running_mean"
+    assert not torch.equal(saved[3][weight], pretrained[weight[len("encoder."):]])  # then the encoder trains too
+    assert not torch.equal(saved[3][stats], pretrained[stats[len("encoder."):]])
+    with pytest.raises(ValueError, match="--probe-steps 3: must lie in 0..2"):
+        seg.train_segmentation(src, tmp_path / "q", init=str(BUNDLED), steps=3, frames=1, probe_steps=3,
+                               progress=False)
+    with pytest.raises(ValueError, match="with --freeze"):
+        seg.train_segmentation(src, tmp_path / "q", init=str(BUNDLED), steps=3, frames=1, probe_steps=1,
+                               freeze=True, progress=False)
+
+
 def test_resume_after_an_interruption_gives_the_uninterrupted_weights(realdata, tmp_path, one_thread):
     import occmae_core.train.segment as seg
 

@@ -109,7 +109,8 @@ def build(init: str, preset_name: str | None) -> tuple[SegmentationNet, str]:
 def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scratch", preset_name: str | None = None,
                        epochs: int = 10, seed: int = 0, frames: int | None = None, freeze: bool = False,
                        steps: int | None = None, batch_size: int = 1, lr: float = 3e-3, resume: bool = False,
-                       progress: bool = True, backbone_lr_scale: float = 1.0, keep_bn_stats: bool = False) -> Path:
+                       progress: bool = True, backbone_lr_scale: float = 1.0, keep_bn_stats: bool = False,
+                       probe_steps: int = 0) -> Path:
     """Fine-tune and write ``out_dir/final.pth`` (and ``last.pth`` after each epoch); returns the final path.
 
     ``steps`` fixes the number of optimizer steps (the same budget whatever the number of frames); by default it
@@ -118,6 +119,8 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     multiplies the encoder's learning rate (below 1: fine-tune a pretrained backbone gently). ``keep_bn_stats``
     fine-tunes the encoder's weights but keeps its BatchNorm statistics (eval mode), as detectors often fine-tune
     with frozen BatchNorm: at batch 1 the running statistics otherwise drift to single-scan estimates.
+    ``probe_steps`` trains the decoder and classifier alone on the fixed backbone for the first steps, then the
+    whole network (probe, then fine-tune: the new head stops sending random gradients into pretrained features).
     """
     out = Path(out_dir)
     torch.manual_seed(seed)
@@ -128,6 +131,10 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
         raise ValueError(f"no labelled frames in {sources}")
     per_epoch = math.ceil(len(data) / batch_size)
     total = steps or epochs * per_epoch
+    if not 0 <= probe_steps < total:
+        raise ValueError(f"--probe-steps {probe_steps}: must lie in 0..{total - 1}, below the run's {total} steps")
+    if probe_steps and freeze:
+        raise ValueError("--probe-steps: with --freeze the backbone never trains; give one of the two")
     _, all_labels, _ = voxelized(net, data, training=False)
     weights = class_weights(all_labels)
     if freeze:
@@ -140,13 +147,13 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[m for _, m in groups], total_steps=total, pct_start=0.1)
     run = {"task": TASK, "sources": [str(s) for s in sources], "frames": [f.origin for f in data], "init": init_name,
            "seed": seed, "freeze": freeze, "total_steps": total, "batch_size": batch_size, "lr": lr,
-           "backbone_lr_scale": backbone_lr_scale, "keep_bn_stats": keep_bn_stats}
+           "backbone_lr_scale": backbone_lr_scale, "keep_bn_stats": keep_bn_stats, "probe_steps": probe_steps}
     start = 0
     last = out / "last.pth"
     if resume:
         ckpt = load_segmentation_checkpoint(last)
         # a key added after a checkpoint was written reads as its default
-        written = {"keep_bn_stats": False, **ckpt["run"]}
+        written = {"keep_bn_stats": False, "probe_steps": 0, **ckpt["run"]}
         mismatch = {k: (written.get(k), v) for k, v in run.items() if written.get(k) != v}
         if mismatch:
             raise ValueError(f"--resume: {last} was written by another run: {mismatch}")
@@ -175,8 +182,12 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
         rng = np.random.default_rng([seed, epoch, k, 1])
         batch = [LabelledFrame(augment(f.points, rng), f.labels, f.origin) for f in batch]
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
+        probing = step < probe_steps
+        if probe_steps:
+            for p in encoder:  # without a gradient AdamW leaves them, and their moments, untouched
+                p.requires_grad_(not probing)
         net.train()
-        if freeze or keep_bn_stats:
+        if freeze or keep_bn_stats or probing:
             net.encoder.eval()
         vox, labels, _ = voxelized(net, batch, training=True, generator=gen)
         loss = segmentation_loss(net(vox.features, vox.coords, vox.batch_size), labels, weights)
