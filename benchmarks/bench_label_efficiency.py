@@ -31,6 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, table  # noqa: E402
 
+from occmae_core.checkpoint import load_checkpoint  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
 from occmae_core.evaluate_segment import evaluate_segmentation  # noqa: E402
 from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
@@ -66,6 +67,15 @@ def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], pat
     return path
 
 
+def check_held_out(ckpt: Path, held: list[str]) -> None:
+    """Exit when checkpoint ``ckpt`` was pretrained on a held-out drive (a source that is, holds or lies in one)."""
+    for source in load_checkpoint(ckpt).get("sources") or []:
+        s = Path(source).resolve()
+        for h in map(lambda d: Path(d).resolve(), held):
+            if s == h or s in h.parents or h in s.parents:
+                sys.exit(f"--pretrained {ckpt}: it was pretrained on {source}, which holds held-out drive {h.name}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrain-epochs", type=int, default=3)
@@ -79,6 +89,11 @@ def main() -> None:
                     "statistics kept (scratch runs train theirs)")
     ap.add_argument("--probe-steps", type=int, default=0, help="fine-tune the pretrained encoder only after this many "
                     "steps of training the head alone on it (probe, then fine-tune; scratch trains everything)")
+    ap.add_argument("--recalibrate-passes", type=int, default=0, help="re-estimate the pretrained encoder's "
+                    "BatchNorm statistics on this many augmented passes over the labelled scans before fine-tuning "
+                    "(its pretraining statistics describe masked input)")
+    ap.add_argument("--pretrained", help="an occmae pretraining checkpoint to use instead of pretraining here; refused "
+                    "when its recorded sources include a held-out drive")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
@@ -92,11 +107,17 @@ def main() -> None:
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
-        ckpt = pretrain(preset("realtime"), PretrainOptions(unlabelled, tmp / "pretrain", epochs=args.pretrain_epochs,
-                                                            batch_size=1, progress=False))
-        print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)} "
-              f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
+        if args.pretrained:
+            ckpt = Path(args.pretrained)
+            check_held_out(ckpt, held)
+            print(f"pretrained: {ckpt} ({load_checkpoint(ckpt).get('epoch')} epochs)")
+        else:
+            unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
+            ckpt = pretrain(preset("realtime"), PretrainOptions(unlabelled, tmp / "pretrain",
+                                                                epochs=args.pretrain_epochs, batch_size=1,
+                                                                progress=False))
+            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)} "
+                  f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
         for n in ([] if args.probe_only else args.frames):
             for name, init in (("pretrained", str(ckpt)), ("scratch", "scratch")):
@@ -106,7 +127,9 @@ def main() -> None:
                                                progress=False, backbone_lr_scale=args.backbone_lr_scale
                                                if name == "pretrained" else 1.0,
                                                keep_bn_stats=args.keep_bn_stats and name == "pretrained",
-                                               probe_steps=args.probe_steps if name == "pretrained" else 0)
+                                               probe_steps=args.probe_steps if name == "pretrained" else 0,
+                                               recalibrate_passes=args.recalibrate_passes
+                                               if name == "pretrained" else 0)
                     r = evaluate_segmentation(str(final), held, progress=False)
                     results[name].setdefault(n, []).append(r["miou"])
                     print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
@@ -142,7 +165,8 @@ def main() -> None:
     print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}, "
           f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate"
           f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}"
-          f"{f', after {args.probe_steps} steps of the head alone' if args.probe_steps else ''}; "
+          f"{f', after {args.probe_steps} steps of the head alone' if args.probe_steps else ''}"
+          f"{f', its statistics re-estimated ({args.recalibrate_passes} passes)' if args.recalibrate_passes else ''}; "
           f"classes absent there, left out: {', '.join(absent)}")
     print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
                  "beyond the spread"], rows))

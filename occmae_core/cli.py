@@ -148,7 +148,7 @@ def _segment_train(args: argparse.Namespace) -> int:
     path = train_segmentation(args.sources, args.out, args.init, args.preset, args.epochs, args.seed, args.frames,
                               args.freeze, args.steps, args.batch_size, args.lr, args.resume,
                               backbone_lr_scale=args.backbone_lr_scale, keep_bn_stats=args.keep_bn_stats,
-                              probe_steps=args.probe_steps)
+                              probe_steps=args.probe_steps, recalibrate_passes=args.recalibrate_passes)
     print(f"checkpoint: {path}")
     return 0
 
@@ -354,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "BatchNorm statistics (at batch 1 they otherwise drift to single-scan estimates)")
     q.add_argument("--probe-steps", type=int, default=0, help="train only the decoder and classifier for the first N "
                    "steps, then the whole network (probe, then fine-tune)")
+    q.add_argument("--recalibrate-passes", type=int, default=0, help="first re-estimate the encoder's BatchNorm "
+                   "statistics on N augmented passes over the labelled frames (a pretraining checkpoint's describe "
+                   "masked input)")
     q.add_argument("--seed", type=int, default=0, help="seed of initialisation, order and augmentation")
     q.add_argument("--out", required=True, help="run folder (created): config.yaml, metrics.csv, last.pth, final.pth")
     q.add_argument("--resume", action="store_true", help="continue from --out/last.pth with the same settings")

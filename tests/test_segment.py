@@ -163,6 +163,33 @@ def test_probe_steps_train_the_head_alone_then_the_encoder_too(realdata, tmp_pat
                                freeze=True, progress=False)
 
 
+def test_batchnorm_recalibration_averages_the_batch_statistics_and_touches_no_weight(realdata, one_thread):
+    import spconv.pytorch as spconv
+
+    from occmae_core.checkpoint import load_model
+    from occmae_core.train.segment import labelled_frames, recalibrate_batchnorm
+
+    encoder = load_model(BUNDLED)[0].encoder.eval()
+    config = preset("realtime")
+    frames = labelled_frames([_drive(realdata, "00")], config, limit=3)
+    batches = [Voxelizer(config.voxel, 4)([f.points], training=False) for f in frames[::2]]  # scans 0 and 2
+    weights = {k: v.clone() for k, v in encoder.state_dict().items() if "running" not in k and "num_batches" not in k}
+    old_mean = encoder.conv_input[1].running_mean.clone()
+    recalibrate_batchnorm(encoder, batches)
+    first = []  # what the first BatchNorm saw: the first convolution's output of each batch
+    with torch.no_grad():
+        for v in batches:
+            x = spconv.SparseConvTensor(v.features, v.coords, encoder.sparse_shape, 1)
+            first.append(encoder.conv_input[0](x).features)
+    norm = encoder.conv_input[1]
+    torch.testing.assert_close(norm.running_mean, (first[0].mean(0) + first[1].mean(0)) / 2, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(norm.running_var, (first[0].var(0) + first[1].var(0)) / 2, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(norm.running_mean, old_mean, atol=1e-3)
+    assert int(norm.num_batches_tracked) == 2 and norm.momentum == 0.01 and not encoder.training
+    for k, v in weights.items():
+        torch.testing.assert_close(encoder.state_dict()[k], v, rtol=0, atol=0, msg=k)
+
+
 def test_resume_after_an_interruption_gives_the_uninterrupted_weights(realdata, tmp_path, one_thread):
     import occmae_core.train.segment as seg
 
@@ -194,8 +221,13 @@ def test_segment_cli_train_and_eval_on_a_held_out_drive(realdata, tmp_path):
     occmae = [sys.executable, "-m", "occmae_core.cli"]
     out = tmp_path / "run"
     res = subprocess.run(occmae + ["segment", "train", _drive(realdata, "00"), "--init", str(BUNDLED), "--frames", "2",
-                                   "--steps", "6", "--out", str(out)], capture_output=True, text=True, timeout=600)
+                                   "--steps", "6", "--probe-steps", "2", "--recalibrate-passes", "1", "--out",
+                                   str(out)], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
+    from occmae_core.train.segment import load_segmentation_checkpoint
+
+    run = load_segmentation_checkpoint(out / "final.pth")["run"]
+    assert (run["probe_steps"], run["recalibrate_passes"], run["total_steps"]) == (2, 1, 6)
     report = tmp_path / "eval.json"
     res = subprocess.run(occmae + ["segment", "eval", str(out / "final.pth"), _drive(realdata, "04"), "--json",
                                    str(report), "--png", str(tmp_path / "png")], capture_output=True, text=True,

@@ -13,7 +13,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from occmae_core.segmentation import (SegmentationNet, class_weights, point_voxe
 from occmae_core.sources import expand_sources
 from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 from occmae_core.train.dataset import augment
-from occmae_core.voxelize import Voxelizer
+from occmae_core.voxelize import Voxelizer, Voxels
 
 log = logging.getLogger(__name__)
 TASK = "segmentation"
@@ -106,11 +106,44 @@ def build(init: str, preset_name: str | None) -> tuple[SegmentationNet, str]:
     return net, str(init)
 
 
+@torch.no_grad()
+def recalibrate_batchnorm(encoder: torch.nn.Module, batches: Iterable[Voxels]) -> None:
+    """Re-estimate ``encoder``'s BatchNorm statistics on ``batches``: each layer's running mean and variance become
+    the average over the batches of its input's mean and (unbiased) variance; no weight changes.
+
+    Why: a pretraining checkpoint's statistics describe masked input (most voxels dropped), while fine-tuning and
+    inference feed the whole scan, whose submanifold convolutions see more neighbours.
+    """
+    norms = [m for m in encoder.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    was_training = encoder.training
+    encoder.train()
+    try:
+        for vox in batches:
+            encoder(vox.features, vox.coords, vox.batch_size)
+    finally:
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+        encoder.train(was_training)
+
+
+def augmented_passes(net: SegmentationNet, frames: list[LabelledFrame], passes: int, seed: int) -> Iterator[Voxels]:
+    """``passes`` rounds over ``frames``, each frame augmented and voxelized as in training, one frame a batch."""
+    rng = np.random.default_rng([seed, 2])
+    for _ in range(passes):
+        for f in frames:
+            gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
+            yield Voxelizer(net.config.voxel, net.config.features.num_features)([augment(f.points, rng)], True, gen)
+
+
 def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scratch", preset_name: str | None = None,
                        epochs: int = 10, seed: int = 0, frames: int | None = None, freeze: bool = False,
                        steps: int | None = None, batch_size: int = 1, lr: float = 3e-3, resume: bool = False,
                        progress: bool = True, backbone_lr_scale: float = 1.0, keep_bn_stats: bool = False,
-                       probe_steps: int = 0) -> Path:
+                       probe_steps: int = 0, recalibrate_passes: int = 0) -> Path:
     """Fine-tune and write ``out_dir/final.pth`` (and ``last.pth`` after each epoch); returns the final path.
 
     ``steps`` fixes the number of optimizer steps (the same budget whatever the number of frames); by default it
@@ -121,6 +154,8 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     with frozen BatchNorm: at batch 1 the running statistics otherwise drift to single-scan estimates.
     ``probe_steps`` trains the decoder and classifier alone on the fixed backbone for the first steps, then the
     whole network (probe, then fine-tune: the new head stops sending random gradients into pretrained features).
+    ``recalibrate_passes`` first re-estimates the encoder's BatchNorm statistics on that many augmented passes over
+    the training frames (:func:`recalibrate_batchnorm`).
     """
     out = Path(out_dir)
     torch.manual_seed(seed)
@@ -135,6 +170,8 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
         raise ValueError(f"--probe-steps {probe_steps}: must lie in 0..{total - 1}, below the run's {total} steps")
     if probe_steps and freeze:
         raise ValueError("--probe-steps: with --freeze the backbone never trains; give one of the two")
+    if recalibrate_passes and not resume:
+        recalibrate_batchnorm(net.encoder, augmented_passes(net, data, recalibrate_passes, seed))
     _, all_labels, _ = voxelized(net, data, training=False)
     weights = class_weights(all_labels)
     if freeze:
@@ -147,13 +184,14 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=[m for _, m in groups], total_steps=total, pct_start=0.1)
     run = {"task": TASK, "sources": [str(s) for s in sources], "frames": [f.origin for f in data], "init": init_name,
            "seed": seed, "freeze": freeze, "total_steps": total, "batch_size": batch_size, "lr": lr,
-           "backbone_lr_scale": backbone_lr_scale, "keep_bn_stats": keep_bn_stats, "probe_steps": probe_steps}
+           "backbone_lr_scale": backbone_lr_scale, "keep_bn_stats": keep_bn_stats, "probe_steps": probe_steps,
+           "recalibrate_passes": recalibrate_passes}
     start = 0
     last = out / "last.pth"
     if resume:
         ckpt = load_segmentation_checkpoint(last)
         # a key added after a checkpoint was written reads as its default
-        written = {"keep_bn_stats": False, "probe_steps": 0, **ckpt["run"]}
+        written = {"keep_bn_stats": False, "probe_steps": 0, "recalibrate_passes": 0, **ckpt["run"]}
         mismatch = {k: (written.get(k), v) for k, v in run.items() if written.get(k) != v}
         if mismatch:
             raise ValueError(f"--resume: {last} was written by another run: {mismatch}")
