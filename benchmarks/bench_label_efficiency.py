@@ -5,16 +5,21 @@ real SemanticKITTI labels, the paper's label-efficiency figure in miniature.
                                                 [--seeds 0 1 2] [--out label_efficiency.png]
 
 1. Pretraining, occmae's recipe of bench_completion (realtime preset, defaults, batch 1) on 36 unlabelled real
-   scans: the 6 KITTI object scans and the scans of odometry drives 00, 01, 02 (their labels unused).
+   scans: the 6 KITTI object scans and the scans of odometry drives 00, 01, 02 (their labels unused); with
+   ``--sim-sweeps N`` also on N simulated sweeps of each of four sensors. ``--pretrained CKPT`` skips this step.
 2. Fine-tuning (`occmae segment train`'s code) on the first 1, 2, 5 and all 30 labelled scans of drives 00, 01,
    02, from the pretrained encoder and from a random one, with the same budget and schedule (``--steps``
-   optimizer steps, batch 1, AdamW one-cycle 3e-3) and seeds ``--seeds``.
+   optimizer steps, batch 1, AdamW one-cycle 3e-3) and seeds ``--seeds``. The pretrained encoder's own options
+   (``--backbone-lr-scale``, ``--keep-bn-stats``, ``--probe-steps``, ``--recalibrate-passes``) leave scratch,
+   which trains every layer at the full rate, as it is.
 3. Evaluation (`occmae segment eval`'s code) on drives 03 and 04, which neither pretraining nor fine-tuning saw:
    per-point mIoU over the classes present there, mean and spread (min-max) over the seeds.
 4. The frozen-backbone probe: decoder and classifier trained on all 30 scans on a frozen backbone, pretrained
    against random: what the node's published features alone hold.
 The table is printed and the curve (mIoU against labelled scans) drawn to ``--out``. Everything stays in a
-temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults.
+temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults; session 10's run
+(``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --probe-steps 100 --backbone-lr-scale 0.1 --keep-bn-stats
+--recalibrate-passes 8``) about 50.
 """
 from __future__ import annotations
 
@@ -34,10 +39,12 @@ from _common import REALDATA, table  # noqa: E402
 from occmae_core.checkpoint import load_checkpoint  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
 from occmae_core.evaluate_segment import evaluate_segmentation  # noqa: E402
+from occmae_core.simulate import write_simulated_bag  # noqa: E402
 from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
 from occmae_core.train.segment import train_segmentation  # noqa: E402
 
 FINE_TUNE, HELD_OUT = ("00", "01", "02"), ("03", "04")
+SIM_SENSORS = ("vlp16", "hdl32", "hdl64", "os1-128")
 
 
 def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], path: Path, title: str) -> Path:
@@ -92,6 +99,8 @@ def main() -> None:
     ap.add_argument("--recalibrate-passes", type=int, default=0, help="re-estimate the pretrained encoder's "
                     "BatchNorm statistics on this many augmented passes over the labelled scans before fine-tuning "
                     "(its pretraining statistics describe masked input)")
+    ap.add_argument("--sim-sweeps", type=int, default=0, help="also pretrain on simulated drives: this many sweeps "
+                    "from each of four sensors (vlp16, hdl32, hdl64, os1-128), written to the temporary folder")
     ap.add_argument("--pretrained", help="an occmae pretraining checkpoint to use instead of pretraining here; refused "
                     "when its recorded sources include a held-out drive")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
@@ -113,10 +122,14 @@ def main() -> None:
             print(f"pretrained: {ckpt} ({load_checkpoint(ckpt).get('epoch')} epochs)")
         else:
             unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
-            ckpt = pretrain(preset("realtime"), PretrainOptions(unlabelled, tmp / "pretrain",
+            sim = [str(write_simulated_bag(tmp / f"sim_{sensor}", sensor, args.sim_sweeps, seed=200 + i,
+                                           progress=False))
+                   for i, sensor in enumerate(SIM_SENSORS)] if args.sim_sweeps else []
+            ckpt = pretrain(preset("realtime"), PretrainOptions(sim + unlabelled, tmp / "pretrain",
                                                                 epochs=args.pretrain_epochs, batch_size=1,
                                                                 progress=False))
-            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)} "
+            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)}"
+                  f"{f', and {len(sim)} x {args.sim_sweeps} simulated sweeps' if sim else ''} "
                   f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
         for n in ([] if args.probe_only else args.frames):
