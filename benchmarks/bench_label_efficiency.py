@@ -74,13 +74,17 @@ def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], pat
     return path
 
 
-def check_held_out(ckpt: Path, held: list[str]) -> None:
-    """Exit when checkpoint ``ckpt`` was pretrained on a held-out drive (a source that is, holds or lies in one)."""
-    for source in load_checkpoint(ckpt).get("sources") or []:
+def check_held_out(ckpt: Path, held: list[str]) -> dict:
+    """The checkpoint ``ckpt``; exits when it was pretrained on a held-out drive (a source that is, holds or lies in
+    one)."""
+    loaded = load_checkpoint(ckpt)
+    drives = [Path(d).resolve() for d in held]
+    for source in loaded.get("sources") or []:
         s = Path(source).resolve()
-        for h in map(lambda d: Path(d).resolve(), held):
+        for h in drives:
             if s == h or s in h.parents or h in s.parents:
                 sys.exit(f"--pretrained {ckpt}: it was pretrained on {source}, which holds held-out drive {h.name}")
+    return loaded
 
 
 def main() -> None:
@@ -118,8 +122,7 @@ def main() -> None:
         tmp = Path(tmp)
         if args.pretrained:
             ckpt = Path(args.pretrained)
-            check_held_out(ckpt, held)
-            print(f"pretrained: {ckpt} ({load_checkpoint(ckpt).get('epoch')} epochs)")
+            print(f"pretrained: {ckpt} ({check_held_out(ckpt, held).get('epoch')} epochs)")
         else:
             unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
             sim = [str(write_simulated_bag(tmp / f"sim_{sensor}", sensor, args.sim_sweeps, seed=200 + i,
