@@ -155,6 +155,22 @@ def test_probe_steps_train_the_head_alone_then_the_encoder_too(realdata, tmp_pat
     weight, stats = "encoder.conv1.0.0.weight", "encoder.conv1.0.1.running_mean"
     assert not torch.equal(saved[3][weight], pretrained[weight[len("encoder."):]])  # then the encoder trains too
     assert not torch.equal(saved[3][stats], pretrained[stats[len("encoder."):]])
+
+    def save_then_stop(obj, path):  # a run that dies inside the probe phase, after step 1, resumes exactly
+        real_save(obj, path)
+        if obj["step"] == 1:
+            raise KeyboardInterrupt
+
+    seg.save_atomic = save_then_stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            seg.train_segmentation(src, tmp_path / "r", init=str(BUNDLED), steps=3, frames=1, probe_steps=2,
+                                   progress=False)
+    finally:
+        seg.save_atomic = real_save
+    resumed = seg.train_segmentation(src, tmp_path / "r", init=str(BUNDLED), steps=3, frames=1, probe_steps=2,
+                                     progress=False, resume=True)
+    _same_weights(tmp_path / "p/final.pth", resumed)
     with pytest.raises(ValueError, match="--probe-steps 3: must lie in 0..2"):
         seg.train_segmentation(src, tmp_path / "q", init=str(BUNDLED), steps=3, frames=1, probe_steps=3,
                                progress=False)

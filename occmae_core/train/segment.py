@@ -221,7 +221,7 @@ def train_segmentation(sources: list[str], out_dir: str | Path, init: str = "scr
         batch = [LabelledFrame(augment(f.points, rng), f.labels, f.origin) for f in batch]
         gen = torch.Generator().manual_seed(int(rng.integers(2 ** 62)))
         probing = step < probe_steps
-        if probe_steps:
+        if probe_steps and step in (start, probe_steps):  # the run (or a resumed one) starts, or the phase ends
             for p in encoder:  # without a gradient AdamW leaves them, and their moments, untouched
                 p.requires_grad_(not probing)
         net.train()
