@@ -13,7 +13,8 @@ real SemanticKITTI labels, the paper's label-efficiency figure in miniature.
    (``--backbone-lr-scale``, ``--keep-bn-stats``, ``--probe-steps``, ``--recalibrate-passes``) leave scratch,
    which trains every layer at the full rate, as it is.
 3. Evaluation (`occmae segment eval`'s code) on drives 03 and 04, which neither pretraining nor fine-tuning saw:
-   per-point mIoU over the classes present there, mean and spread (min-max) over the seeds.
+   per-point mIoU over the classes present there, mean and spread (min-max) over the seeds. To choose a recipe
+   without looking at them, validate first: ``--fine-tune-drives 00 01 --held-out-drives 02``.
 4. The frozen-backbone probe: decoder and classifier trained on all 30 scans on a frozen backbone, pretrained
    against random: what the node's published features alone hold.
 The table is printed and the curve (mIoU against labelled scans) drawn to ``--out``. Everything stays in a
@@ -47,7 +48,8 @@ FINE_TUNE, HELD_OUT = ("00", "01", "02"), ("03", "04")
 SIM_SENSORS = ("vlp16", "hdl32", "hdl64", "os1-128")
 
 
-def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], path: Path, title: str) -> Path:
+def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], path: Path, title: str,
+              held_out: list[str]) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,7 +66,7 @@ def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], pat
     ax.set_xticks(frames)
     ax.set_xticklabels([str(n) for n in frames])
     ax.set_xlabel("labelled scans used for fine-tuning")
-    ax.set_ylabel("mIoU (%) on held-out drives 03, 04")
+    ax.set_ylabel(f"mIoU (%) on held-out drives {', '.join(held_out)}")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -107,16 +109,26 @@ def main() -> None:
                     "from each of four sensors (vlp16, hdl32, hdl64, os1-128), written to the temporary folder")
     ap.add_argument("--pretrained", help="an occmae pretraining checkpoint to use instead of pretraining here; refused "
                     "when its recorded sources include a held-out drive")
+    ap.add_argument("--fine-tune-drives", nargs="+", default=list(FINE_TUNE), help="drives whose labels fine-tune "
+                    "(and whose scans, unlabelled, pretrain)")
+    ap.add_argument("--held-out-drives", nargs="+", default=list(HELD_OUT), help="drives scored, seen by neither "
+                    "stage (give a validation drive here, and the rest to --fine-tune-drives, to choose a recipe "
+                    "without looking at the test drives)")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
+    if set(args.fine_tune_drives) & set(args.held_out_drives):
+        sys.exit(f"--held-out-drives {' '.join(args.held_out_drives)}: also given to --fine-tune-drives")
     seqs = REALDATA / "kitti_odometry" / "sequences"
     if not seqs.is_dir():
         sys.exit(f"the SemanticKITTI drives are not under {seqs} (set OCCMAE_REALDATA)")
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(2)
-    tune = [str(seqs / d) for d in FINE_TUNE]
-    held = [str(seqs / d) for d in HELD_OUT]
+    tune = [str(seqs / d) for d in args.fine_tune_drives]
+    held = [str(seqs / d) for d in args.held_out_drives]
+    for d in tune + held:
+        if not Path(d, "labels").is_dir():
+            sys.exit(f"{d}: no SemanticKITTI drive with labels/ there")
     t0 = time.time()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -131,7 +143,8 @@ def main() -> None:
             ckpt = pretrain(preset("realtime"), PretrainOptions(sim + unlabelled, tmp / "pretrain",
                                                                 epochs=args.pretrain_epochs, batch_size=1,
                                                                 progress=False))
-            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives {', '.join(FINE_TUNE)}"
+            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives "
+                  f"{', '.join(args.fine_tune_drives)}"
                   f"{f', and {len(sim)} x {args.sim_sweeps} simulated sweeps' if sim else ''} "
                   f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
@@ -166,7 +179,8 @@ def main() -> None:
     probe_rows = [["pretrained features", cell(probe["pretrained"])], ["random features", cell(probe["random"])]]
     if args.probe_only:
         print(f"\nfrozen-backbone probe on all {max(args.frames)} scans, {args.steps} steps, seeds {args.seeds}; "
-              f"mIoU (%) on held-out drives {', '.join(HELD_OUT)}; classes absent there, left out: {', '.join(absent)}")
+              f"mIoU (%) on held-out drives {', '.join(args.held_out_drives)}; classes absent there, left out: "
+              f"{', '.join(absent)}")
         print(table(["frozen-backbone probe", "mIoU mean (min-max)"], probe_rows))
         ahead = min(probe["pretrained"]) > max(probe["random"])
         print(f"pretrained - random: {100 * (np.mean(probe['pretrained']) - np.mean(probe['random'])):+.1f}; "
@@ -178,7 +192,7 @@ def main() -> None:
         gap = 100 * (np.mean(p) - np.mean(s))
         beyond = "yes" if min(p) > max(s) else "no"
         rows.append([n, cell(p), cell(s), f"{gap:+.1f}", beyond])
-    print(f"\nmIoU (%) on held-out drives {', '.join(HELD_OUT)} (20 scans), {args.steps} steps, seeds {args.seeds}, "
+    print(f"\nmIoU (%) on held-out drives {', '.join(args.held_out_drives)}, {args.steps} steps, seeds {args.seeds}, "
           f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate"
           f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}"
           f"{f', after {args.probe_steps} steps of the head alone' if args.probe_steps else ''}"
@@ -191,8 +205,9 @@ def main() -> None:
     print(f"scratch with all {max(args.frames)} scans: {100 * full:.1f}; the pretrained curve reaches it with "
           f"{reach[0] if reach else 'none'} of them")
     print(table(["frozen-backbone probe (all scans)", "mIoU mean (min-max)"], probe_rows))
-    out = curve_png(args.frames, results, Path(args.out), f"SemanticKITTI miniature: fine-tuned on drives 00-02, "
-                    f"scored on 03-04 ({args.steps} steps, {len(args.seeds)} seeds)")
+    title = (f"SemanticKITTI miniature: fine-tuned on drives {', '.join(args.fine_tune_drives)}, scored on "
+             f"{', '.join(args.held_out_drives)} ({args.steps} steps, {len(args.seeds)} seeds)")
+    out = curve_png(args.frames, results, Path(args.out), title, args.held_out_drives)
     print(f"curve: {out}  ({time.time() - t0:.0f} s)")
 
 
