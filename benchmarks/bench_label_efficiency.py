@@ -114,6 +114,9 @@ def main() -> None:
     ap.add_argument("--held-out-drives", nargs="+", default=list(HELD_OUT), help="drives scored, seen by neither "
                     "stage (give a validation drive here, and the rest to --fine-tune-drives, to choose a recipe "
                     "without looking at the test drives)")
+    ap.add_argument("--pretrain-on-held-out", action="store_true", help="also pretrain on the held-out drives' scans, "
+                    "unlabelled (transductive: a team pretraining on all its own recordings, then scoring where it "
+                    "drives; the labels there still only score). Not the issue's protocol: say so when reporting")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
@@ -134,17 +137,19 @@ def main() -> None:
         tmp = Path(tmp)
         if args.pretrained:
             ckpt = Path(args.pretrained)
-            print(f"pretrained: {ckpt} ({check_held_out(ckpt, held).get('epoch')} epochs)")
+            loaded = load_checkpoint(ckpt) if args.pretrain_on_held_out else check_held_out(ckpt, held)
+            print(f"pretrained: {ckpt} ({loaded.get('epoch')} epochs)")
         else:
-            unlabelled = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))] + tune
+            objects = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))]
+            drives = args.fine_tune_drives + (args.held_out_drives if args.pretrain_on_held_out else [])
+            unlabelled = objects + tune + (held if args.pretrain_on_held_out else [])
             sim = [str(write_simulated_bag(tmp / f"sim_{sensor}", sensor, args.sim_sweeps, seed=200 + i,
                                            progress=False))
                    for i, sensor in enumerate(SIM_SENSORS)] if args.sim_sweeps else []
             ckpt = pretrain(preset("realtime"), PretrainOptions(sim + unlabelled, tmp / "pretrain",
                                                                 epochs=args.pretrain_epochs, batch_size=1,
                                                                 progress=False))
-            print(f"pretrained on {len(unlabelled) - len(tune)} object scans and drives "
-                  f"{', '.join(args.fine_tune_drives)}"
+            print(f"pretrained on {len(objects)} object scans and drives {', '.join(drives)}"
                   f"{f', and {len(sim)} x {args.sim_sweeps} simulated sweeps' if sim else ''} "
                   f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
@@ -196,7 +201,9 @@ def main() -> None:
           f"pretrained encoder at {args.backbone_lr_scale:g}x the learning rate"
           f"{', its BatchNorm statistics kept' if args.keep_bn_stats else ''}"
           f"{f', after {args.probe_steps} steps of the head alone' if args.probe_steps else ''}"
-          f"{f', its statistics re-estimated ({args.recalibrate_passes} passes)' if args.recalibrate_passes else ''}; "
+          f"{f', its statistics re-estimated ({args.recalibrate_passes} passes)' if args.recalibrate_passes else ''}"
+          f"{'; TRANSDUCTIVE: pretrained on the held-out scans too, unlabelled' if args.pretrain_on_held_out else ''}"
+          "; "
           f"classes absent there, left out: {', '.join(absent)}")
     print(table(["labelled scans", "pretrained mean (min-max)", "scratch mean (min-max)", "pretrained - scratch",
                  "beyond the spread"], rows))
@@ -206,7 +213,8 @@ def main() -> None:
           f"{reach[0] if reach else 'none'} of them")
     print(table(["frozen-backbone probe (all scans)", "mIoU mean (min-max)"], probe_rows))
     title = (f"SemanticKITTI miniature: fine-tuned on drives {', '.join(args.fine_tune_drives)}, scored on "
-             f"{', '.join(args.held_out_drives)} ({args.steps} steps, {len(args.seeds)} seeds)")
+             f"{', '.join(args.held_out_drives)} ({args.steps} steps, {len(args.seeds)} seeds)"
+             + (", transductive pretraining" if args.pretrain_on_held_out else ""))
     out = curve_png(args.frames, results, Path(args.out), title, args.held_out_drives)
     print(f"curve: {out}  ({time.time() - t0:.0f} s)")
 
