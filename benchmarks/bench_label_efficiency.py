@@ -15,12 +15,15 @@ real SemanticKITTI labels, the paper's label-efficiency figure in miniature.
 3. Evaluation (`occmae segment eval`'s code) on drives 03 and 04, which neither pretraining nor fine-tuning saw:
    per-point mIoU over the classes present there, mean and spread (min-max) over the seeds. To choose a recipe
    without looking at them, validate first: ``--fine-tune-drives 00 01 --held-out-drives 02``.
+   ``--pretrain-on-held-out`` adds the scored drives' scans, unlabelled, to pretraining: the transductive case of
+   a team that pretrains on all its recordings (not the held-out protocol; the output says so).
 4. The frozen-backbone probe: decoder and classifier trained on all 30 scans on a frozen backbone, pretrained
    against random: what the node's published features alone hold.
 The table is printed and the curve (mIoU against labelled scans) drawn to ``--out``. Everything stays in a
 temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults; session 10's run
 (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --probe-steps 100 --backbone-lr-scale 0.1 --keep-bn-stats
---recalibrate-passes 8``) about 50.
+--recalibrate-passes 8``) about 50; session 11's (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --frames 1 2
+5 15 30 --recalibrate-passes 8``) 58.
 """
 from __future__ import annotations
 
