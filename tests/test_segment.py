@@ -86,6 +86,27 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+def _stopped_then_resumed(out: Path, stop_after: int, **options) -> Path:
+    """``train_segmentation(**options)`` into ``out``, interrupted right after the checkpoint of step
+    ``stop_after``, then resumed: the resumed run's final checkpoint."""
+    import occmae_core.train.segment as seg
+
+    real_save = seg.save_atomic
+
+    def save_then_stop(obj, path):
+        real_save(obj, path)
+        if obj["step"] == stop_after:
+            raise KeyboardInterrupt
+
+    seg.save_atomic = save_then_stop
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            seg.train_segmentation(out_dir=out, progress=False, **options)
+    finally:
+        seg.save_atomic = real_save
+    return seg.train_segmentation(out_dir=out, progress=False, resume=True, **options)
+
+
 def _same_weights(a: Path, b: Path) -> None:
     from occmae_core.train.segment import load_segmentation
 
@@ -155,21 +176,9 @@ def test_probe_steps_train_the_head_alone_then_the_encoder_too(realdata, tmp_pat
     weight, stats = "encoder.conv1.0.0.weight", "encoder.conv1.0.1.running_mean"
     assert not torch.equal(saved[3][weight], pretrained[weight[len("encoder."):]])  # then the encoder trains too
     assert not torch.equal(saved[3][stats], pretrained[stats[len("encoder."):]])
-
-    def save_then_stop(obj, path):  # a run that dies inside the probe phase, after step 1, resumes exactly
-        real_save(obj, path)
-        if obj["step"] == 1:
-            raise KeyboardInterrupt
-
-    seg.save_atomic = save_then_stop
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            seg.train_segmentation(src, tmp_path / "r", init=str(BUNDLED), steps=3, frames=1, probe_steps=2,
-                                   progress=False)
-    finally:
-        seg.save_atomic = real_save
-    resumed = seg.train_segmentation(src, tmp_path / "r", init=str(BUNDLED), steps=3, frames=1, probe_steps=2,
-                                     progress=False, resume=True)
+    # a run that dies inside the probe phase, after step 1, resumes exactly
+    resumed = _stopped_then_resumed(tmp_path / "r", 1, sources=src, init=str(BUNDLED), steps=3, frames=1,
+                                    probe_steps=2)
     _same_weights(tmp_path / "p/final.pth", resumed)
     with pytest.raises(ValueError, match="--probe-steps 3: must lie in 0..2"):
         seg.train_segmentation(src, tmp_path / "q", init=str(BUNDLED), steps=3, frames=1, probe_steps=3,
@@ -212,20 +221,8 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_weights(realdata, 
     src = [_drive(realdata, "00")]
     full = seg.train_segmentation(src, tmp_path / "full", init="scratch", steps=4, frames=2, progress=False)
     stopped = tmp_path / "stopped"
-    real_save = seg.save_atomic
-
-    def save_then_stop(obj, path):  # the run dies right after its epoch-1 checkpoint (step 2 of 4)
-        real_save(obj, path)
-        if obj["step"] == 2:
-            raise KeyboardInterrupt
-
-    seg.save_atomic = save_then_stop
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            seg.train_segmentation(src, stopped, init="scratch", steps=4, frames=2, progress=False)
-    finally:
-        seg.save_atomic = real_save
-    resumed = seg.train_segmentation(src, stopped, init="scratch", steps=4, frames=2, progress=False, resume=True)
+    # the run dies right after its epoch-1 checkpoint (step 2 of 4)
+    resumed = _stopped_then_resumed(stopped, 2, sources=src, init="scratch", steps=4, frames=2)
     _same_weights(full, resumed)
     rows = (stopped / "metrics.csv").read_text().splitlines()
     assert [r.split(",")[0] for r in rows] == ["step", "1", "2", "3", "4"]
