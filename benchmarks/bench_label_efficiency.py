@@ -145,7 +145,7 @@ def main() -> None:
         else:
             objects = [str(p) for p in sorted((REALDATA / "kitti_object").glob("*.bin"))]
             drives = args.fine_tune_drives + (args.held_out_drives if args.pretrain_on_held_out else [])
-            unlabelled = objects + tune + (held if args.pretrain_on_held_out else [])
+            unlabelled = objects + [str(seqs / d) for d in drives]
             sim = [str(write_simulated_bag(tmp / f"sim_{sensor}", sensor, args.sim_sweeps, seed=200 + i,
                                            progress=False))
                    for i, sensor in enumerate(SIM_SENSORS)] if args.sim_sweeps else []
