@@ -10,7 +10,7 @@ setup(
     license="Apache-2.0",
     python_requires=">=3.10",
     packages=find_packages(include=["occmae_core", "occmae_core.*", "occmae_ros", "occmae_ros.*"]),
-    package_data={"occmae_ros": ["checkpoints/*.pth", "config/*.xml"]},
+    package_data={"occmae_ros": ["checkpoints/*.pth", "config/*.xml"], "occmae_core": ["model/native/*.cpp"]},
     include_package_data=True,
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
-from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
+from occmae_core.model.fast_encoder import FastEncoder, bf16_supported, native_unfit
 from occmae_core.model.occmae import OccupancyMAE, Prediction
 from occmae_core.truth import ray_crossings
 from occmae_core.voxelize import occupied_coords, voxel_centers
@@ -96,6 +96,16 @@ class OnlinePredictor:
         r = np.hypot(xc[None, :], yc[:, None])
         self._outside = (r < min_range) | (r > max_range)
         self._column_range = torch.from_numpy(r)  # [ny, nx] horizontal range of each column's centre, m
+
+    def encoder_description(self) -> str:
+        """What runs the encoder, in words: ``spconv``, or the fast path's dtype and backend (``bfloat16, native
+        kernels``; ``float32, PyTorch (native kernels unavailable: <why>)``)."""
+        if self.fast_encoder is None:
+            return self.encoder_kind
+        if self.fast_encoder.backend == "native":
+            return f"{self.encoder_kind}, native kernels"
+        why = native_unfit(self.fast_encoder.stages, self.fast_encoder.dtype)
+        return f"{self.encoder_kind}, PyTorch" + (f" (native kernels unavailable: {why})" if why else "")
 
     @staticmethod
     def resolve_encoder(name: str, device: torch.device) -> str:

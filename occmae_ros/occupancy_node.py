@@ -94,7 +94,8 @@ class OccupancyNode(Node):
         p("input_qos", "best_available", _describe("best_available, sensor_data, reliable or system_default"))
         p("num_threads", 2, _describe("torch CPU threads", 1, 256, integer=True))
         p("encoder", "auto", _describe("encoder implementation: auto, spconv, float32 or bfloat16 (auto: the "
-                                       "PyTorch gather-GEMM path, bfloat16 where the CPU has it; spconv on CUDA)"))
+                                       "fast CPU path, native kernels where they build, bfloat16 where the CPU "
+                                       "has it; spconv on CUDA)"))
 
         torch.set_num_threads(int(self.get_parameter("num_threads").value))
         self.device = self._device(str(self.get_parameter("device").value))
@@ -143,7 +144,7 @@ class OccupancyNode(Node):
         self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f"occupancy_node ready: checkpoint {self.checkpoint} ({model.config.name} preset, "
                                f"features {', '.join(self.channels)}, {model.config.decoder.kind} decoder), device "
-                               f"{self.device}, encoder {self.predictor.encoder_kind}, input QoS {qos_name}")
+                               f"{self.device}, encoder {self.predictor.encoder_description()}, input QoS {qos_name}")
 
     # ------------------------------------------------------------------ parameters
     def _device(self, name: str) -> torch.device:

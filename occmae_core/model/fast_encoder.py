@@ -24,6 +24,7 @@ import spconv.pytorch as spconv
 import torch
 from torch import nn
 
+from occmae_core.model import native
 from occmae_core.model.encoder import VoxelBackBone8x
 
 #: Grids up to this many cells (batch included) use a dense int32 index table for neighbour lookups.
@@ -153,15 +154,26 @@ class FoldedConv:
         c_out = w.shape[0]
         scale, bias = fold_batchnorm(norm, getattr(conv, "bias", None), c_out, w.device)
         self.weight = (w * scale[:, None, None, None, None]).reshape(c_out, -1).t().contiguous().to(dtype)
+        self.dtype = dtype
         self.bias = bias.to(dtype)
         self.kernel = tuple(conv.kernel_size)
         self.stride, self.padding = tuple(conv.stride), tuple(conv.padding)
         self.submanifold = isinstance(conv, spconv.SubMConv3d)
         self.key = conv.indice_key
+        self.native_weight = None  # the native kernels' layout, set by FastEncoder where it uses them
 
     def __call__(self, features: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+        if self.native_weight is not None:
+            return native.conv(features, neighbours, self.native_weight, self.native_bias, relu=True)
         out = torch.addmm(self.bias, gather_rows(features, neighbours).reshape(len(neighbours), -1), self.weight)
         return out.relu_()
+
+    def use_native(self) -> None:
+        """Switch this layer to the native kernel (it skips absent taps instead of multiplying zero rows)."""
+        k = self.kernel[0] * self.kernel[1] * self.kernel[2]
+        w = self.weight.float().reshape(k, -1, self.weight.shape[1])
+        self.native_weight = native.pack_weight(w, self.dtype)
+        self.native_bias = self.bias.float().contiguous()
 
 
 def _blocks(seq: nn.Module) -> list[tuple[nn.Module, nn.BatchNorm1d]]:
@@ -177,18 +189,34 @@ class FastEncoder:
     Args:
         encoder: the trained encoder.
         dtype: compute type, ``torch.float32`` or ``torch.bfloat16`` (see :func:`bf16_supported`).
+        backend: ``"native"``: the C++ kernels of :mod:`occmae_core.model.native` (a hash-table kernel map and a
+            convolution that skips absent taps); ``"torch"``: kernel maps and gather-GEMM in PyTorch operations;
+            ``"auto"`` (default): native where it builds and serves this encoder's layers and dtype, else torch.
+            ``backend`` (the attribute) says which one runs.
     """
 
-    def __init__(self, encoder: VoxelBackBone8x, dtype: torch.dtype = torch.float32):
+    def __init__(self, encoder: VoxelBackBone8x, dtype: torch.dtype = torch.float32, backend: str = "auto"):
+        if backend not in ("auto", "native", "torch"):
+            raise ValueError(f"backend must be 'auto', 'native' or 'torch', got {backend!r}")
         self.dtype = dtype
         self.sparse_shape = tuple(encoder.sparse_shape)
         self.stages = [[FoldedConv(c, n, dtype) for c, n in _blocks(getattr(encoder, name))]
                        for name in ("conv_input", "conv1", "conv2", "conv3", "conv4", "conv_out")]
+        why_not = native_unfit(self.stages, dtype)
+        if backend == "native" and why_not:
+            raise RuntimeError(f"the native backend cannot run this encoder: {why_not}")
+        self.backend = "native" if backend == "native" or (backend == "auto" and not why_not) else "torch"
+        if self.backend == "native":
+            for stage in self.stages:
+                for conv in stage:
+                    conv.use_native()
 
     @torch.no_grad()
     def __call__(self, features: torch.Tensor, coords: torch.Tensor, batch_size: int
                  ) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
         """Same contract as :meth:`VoxelBackBone8x.forward` (features (M, C_in), coords (M, 4) (b, z, y, x))."""
+        if self.backend == "native":
+            return self._native(features, coords, batch_size)
         cells = batch_size * int((torch.tensor(self.sparse_shape) + 2).prod())  # the padded grid's keys
         # int32 keys where they fit: half the memory traffic of the index arithmetic
         index = LevelIndex(coords.to(torch.int32 if cells < 2 ** 31 - 1 else torch.int64), self.sparse_shape,
@@ -208,6 +236,48 @@ class FastEncoder:
             outputs.append(spconv.SparseConvTensor(x.float(), index.coords.int(), list(index.shape), batch_size))
         multi = dict(zip(("x_conv1", "x_conv2", "x_conv3", "x_conv4"), outputs[1:5]))
         return outputs[5], multi
+
+    def _native(self, features: torch.Tensor, coords: torch.Tensor, batch_size: int
+                ) -> tuple[spconv.SparseConvTensor, dict[str, spconv.SparseConvTensor]]:
+        coords = coords.to(torch.int32).contiguous()
+        shape = self.sparse_shape
+        x = features.to(self.dtype)
+        if self.dtype == torch.bfloat16 and x.shape[1] % 2:  # pack_weight gave the weight a zero input channel
+            x = torch.cat([x, x.new_zeros(len(x), 1)], dim=1)
+        x = x.contiguous()
+        maps: dict[str, torch.Tensor] = {}
+        outputs = []
+        for stage in self.stages:
+            for conv in stage:
+                if conv.submanifold:
+                    if conv.key not in maps:
+                        half = tuple(k // 2 for k in conv.kernel)
+                        maps[conv.key] = native.conv_map(coords, coords, shape, conv.kernel, (1, 1, 1), half)
+                    x = conv(x, maps[conv.key])
+                else:
+                    out_shape = tuple((n + 2 * p - k) // s + 1
+                                      for n, k, s, p in zip(shape, conv.kernel, conv.stride, conv.padding))
+                    out_coords = native.strided_outputs(coords, out_shape, conv.kernel, conv.stride, conv.padding)
+                    x = conv(x, native.conv_map(coords, out_coords, shape, conv.kernel, conv.stride, conv.padding))
+                    coords, shape = out_coords, out_shape
+            outputs.append(spconv.SparseConvTensor(x.float(), coords, list(shape), batch_size))
+        multi = dict(zip(("x_conv1", "x_conv2", "x_conv3", "x_conv4"), outputs[1:5]))
+        return outputs[5], multi
+
+
+def native_unfit(stages: list[list[FoldedConv]], dtype: torch.dtype) -> str | None:
+    """Why the native kernels cannot run these layers in ``dtype`` (None: they can)."""
+    if native.library() is None:
+        return native.unavailable_reason()
+    if dtype == torch.bfloat16 and not native.has_bf16():
+        return "its build has no bfloat16 kernels (the processor lacks AVX-512-BF16)"
+    if dtype not in (torch.float32, torch.bfloat16):
+        return f"no kernels for {dtype}"
+    for stage in stages:
+        for conv in stage:
+            if not native.supports(conv.weight.shape[1]):
+                return f"no kernel for {conv.weight.shape[1]} output channels"
+    return None
 
 
 def bf16_supported() -> bool:

@@ -1,0 +1,226 @@
+"""The native sparse-convolution kernels (``native/sparse_conv.cpp``): built on first use, loaded with ctypes.
+
+The C++ file needs no PyTorch headers, so it compiles in seconds with the system's ``g++`` (``-O3 -march=native``:
+AVX-512 and AVX-512-BF16 where the processor has them). The library is cached under ``$OCCMAE_CACHE`` (default
+``~/.cache/occmae``) by a hash of the source, the compiler command and the processor, written atomically, so a
+second process, or a changed processor, never loads a stale or half-written build.
+
+:func:`library` returns None, and :func:`unavailable_reason` says why, where there is no compiler, the build fails,
+or ``OCCMAE_NATIVE=0`` turns it off; callers then use the PyTorch path.
+
+Every function takes contiguous tensors and checks their dtype and shape: a wrong buffer here is a wrong read of
+memory, not an exception.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).resolve().parent / "native" / "sparse_conv.cpp"
+FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp"]
+
+_lib: ctypes.CDLL | None = None
+_reason: str | None = None
+_tried = False
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("OCCMAE_CACHE", str(Path.home() / ".cache" / "occmae"))) / "native"
+
+
+def _processor() -> str:
+    try:
+        info = open("/proc/cpuinfo").read()
+    except OSError:
+        return platform.processor()
+    lines = [ln for ln in info.splitlines() if ln.startswith(("model name", "flags"))]
+    return "\n".join(sorted(set(lines)))
+
+
+def _build(compiler: str) -> Path:
+    digest = hashlib.sha256()
+    for part in (SOURCE.read_bytes(), " ".join([compiler, *FLAGS]).encode(), _processor().encode()):
+        digest.update(part)
+    target = _cache_dir() / f"sparse_conv-{digest.hexdigest()[:16]}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    os.close(fd)
+    try:
+        run = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+        if run.returncode:
+            raise RuntimeError(f"{compiler} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
+    lib.occ_has_bf16.restype = i32
+    lib.occ_supports.argtypes, lib.occ_supports.restype = [i32], i32
+    lib.occ_set_dense_cells.argtypes, lib.occ_set_dense_cells.restype = [i64], i64
+    lib.occ_conv_map.argtypes = [p, i64, p, i64, p, p, p, p, p, i32]
+    lib.occ_conv_map.restype = None
+    lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
+    lib.occ_strided_outputs.restype = i64
+    for name in ("occ_conv_f32", "occ_conv_bf16"):
+        getattr(lib, name).argtypes = [p, i64, i32, p, i64, i32, p, p, i32, i32, p, i32]
+        getattr(lib, name).restype = i32
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernels, building them on the first call; None where they cannot be had (see
+    :func:`unavailable_reason`)."""
+    global _lib, _reason, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    if os.environ.get("OCCMAE_NATIVE", "1") == "0":
+        _reason = "turned off by OCCMAE_NATIVE=0"
+        return None
+    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if compiler is None:
+        _reason = "no C++ compiler (g++ or $CXX) on PATH"
+    else:
+        try:
+            lib = ctypes.CDLL(str(_build(compiler)))
+            _declare(lib)
+            _lib = lib
+        except (OSError, RuntimeError) as err:
+            _reason = str(err)
+    if _lib is None:
+        log.warning("native sparse kernels unavailable (%s); using the PyTorch path", _reason)
+    return _lib
+
+
+def unavailable_reason() -> str | None:
+    """Why :func:`library` returned None (None while it is loaded or not yet tried)."""
+    return _reason
+
+
+def has_bf16() -> bool:
+    """Whether the loaded build has the bfloat16 kernels (a processor with AVX-512-BF16)."""
+    lib = library()
+    return bool(lib is not None and lib.occ_has_bf16())
+
+
+def supports(c_out: int) -> bool:
+    """Whether the kernels take a convolution with ``c_out`` output channels (16, 32, 64, 128)."""
+    lib = library()
+    return bool(lib is not None and lib.occ_supports(int(c_out)))
+
+
+def set_dense_cells(cells: int) -> int:
+    """Largest grid (cells, batch included) whose lookups use a dense table rather than the hash (default
+    2 ** 24); returns the previous limit. For tests of the hash path."""
+    return int(library().occ_set_dense_cells(int(cells)))
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+def _check(t: torch.Tensor, dtype: torch.dtype, shape: tuple, name: str) -> None:
+    if t.dtype != dtype or not t.is_contiguous() or t.device.type != "cpu":
+        raise ValueError(f"{name}: expected a contiguous CPU {dtype} tensor, got {t.dtype} on {t.device}"
+                         f"{'' if t.is_contiguous() else ', not contiguous'}")
+    if tuple(t.shape) != tuple(shape) and not (len(shape) == t.dim() and all(
+            s is None or s == n for s, n in zip(shape, t.shape))):
+        raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+
+
+def _triple(v) -> torch.Tensor:
+    return torch.tensor([int(a) for a in v], dtype=torch.int32)
+
+
+def conv_map(in_coords: torch.Tensor, out_coords: torch.Tensor, shape, kernel, stride, padding,
+             threads: int | None = None) -> torch.Tensor:
+    """(M_out, K) int32 rows of ``in_coords`` ((M_in, 4) int32 (b, z, y, x), on a grid of ``shape`` (nz, ny, nx))
+    that tap t of a convolution reads for output ``out_coords[o]`` (input ``o * stride - padding + t`` per axis,
+    taps in kz, ky, kx order); M_in where that voxel is absent."""
+    lib = library()
+    _check(in_coords, torch.int32, (None, 4), "in_coords")
+    _check(out_coords, torch.int32, (None, 4), "out_coords")
+    k = int(kernel[0]) * int(kernel[1]) * int(kernel[2])
+    nbr = torch.empty((len(out_coords), k), dtype=torch.int32)
+    keep = [_triple(v) for v in (shape, kernel, stride, padding)]
+    lib.occ_conv_map(_ptr(in_coords), len(in_coords), _ptr(out_coords), len(out_coords), *map(_ptr, keep),
+                     _ptr(nbr), threads or torch.get_num_threads())
+    return nbr
+
+
+def strided_outputs(in_coords: torch.Tensor, out_shape, kernel, stride, padding) -> torch.Tensor:
+    """(M_out, 4) int32: every voxel of the grid ``out_shape`` a strided convolution reaches from ``in_coords``
+    ((M_in, 4) int32 (b, z, y, x)), sorted by (b, z, y, x)."""
+    lib = library()
+    _check(in_coords, torch.int32, (None, 4), "in_coords")
+    if max(out_shape) >= 1 << 16 or (len(in_coords) and int(in_coords[:, 0].max()) >= 1 << 15):
+        raise ValueError(f"grid {tuple(out_shape)} or batch too large for the native kernels' 16-bit keys")
+    k = int(kernel[0]) * int(kernel[1]) * int(kernel[2])
+    buf = torch.empty((len(in_coords) * k, 4), dtype=torch.int32)
+    keep = [_triple(v) for v in (out_shape, kernel, stride, padding)]
+    n = lib.occ_strided_outputs(_ptr(in_coords), len(in_coords), *map(_ptr, keep), _ptr(buf))
+    return buf[:n].clone()
+
+
+def conv(x: torch.Tensor, neighbours: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, relu: bool,
+         threads: int | None = None) -> torch.Tensor:
+    """act(bias + sum over present taps of ``x[neighbours[:, t]] @ weight[t]``): (M, C_out), x's dtype.
+
+    Args:
+        x: (N, C_in) float32 or bfloat16 features (bfloat16: C_in even).
+        neighbours: (M, K) int32 rows of x, N where absent (:func:`conv_map`).
+        weight: float32 (K, C_in, C_out), or bfloat16 (K, C_in / 2, C_out, 2) (:func:`pack_weight`).
+        bias: (C_out,) float32.
+        relu: apply ReLU.
+    """
+    lib = library()
+    n, c_in = x.shape
+    m, k = neighbours.shape
+    c_out = bias.shape[0]
+    _check(neighbours, torch.int32, (m, k), "neighbours")
+    _check(bias, torch.float32, (c_out,), "bias")
+    out = torch.empty((m, c_out), dtype=x.dtype)
+    if x.dtype == torch.float32:
+        _check(x, torch.float32, (n, c_in), "x")
+        _check(weight, torch.float32, (k, c_in, c_out), "weight")
+        fn = lib.occ_conv_f32
+    elif x.dtype == torch.bfloat16:
+        _check(x, torch.bfloat16, (n, c_in), "x")
+        _check(weight, torch.bfloat16, (k, c_in // 2, c_out, 2), "weight")
+        fn = lib.occ_conv_bf16
+    else:
+        raise ValueError(f"x: float32 or bfloat16, got {x.dtype}")
+    code = fn(_ptr(x), n, c_in, _ptr(neighbours), m, k, _ptr(weight), _ptr(bias), c_out, int(relu), _ptr(out),
+              threads or torch.get_num_threads())
+    if code:
+        raise ValueError({-1: f"no native kernel for {c_out} output channels (16, 32, 64, 128)",
+                          -2: "this build has no bfloat16 kernels (the processor lacks AVX-512-BF16)",
+                          -3: f"bfloat16 needs an even number of input channels, got {c_in}"}[code])
+    return out
+
+
+def pack_weight(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """(K, C_in, C_out) float32 weight in the kernels' layout for ``dtype``: itself for float32; for bfloat16,
+    (K, ceil(C_in / 2), C_out, 2), pairs of input channels interleaved (an odd C_in gains a zero channel)."""
+    if dtype == torch.float32:
+        return weight.float().contiguous()
+    k, c_in, c_out = weight.shape
+    if c_in % 2:
+        weight = torch.cat([weight, weight.new_zeros(k, 1, c_out)], dim=1)
+    return weight.reshape(k, -1, 2, c_out).transpose(2, 3).contiguous().to(torch.bfloat16)
