@@ -107,12 +107,13 @@ def main() -> None:
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
                             and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"
             rows.append([name, s["frames_in"], s["frames_answered"], s["frames_dropped"], f"{s['latency_ms_p50']:.0f}",
-                         f"{s['latency_ms_p99']:.0f}", f"{s['processing_ms_p50']:.0f}",
+                         f"{s['latency_ms_p90']:.0f}", f"{s['latency_ms_p99']:.0f}",
+                         f"{s['processing_ms_p50']:.0f} / {s['processing_ms_p99']:.0f}",
                          " / ".join(f"{st[k]:.0f}" for k in ("filter", "model", "occupancy", "features")),
                          met if goal else "-"])
     print(f"10 Hz, {args.frames} real HDL-64E clouds per preset ({args.layout} layout), 2 CPU threads in the node; "
           "times in ms; goal (realtime): p50 <= 100, p99 <= 150, >= 95 % answered")
-    print(table(["preset", "in", "answered", "dropped", "e2e p50", "e2e p99", "node p50",
+    print(table(["preset", "in", "answered", "dropped", "e2e p50", "e2e p90", "e2e p99", "node p50 / p99",
                  "stages: filter / model / occupancy / features", "goal met"], rows))
 
 

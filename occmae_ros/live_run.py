@@ -129,8 +129,10 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     rclpy.shutdown()
     pct = lambda q: float(np.percentile(lat, q)) if lat else float("nan")
     summary = {"bag": str(bag), "frames_in": n_in, "frames_answered": n_out, "frames_dropped": n_in - n_out,
-               "latency_ms_p50": pct(50), "latency_ms_p99": pct(99), "latency_ms_max": max(lat) if lat else float("nan"),
-               "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"), "rate": rate}
+               "latency_ms_p50": pct(50), "latency_ms_p90": pct(90), "latency_ms_p99": pct(99),
+               "latency_ms_max": max(lat) if lat else float("nan"),
+               "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"),
+               "processing_ms_p99": float(np.percentile(proc_ms, 99)) if proc_ms else float("nan"), "rate": rate}
     if png and grid is not None:
         summary["png"] = str(render_grid_png(grid, points, png, checkpoint))
     return summary

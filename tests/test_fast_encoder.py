@@ -229,3 +229,24 @@ def test_native_build_is_cached_by_source_and_processor(fresh_native):
         setattr(native, name, value)
     assert native.library() is not None
     assert built[0].stat().st_mtime_ns == stamp, "a second process loads the cached build, it does not rebuild"
+
+
+@pytest.mark.parametrize("c_in, c_out, shape, stride, padding, output_padding", [
+    (8, 1, (5, 6, 9), (3, 2, 2), (1, 1, 1), (1, 1, 1)),  # the dense decoder's output layer, on a small grid
+    (6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0)),  # a z stride beyond the kernel: rows that get no tap
+    (2, 2, (4, 3, 5), (1, 3, 2), (0, 2, 1), (0, 2, 1)),  # stride 1, and a padding beyond what x reaches
+])
+def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, stride, padding, output_padding):
+    """Two samples, asymmetric grids and strides, with and without bias and ReLU, against F.conv_transpose3d."""
+    _need("native")
+    g = torch.Generator().manual_seed(sum(shape))
+    x = torch.randn(2, c_in, *shape, generator=g)
+    w = torch.randn(c_in, c_out, 3, 3, 3, generator=g)
+    for bias in (torch.randn(c_out, generator=g), None):
+        for relu in (False, True):
+            want = torch.nn.functional.conv_transpose3d(x, w, bias, stride, padding, output_padding)
+            want = want.relu() if relu else want
+            got = native.conv_transpose3d(x, w, bias, stride, padding, output_padding, relu)
+            assert got.shape == want.shape
+            assert torch.allclose(got, want, atol=1e-5 * float(want.abs().max()), rtol=0), (bias is None, relu)
+            assert not torch.allclose(got[0], got[1])

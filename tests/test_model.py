@@ -617,11 +617,17 @@ def _trained_like(decoder) -> None:
         decoder.deconv3.weight.copy_(torch.randn(decoder.deconv3.weight.shape, generator=g) * 0.3)
 
 
-def test_folded_dense_decoder_equals_the_module_with_its_batchnorm_statistics():
+@pytest.mark.parametrize("native_output_layer", [True, False])
+def test_folded_dense_decoder_equals_the_module_with_its_batchnorm_statistics(native_output_layer, monkeypatch):
     import spconv.pytorch as spconv
 
+    from occmae_core.model import native
     from occmae_core.model.decoders import DenseDecoder, FoldedDenseDecoder
 
+    if native_output_layer and native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
+    if not native_output_layer:
+        monkeypatch.setattr(FoldedDenseDecoder, "NATIVE_MAX_CHANNELS", 0)
     decoder = DenseDecoder().eval()
     _trained_like(decoder)
     # two samples on an asymmetric grid (ny / 8 = 5, nx / 8 = 7), the second with other voxels than the first

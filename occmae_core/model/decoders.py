@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from occmae_core.model import native
 from occmae_core.model.fast_encoder import LevelIndex, fold_batchnorm, gather_rows, submanifold_map
 
 
@@ -55,8 +56,9 @@ class FoldedDenseDecoder:
     """Inference-only twin of a trained :class:`DenseDecoder`: each BatchNorm (eval statistics) folded into its
     transposed convolution's weight and a bias, ReLU in place. The same convolutions, without the two BatchNorm
     passes over the large intermediate grids: 30 -> 20 ms on the realtime preset's grid on 2 threads
-    (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``). Build it again
-    after the weights change.
+    (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``); the
+    few-channel output layer on the native kernel (:func:`occmae_core.model.native.conv_transpose3d`) where it
+    builds. Build it again after the weights change.
 
     Where the encoder's output leaves part of the bird's-eye view empty (a sparse sensor, an open scene), only the
     rectangle of columns that an active cell can reach is decoded (with a margin); the rest is the decoder's output
@@ -78,8 +80,16 @@ class FoldedDenseDecoder:
                                 conv.padding, conv.output_padding, relu))
         self._background: dict[tuple[int, ...], torch.Tensor] = {}
 
+    #: layers with at most this many output channels run on the native kernel where it is available (oneDNN
+    #: is slow with few: the output layer, 8 -> 1 channels onto the full grid, took 11-15 ms there against 4 ms)
+    NATIVE_MAX_CHANNELS = 4
+
     def _decode(self, x: torch.Tensor) -> torch.Tensor:
         for w, bias, stride, padding, output_padding, relu in self.layers:
+            if (w.shape[1] <= self.NATIVE_MAX_CHANNELS and x.device.type == "cpu" and x.dtype == torch.float32
+                    and native.library() is not None):
+                x = native.conv_transpose3d(x.contiguous(), w, bias, stride, padding, output_padding, relu)
+                continue
             x = F.conv_transpose3d(x, w, bias, stride, padding, output_padding)
             if relu:
                 x = x.relu_()

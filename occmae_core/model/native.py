@@ -78,6 +78,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_conv_map.restype = None
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
+    lib.occ_conv_transpose3d_f32.argtypes = [p, i32, i32, i32, i32, p, p, i32, p, p, p, i32, i32, i32, i32, p, i32]
+    lib.occ_conv_transpose3d_f32.restype = i32
     for name in ("occ_conv_f32", "occ_conv_bf16"):
         getattr(lib, name).argtypes = [p, i64, i32, p, i64, i32, p, p, i32, i32, p, i32]
         getattr(lib, name).restype = i32
@@ -224,3 +226,28 @@ def pack_weight(weight: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     if c_in % 2:
         weight = torch.cat([weight, weight.new_zeros(k, 1, c_out)], dim=1)
     return weight.reshape(k, -1, 2, c_out).transpose(2, 3).contiguous().to(torch.bfloat16)
+
+
+def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride, padding,
+                     output_padding, relu: bool, threads: int | None = None) -> torch.Tensor:
+    """``F.conv_transpose3d`` (+ ReLU) for float32 [B, C_in, Z, Y, X] inputs and [C_in, C_out, kz, ky, kx] weights,
+    by phases: no scatter, multiply-adds over contiguous input rows (what serves the dense decoder's few-channel
+    layers, where oneDNN is slow). Returns [B, C_out, Zo, Yo, Xo]."""
+    lib = library()
+    b, c_in, z, y, xs = x.shape
+    _check(x, torch.float32, tuple(x.shape), "x")
+    _check(weight, torch.float32, (c_in, None, None, None, None), "weight")
+    c_out = weight.shape[1]
+    kernel = weight.shape[2:]
+    if bias is not None:
+        _check(bias, torch.float32, (c_out,), "bias")
+    size = [(n - 1) * s - 2 * p + k + o for n, s, p, k, o in zip((z, y, xs), stride, padding, kernel, output_padding)]
+    out = torch.empty((b, c_out, *size), dtype=torch.float32)
+    keep = [_triple(v) for v in (kernel, stride, padding)]
+    for i in range(b):
+        code = lib.occ_conv_transpose3d_f32(_ptr(x[i]), c_in, z, y, xs, _ptr(weight), 0 if bias is None else _ptr(bias),
+                                            c_out, *map(_ptr, keep), *size, int(relu), _ptr(out[i]),
+                                            threads or torch.get_num_threads())
+        if code:
+            raise ValueError(f"x: rows of {size[2]} voxels are longer than the native kernel takes (4096)")
+    return out

@@ -417,4 +417,67 @@ int occ_conv_bf16(const uint16_t* x, int64_t n_in, int c_in, const int32_t* nbr,
 #endif
 }
 
+// Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
+// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
+// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
+// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
+// w[ci, co, tz, ty, r + sx * j]: contiguous multiply-adds over input rows, which vectorize, and no scatter.
+// Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
+int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
+                             int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
+                             int z_out, int y_out, int x_out, int relu, float* out, int threads) {
+    constexpr int ROW = 4096;
+    const int kz = kernel[0], ky = kernel[1], kx = kernel[2];
+    const int sz = stride[0], sy = stride[1], sx = stride[2];
+    const int pz = padding[0], py = padding[1], px = padding[2];
+    const int64_t plane = int64_t(y_in) * x_in, volume = int64_t(z_in) * plane;
+    const int64_t w_ci = int64_t(c_out) * kz * ky * kx, w_co = int64_t(kz) * ky * kx;
+    const int phase_len = (x_out + px) / sx + 1;  // a = (xo + px) / sx runs over 0 .. phase_len - 1
+    if (phase_len > ROW) return -1;
+    const int64_t rows = int64_t(c_out) * z_out * y_out;
+    parallel_rows(rows, threads, [&](int64_t begin, int64_t end) {
+        std::vector<float> acc(ROW);
+        for (int64_t row = begin; row < end; ++row) {
+            const int co = int(row / (int64_t(z_out) * y_out));
+            const int zo = int(row / y_out % z_out), yo = int(row % y_out);
+            float* dst = out + row * x_out;
+            for (int xo = 0; xo < x_out; ++xo) dst[xo] = bias ? bias[co] : 0.f;
+            for (int r = 0; r < sx; ++r) {
+                std::fill(acc.begin(), acc.begin() + phase_len, 0.f);
+                bool any = false;
+                for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {
+                    const int iz = (zo + pz - tz) / sz;
+                    if (iz < 0 || iz >= z_in) continue;
+                    for (int ty = (yo + py) % sy; ty < ky; ty += sy) {
+                        const int iy = (yo + py - ty) / sy;
+                        if (iy < 0 || iy >= y_in) continue;
+                        for (int j = 0; r + sx * j < kx; ++j) {
+                            const int tx = r + sx * j;
+                            // acc[a] += x[ci, iz, iy, a - j] for a - j in 0 .. x_in - 1
+                            const int a0 = j, a1 = std::min(phase_len, x_in + j);
+                            for (int ci = 0; ci < c_in; ++ci) {
+                                const float wv = w[ci * w_ci + co * w_co + (tz * ky + ty) * kx + tx];
+                                const float* src = x + ci * volume + iz * plane + int64_t(iy) * x_in - j;
+                                float* __restrict a = acc.data();
+                                for (int k = a0; k < a1; ++k) a[k] += wv * src[k];
+                            }
+                            any = true;
+                        }
+                    }
+                }
+                if (!any) continue;
+                // xo = a * sx + r - px for the a whose xo lies in 0 .. x_out - 1
+                for (int a = (px - r + sx - 1) / sx; a < phase_len; ++a) {
+                    const int xo = a * sx + r - px;
+                    if (xo >= x_out) break;
+                    dst[xo] += acc[a];
+                }
+            }
+            if (relu)
+                for (int xo = 0; xo < x_out; ++xo) dst[xo] = dst[xo] < 0.f ? 0.f : dst[xo];
+        }
+    });
+    return 0;
+}
+
 }  // extern "C"
