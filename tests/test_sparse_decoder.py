@@ -236,3 +236,53 @@ def test_the_shortcut_without_a_grid_equals_the_grid_it_replaces(monkeypatch):
         without_grid = model.shortcut.at(c, index)
     assert (grid != 0).sum() > 100
     assert torch.allclose(without_grid, grid, atol=1e-5)
+
+
+@pytest.mark.parametrize("autocast", [False, True])
+def test_inference_on_the_native_kernels_equals_the_pytorch_path(autocast, monkeypatch):
+    """Under no_grad the refinement convolutions run on the native kernels: the same proposals at every level
+    and the same logits as the PyTorch gather-GEMM (float32 within 1e-4 of the largest; under bfloat16 autocast,
+    as the node runs it, every level's logits within 3e-2 of the largest where both propose), on a batch of two
+    asymmetric scenes with BatchNorm statistics that are not the identity."""
+    from occmae_core.model import native
+
+    if native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
+    if autocast and not native.has_bf16():
+        pytest.skip("the processor has no AVX-512-BF16: the native build has no bfloat16 kernels")
+    model = _sparse_model().eval()
+    g = torch.Generator().manual_seed(4)
+    for m in model.decoder.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.2)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+    clouds = [_wall_scene(0), _wall_scene(3)[::2] + torch.tensor([-3.0, 5.0, 0.0, 0.0])]
+    voxels = model.voxelizer()(clouds, training=False)
+
+    with torch.no_grad():
+        encoded = model.encode(voxels)
+
+    def stages():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            return model.sparse_stages(*encoded)[0]
+
+    calls = []
+    real_conv = native.conv
+    monkeypatch.setattr(native, "conv", lambda *a, **k: calls.append(1) or real_conv(*a, **k))
+    fast = stages()
+    assert len(calls) == 3, "the three refinement convolutions ran on the native kernel"
+    monkeypatch.setattr(native, "supports", lambda c_out: False)
+    slow = stages()
+    for a, b in zip(fast, slow):
+        if not autocast:
+            assert torch.equal(a.coords, b.coords), f"level {a.level}: other proposals"
+            err = float((a.logits.float() - b.logits.float()).abs().max() / b.logits.float().abs().max())
+            assert err < 1e-4, f"level {a.level}: {err:.1e}"
+        else:  # bfloat16 rounding may move a proposal across the threshold: compare where both propose
+            nz, ny, nx = a.shape
+            key = lambda s: ((s.coords[:, 0] * nz + s.coords[:, 1]) * ny + s.coords[:, 2]) * nx + s.coords[:, 3]
+            ka, kb = key(a), key(b)
+            common, ia, ib = np.intersect1d(ka.numpy(), kb.numpy(), return_indices=True)
+            assert len(common) >= 0.98 * max(len(ka), len(kb)), f"level {a.level}"
+            la, lb = a.logits.float()[ia], b.logits.float()[ib]
+            assert float((la - lb).abs().max() / lb.abs().max()) < 3e-2, f"level {a.level}"

@@ -293,8 +293,7 @@ class SparseDecoder(nn.Module):
                 x = F.relu(self.norm[i](x + self.skip[i](skip_feats)))
             if level > 0:  # context: a 3 x 3 x 3 convolution over this level's voxels
                 r = 3 - level
-                neighbours = submanifold_map(LevelIndex(coords, shape, b), (3, 3, 3))
-                x = F.relu(self.refine_norm[r](x + self.refine[r](x, neighbours)))
+                x = F.relu(self.refine_norm[r](x + self._refine(r, x, coords, shape, b)))
             logits = self.heads[3 - level](x).squeeze(1)
             if level == 0 and shortcut is not None:  # level 0's skip index holds exactly the visible voxels
                 logits = logits + shortcut.at(coords, skip_index)
@@ -306,6 +305,21 @@ class SparseDecoder(nn.Module):
             x, coords = x[keep], coords[keep]
         final = stages[-1]
         return stages, SparseLogits(final.coords, final.logits, (b, *self.sparse_shape))
+
+    def _refine(self, r: int, x: torch.Tensor, coords: torch.Tensor, shape, batch_size: int) -> torch.Tensor:
+        """Refinement convolution ``r`` of (K, C) features at ``coords`` (K, 4) on a level grid of ``shape``. In
+        inference on the CPU, the native kernels (hash or table map, absent taps skipped) where they serve x's
+        dtype; else the PyTorch gather-GEMM, which autograd goes through."""
+        conv = self.refine[r]
+        c_out = conv.weight.shape[0]
+        if (not torch.is_grad_enabled() and x.device.type == "cpu" and len(coords) and native.supports(c_out)
+                and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and native.has_bf16()))):
+            c32 = coords.to(torch.int32).contiguous()
+            neighbours = native.conv_map(c32, c32, shape, (3, 3, 3), (1, 1, 1), (1, 1, 1))
+            w = conv.weight.detach().float().reshape(c_out, 27, -1).permute(1, 2, 0)  # (27, C_in, C_out)
+            return native.conv(x.contiguous(), neighbours, native.pack_weight(w, x.dtype),
+                               torch.zeros(c_out), relu=False)
+        return conv(x, submanifold_map(LevelIndex(coords, shape, batch_size), (3, 3, 3)))
 
     def _keep(self, logits: torch.Tensor, coords: torch.Tensor, level: int, shape, true: torch.Tensor | None,
               visible: torch.Tensor, batch_size: int) -> torch.Tensor:
