@@ -235,6 +235,7 @@ def test_native_build_is_cached_by_source_and_processor(fresh_native):
     (8, 1, (5, 6, 9), (3, 2, 2), (1, 1, 1), (1, 1, 1)),  # the dense decoder's output layer, on a small grid
     (6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0)),  # a z stride beyond the kernel: rows that get no tap
     (2, 2, (4, 3, 5), (1, 3, 2), (0, 2, 1), (0, 2, 1)),  # stride 1, and a padding beyond what x reaches
+    (3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1)),  # rows of 340: a phase row in two register segments
 ])
 def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, stride, padding, output_padding):
     """Two samples, asymmetric grids and strides, with and without bias and ReLU, against F.conv_transpose3d."""
@@ -250,3 +251,17 @@ def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, strid
             assert got.shape == want.shape
             assert torch.allclose(got, want, atol=1e-5 * float(want.abs().max()), rtol=0), (bias is None, relu)
             assert not torch.allclose(got[0], got[1])
+
+
+def test_the_build_for_a_processor_without_avx512_gives_the_same_results(fresh_native, monkeypatch):
+    """The kernels as built for an AVX2-only processor (x86-64-v3: the plain-loop paths, no bfloat16): maps,
+    convolution and transposed convolution pass the same checks as the AVX-512 build."""
+    monkeypatch.setattr(native, "FLAGS", [f for f in native.FLAGS if f != "-march=native"] + ["-march=x86-64-v3"])
+    if native.library() is None:
+        pytest.skip(f"no x86-64-v3 build here: {native.unavailable_reason()}")
+    assert not native.has_bf16()
+    test_native_kernel_maps_equal_the_pytorch_maps(True, None)
+    for c_in, c_out in ((3, 32), (64, 64)):
+        test_native_convolution_matches_a_float64_reference(torch.float32, c_in, c_out)
+    test_native_transposed_convolution_equals_pytorchs(3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1))
+    test_native_transposed_convolution_equals_pytorchs(6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0))

@@ -399,10 +399,19 @@ def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_o
         0.5 * 1.0 + 0.5 * 2 / 3)
 
 
-def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(realdata):
+@pytest.mark.parametrize("training", [True, False])
+def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(realdata, training, monkeypatch):
     """Against a dense reference: Conv3d over the one-hot band channels of the visible voxels (two samples),
-    nothing added farther than one voxel from a visible one, and gradients that reach the weights."""
+    nothing added farther than one voxel from a visible one, and gradients that reach the weights (training:
+    the PyTorch scatter-add; inference, under no_grad: the native loop where it builds)."""
+    from occmae_core.model import native
     from occmae_core.model.occmae import VisibleShortcut
+
+    if not training and native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
+    calls = []
+    real_add = native.shortcut_add
+    monkeypatch.setattr(native, "shortcut_add", lambda *a: calls.append(1) or real_add(*a))
 
     config = preset("realtime")
     vox = Voxelizer(config.voxel, 4, torch.device("cpu"))([torch.from_numpy(s) for s in kitti_scans(realdata, 2)],
@@ -414,7 +423,9 @@ def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(reald
     shape = config.voxel.sparse_shape
     top = torch.tensor([[1, shape[0] - 2, 100, 100]], dtype=seen.coords.dtype)  # in the highest layer with points
     coords = torch.cat([seen.coords, top])
-    got = shortcut.add_to(torch.zeros(2, *shape), coords)
+    with torch.set_grad_enabled(training):
+        got = shortcut.add_to(torch.zeros(2, *shape), coords)
+    assert len(calls) == (0 if training else 1)
 
     c = coords.long()
     band = band_index(horizontal_range(coords, config.voxel), config.masking.band_edges)
@@ -428,8 +439,9 @@ def test_shortcut_is_a_per_band_3x3x3_filter_on_the_dilated_visible_voxels(reald
     near[:, -1] = False
     assert torch.allclose(got.detach(), expected, atol=1e-4)
     assert torch.count_nonzero(got.detach()[~near]) == 0 and torch.count_nonzero(got.detach()[near]) > 0
-    got.sum().backward()
-    assert shortcut.weight.grad is not None and torch.count_nonzero(shortcut.weight.grad) > 0
+    if training:
+        got.sum().backward()
+        assert shortcut.weight.grad is not None and torch.count_nonzero(shortcut.weight.grad) > 0
 
 
 def test_untrained_model_scores_a_voxel_by_its_visible_neighbours(realdata):

@@ -80,9 +80,10 @@ class FoldedDenseDecoder:
                                 conv.padding, conv.output_padding, relu))
         self._background: dict[tuple[int, ...], torch.Tensor] = {}
 
-    #: layers with at most this many output channels run on the native kernel where it is available (oneDNN
-    #: is slow with few: the output layer, 8 -> 1 channels onto the full grid, took 11-15 ms there against 4 ms)
-    NATIVE_MAX_CHANNELS = 4
+    #: layers with at most this many output channels run on the native kernel where it is available: PyTorch's
+    #: CPU path for these is slow (the output layer, 8 -> 1 channels onto the full realtime grid, 11-15 ms against
+    #: 3 ms; the 32 -> 8 layer 6 against 4.6 ms); the 128 -> 32 layer is faster in PyTorch (3.7 against 16 ms)
+    NATIVE_MAX_CHANNELS = 8
 
     def _decode(self, x: torch.Tensor) -> torch.Tensor:
         for w, bias, stride, padding, output_padding, relu in self.layers:

@@ -78,6 +78,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_conv_map.restype = None
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
+    lib.occ_shortcut_add.argtypes = [p, i32, i32, i32, i32, p, i64, p]
+    lib.occ_shortcut_add.restype = None
     lib.occ_conv_transpose3d_f32.argtypes = [p, i32, i32, i32, i32, p, p, i32, p, p, p, i32, i32, i32, i32, p, i32]
     lib.occ_conv_transpose3d_f32.restype = i32
     for name in ("occ_conv_f32", "occ_conv_bf16"):
@@ -251,3 +253,16 @@ def conv_transpose3d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor |
         if code:
             raise ValueError(f"x: rows of {size[2]} voxels are longer than the native kernel takes (4096)")
     return out
+
+
+def shortcut_add(logits: torch.Tensor, coords: torch.Tensor, values: torch.Tensor, height: int) -> torch.Tensor:
+    """``logits`` [B, nz, ny, nx] float32 plus, in place, each voxel's (M, 27) ``values`` at its neighbours: voxel
+    (b, z, y, x) of ``coords`` ((M, 4) int32) adds ``values[m, t]`` at (z - oz, y - oy, x - ox) for tap t of the
+    offsets (oz, oy, ox) in -1 .. 1 (kz, ky, kx order), inside the grid's lowest ``height`` layers."""
+    lib = library()
+    _check(logits, torch.float32, tuple(logits.shape), "logits")
+    _check(coords, torch.int32, (None, 4), "coords")
+    _check(values, torch.float32, (len(coords), 27), "values")
+    _, nz, ny, nx = logits.shape
+    lib.occ_shortcut_add(_ptr(logits), nz, ny, nx, int(height), _ptr(coords), len(coords), _ptr(values))
+    return logits

@@ -13,6 +13,7 @@
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <utility>
 #include <vector>
 
 #include <immintrin.h>
@@ -421,8 +422,85 @@ int occ_conv_bf16(const uint16_t* x, int64_t n_in, int c_in, const int32_t* nbr,
 // ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
 // folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
 // output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
-// w[ci, co, tz, ty, r + sx * j]: contiguous multiply-adds over input rows, which vectorize, and no scatter.
+// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. With AVX-512 a phase row
+// goes in segments of up to 16 * MAX_V values, each held in registers through every tap and channel (masked loads
+// at the row's ends).
 // Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
+// logits [B, nz, ny, nx] += at every visible voxel's 27 neighbours the voxel's values: for voxel m at (b, z, y, x)
+// and tap t = (oz + 1) * 9 + (oy + 1) * 3 + (ox + 1), offsets in -1 .. 1, values[m, t] goes to (z - oz, y - oy,
+// x - ox) where that lies in the grid below `height` layers. Serial: the scattered adds would race.
+void occ_shortcut_add(float* logits, int32_t nz, int32_t ny, int32_t nx, int32_t height, const int32_t* coords,
+                      int64_t m, const float* values) {
+    for (int64_t i = 0; i < m; ++i) {
+        const int32_t* c = coords + 4 * i;
+        const float* v = values + 27 * i;
+        for (int oz = -1; oz <= 1; ++oz) {
+            const int32_t z = c[1] - oz;
+            if (z < 0 || z >= height) continue;
+            for (int oy = -1; oy <= 1; ++oy) {
+                const int32_t y = c[2] - oy;
+                if (y < 0 || y >= ny) continue;
+                float* row = logits + ((int64_t(c[0]) * nz + z) * ny + y) * nx;
+                const float* vt = v + (oz + 1) * 9 + (oy + 1) * 3;
+                for (int ox = -1; ox <= 1; ++ox) {
+                    const int32_t x = c[3] - ox;
+                    if (x >= 0 && x < nx) row[x] += vt[ox + 1];
+                }
+            }
+        }
+    }
+}
+
+}  // extern "C"
+
+namespace {
+
+constexpr int MAX_V = 10;
+
+struct Tap {  // one (tz, ty, j) contribution to a phase row
+    const float* src;  // x[0, iz, iy, -j]: add ci * volume for channel ci
+    int64_t w;         // index of w[0, co, tz, ty, tx]: add ci * w_ci
+    int j;
+};
+
+#ifdef __AVX512F__
+// acc_out[a - a0] for a in a0 .. a0 + 16 V - 1 of one phase row
+template <int V>
+void phase_row(const Tap* taps, int n_taps, int c_in, int64_t volume, const float* w, int64_t w_ci, int x_in, int a0,
+               float* acc_out) {
+    __m512 acc[V];
+    for (int v = 0; v < V; ++v) acc[v] = _mm512_setzero_ps();
+    for (int t = 0; t < n_taps; ++t) {
+        __mmask16 mask[V];  // lanes a of vector v with 0 <= a - j < x_in
+        for (int v = 0; v < V; ++v) {
+            const int lo = taps[t].j - a0 - 16 * v, hi = x_in + taps[t].j - a0 - 16 * v;
+            const uint32_t upto = hi >= 16 ? 0xffffu : hi <= 0 ? 0u : (1u << hi) - 1;
+            const uint32_t from = lo <= 0 ? 0xffffu : lo >= 16 ? 0u : ~((1u << lo) - 1) & 0xffffu;
+            mask[v] = __mmask16(upto & from);
+        }
+        const float* src = taps[t].src + a0;
+        const float* wp = w + taps[t].w;
+        for (int ci = 0; ci < c_in; ++ci, src += volume, wp += w_ci) {
+            const __m512 wv = _mm512_set1_ps(*wp);
+            for (int v = 0; v < V; ++v)
+                acc[v] = _mm512_fmadd_ps(wv, _mm512_maskz_loadu_ps(mask[v], src + 16 * v), acc[v]);
+        }
+    }
+    for (int v = 0; v < V; ++v) _mm512_storeu_ps(acc_out + 16 * v, acc[v]);
+}
+
+using PhaseRow = void (*)(const Tap*, int, int, int64_t, const float*, int64_t, int, int, float*);
+template <int... Vs>
+PhaseRow pick_phase_row(int v, std::integer_sequence<int, Vs...>) {
+    PhaseRow table[] = {phase_row<Vs + 1>...};
+    return v >= 1 && v <= int(sizeof...(Vs)) ? table[v - 1] : nullptr;
+}
+#endif
+
+}  // namespace
+
+extern "C" {
+
 int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
                              int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
                              int z_out, int y_out, int x_out, int relu, float* out, int threads) {
@@ -434,38 +512,55 @@ int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x
     const int64_t w_ci = int64_t(c_out) * kz * ky * kx, w_co = int64_t(kz) * ky * kx;
     const int phase_len = (x_out + px) / sx + 1;  // a = (xo + px) / sx runs over 0 .. phase_len - 1
     if (phase_len > ROW) return -1;
+#ifdef __AVX512F__
+    // a phase row in segments of MAX_V vectors, the last one shorter
+    const int vectors = (phase_len + 15) / 16, tail = vectors % MAX_V;
+    const PhaseRow full = pick_phase_row(MAX_V, std::make_integer_sequence<int, MAX_V>{});
+    const PhaseRow last = tail ? pick_phase_row(tail, std::make_integer_sequence<int, MAX_V>{}) : nullptr;
+#endif
     const int64_t rows = int64_t(c_out) * z_out * y_out;
     parallel_rows(rows, threads, [&](int64_t begin, int64_t end) {
-        std::vector<float> acc(ROW);
+        std::vector<float> acc(ROW + 16 * MAX_V);
+        std::vector<Tap> taps(size_t(kz) * ky * kx);
         for (int64_t row = begin; row < end; ++row) {
             const int co = int(row / (int64_t(z_out) * y_out));
             const int zo = int(row / y_out % z_out), yo = int(row % y_out);
             float* dst = out + row * x_out;
             for (int xo = 0; xo < x_out; ++xo) dst[xo] = bias ? bias[co] : 0.f;
             for (int r = 0; r < sx; ++r) {
-                std::fill(acc.begin(), acc.begin() + phase_len, 0.f);
-                bool any = false;
+                int n_taps = 0;
                 for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {
                     const int iz = (zo + pz - tz) / sz;
                     if (iz < 0 || iz >= z_in) continue;
                     for (int ty = (yo + py) % sy; ty < ky; ty += sy) {
                         const int iy = (yo + py - ty) / sy;
                         if (iy < 0 || iy >= y_in) continue;
-                        for (int j = 0; r + sx * j < kx; ++j) {
-                            const int tx = r + sx * j;
-                            // acc[a] += x[ci, iz, iy, a - j] for a - j in 0 .. x_in - 1
-                            const int a0 = j, a1 = std::min(phase_len, x_in + j);
-                            for (int ci = 0; ci < c_in; ++ci) {
-                                const float wv = w[ci * w_ci + co * w_co + (tz * ky + ty) * kx + tx];
-                                const float* src = x + ci * volume + iz * plane + int64_t(iy) * x_in - j;
-                                float* __restrict a = acc.data();
-                                for (int k = a0; k < a1; ++k) a[k] += wv * src[k];
-                            }
-                            any = true;
+                        for (int j = 0; r + sx * j < kx; ++j)
+                            taps[n_taps++] = {x + iz * plane + int64_t(iy) * x_in - j,
+                                              co * w_co + (tz * ky + ty) * kx + r + sx * j, j};
+                    }
+                }
+                if (!n_taps) continue;
+#ifdef __AVX512F__
+                int a0 = 0;
+                for (int seg = 0; seg < vectors / MAX_V; ++seg, a0 += 16 * MAX_V)
+                    full(taps.data(), n_taps, c_in, volume, w, w_ci, x_in, a0, acc.data() + a0);
+                if (last) last(taps.data(), n_taps, c_in, volume, w, w_ci, x_in, a0, acc.data() + a0);
+#else
+                {
+                    std::fill(acc.begin(), acc.begin() + phase_len, 0.f);
+                    for (int t = 0; t < n_taps; ++t) {
+                        // acc[a] += x[ci, iz, iy, a - j] for a - j in 0 .. x_in - 1
+                        const int a0 = taps[t].j, a1 = std::min(phase_len, x_in + taps[t].j);
+                        for (int ci = 0; ci < c_in; ++ci) {
+                            const float wv = w[ci * w_ci + taps[t].w];
+                            const float* src = taps[t].src + ci * volume;
+                            float* __restrict a = acc.data();
+                            for (int k = a0; k < a1; ++k) a[k] += wv * src[k];
                         }
                     }
                 }
-                if (!any) continue;
+#endif
                 // xo = a * sx + r - px for the a whose xo lies in 0 .. x_out - 1
                 for (int a = (px - r + sx - 1) / sx; a < phase_len; ++a) {
                     const int xo = a * sx + r - px;
