@@ -147,7 +147,7 @@ def agreement(model: OccupancyMAE, scans: list[np.ndarray], threshold: float) ->
     reference = OnlinePredictor(model, threshold=threshold, max_range=200.0, encoder="spconv")
     rows = []
     for kind, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
-        fast = FastEncoder(model.encoder, dtype)
+        fast = FastEncoder(model.encoder, dtype)  # what the node builds: native kernels where they build
         predictor = OnlinePredictor(model, threshold=threshold, max_range=200.0, encoder=kind, fast_encoder=fast)
         err, changed, published = 0.0, 0, 0
         for scan in scans:
@@ -161,8 +161,46 @@ def agreement(model: OccupancyMAE, scans: list[np.ndarray], threshold: float) ->
             want = {tuple(v) for v in np.round(reference.process(scan).occupied_xyz, 3).tolist()}
             got = {tuple(v) for v in np.round(predictor.process(scan).occupied_xyz, 3).tolist()}
             changed, published = changed + len(want ^ got), published + len(want)
-        rows.append([kind, f"{err:.1e}", f"{changed} of {published} ({changed / max(published, 1):.2%})"])
+        rows.append([f"{kind}, {fast.backend}", f"{err:.1e}",
+                     f"{changed} of {published} ({changed / max(published, 1):.2%})"])
     return rows
+
+
+def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeats: int, peak: float) -> list[list]:
+    """The encoder alone, per implementation, on the first three scans: median ms, spconv's time over it, and its
+    time over the float32 arithmetic floor (spconv's kernel-map pairs x 2 C_in C_out, at the matmul peak)."""
+    from bench_model import encoder_gflop
+
+    from occmae_core.model import native
+    from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
+
+    voxels = [model.voxelizer()([torch.from_numpy(s)], training=False) for s in scans[:3]]
+    with torch.no_grad():
+        gflop = float(np.median([encoder_gflop(model, model.encode(v)[0], len(v.coords)) for v in voxels]))
+    floor = gflop / peak * 1e3
+    impls = [("spconv float32 (reference)", model.encoder)]
+    for backend in ("torch", "native"):
+        for label, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+            if dtype == torch.bfloat16 and not bf16_supported():
+                continue
+            if backend == "native" and (native.library() is None or (dtype == torch.bfloat16 and not native.has_bf16())):
+                continue
+            title = "PyTorch gather-GEMM" if backend == "torch" else "native kernels"
+            impls.append((f"{title} {label}", FastEncoder(model.encoder, dtype, backend)))
+    times = {}
+    with torch.no_grad():
+        for label, enc in impls:
+            enc(voxels[0].features, voxels[0].coords, 1)
+            runs = []
+            for r in range(repeats * len(voxels)):
+                v = voxels[r % len(voxels)]
+                t0 = time.perf_counter()
+                enc(v.features, v.coords, 1)
+                runs.append(_ms(t0))
+            times[label] = float(np.median(runs))
+    ref = times[impls[0][0]]
+    return [[name, label, f"{t:.1f}", f"{ref / t:.1f}x", f"{t / floor:.1f}x"] for label, t in times.items()] + [
+        [name, f"float32 floor: {gflop:.2f} GFLOP at {peak:.0f} GFLOP/s", f"{floor:.1f}", "", "1.0x"]]
 
 
 def voxel_order(t) -> torch.Tensor:
@@ -202,7 +240,10 @@ def main() -> None:
     print(f"{args.threads} threads; {len(scans)} real KITTI scans ({np.mean([len(s) for s in scans]):.0f} points), "
           f"Ouster-like 48-byte clouds of {np.mean([len(c.data) for c in clouds]) / 1e6:.1f} MB; median of "
           f"{args.repeats}; times in ms")
-    stage_rows, decoder_rows, peer_rows, agree_rows = [], [], [], []
+    from bench_model import matmul_peak_gflops
+
+    peak = matmul_peak_gflops(args.threads)
+    stage_rows, decoder_rows, peer_rows, agree_rows, enc_rows = [], [], [], [], []
     for name in args.presets:
         cfg = preset(name)
         ck = {"dense": args.dense_checkpoint, "sparse": args.sparse_checkpoint}
@@ -249,6 +290,7 @@ def main() -> None:
         peer_rows.append([name, f"{cfg.voxel.voxel_size[0]:g}", f"{octo:.0f}", f"{occ['total']:.0f}",
                           f"{occ['total'] / octo:.2f}"])
         agree_rows += [[name, *r] for r in agreement(model, scans[:2], model.config.train.node_threshold)]
+        enc_rows += encoder_rows(name, model, scans, args.repeats, peak)
         print(f"{name}: done (weights dense {weights['dense']}, sparse {weights['sparse']})", flush=True)
     print("\nthe node's pipeline per cloud, stage by stage")
     print(table(["preset", "pipeline", *STAGES, "total", "published voxels"], stage_rows))
@@ -259,6 +301,9 @@ def main() -> None:
     print("\nthe fast encoder against spconv's (sparse decoder's weights, 2 scans): largest feature difference over "
           "every stride, as a share of the largest feature; published voxels that differ from the spconv path")
     print(table(["preset", "encoder", "feature difference", "published voxels changed"], agree_rows))
+    print("\nthe encoder alone, per implementation (sparse decoder's weights, 3 scans): ms, spconv's time over it, "
+          "and its time over the float32 arithmetic floor")
+    print(table(["preset", "encoder", "ms", "spconv / this", "over the floor"], enc_rows))
 
 
 if __name__ == "__main__":
