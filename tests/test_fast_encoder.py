@@ -158,6 +158,8 @@ def test_native_convolution_matches_a_float64_reference(dtype, c_in, c_out):
     nbr = torch.randint(0, n, (m, k), generator=g, dtype=torch.int32)
     nbr[torch.rand(m, k, generator=g) < 0.6] = n
     nbr[:7] = n  # outputs with no present tap at all: bias alone
+    bad = nbr.clone()
+    bad[7:9, :3] = torch.tensor([n + 5, -1, 1 << 30], dtype=torch.int32)  # rows beyond x read as absent
     weight = torch.randn(k, c_in, c_out, generator=g) / (k * c_in) ** 0.5
     bias = torch.randn(c_out, generator=g)
     if dtype == torch.bfloat16:
@@ -172,6 +174,10 @@ def test_native_convolution_matches_a_float64_reference(dtype, c_in, c_out):
         err = float((got.double() - want).abs().max() / want.abs().max())
         assert err < (1e-5 if dtype == torch.float32 else 1e-2), f"relu={relu}: {err:.2e}"
         assert torch.allclose(got[:7].double(), want[:7], atol=1e-2), "an output with no present tap is its bias"
+        clean = bad.clone()
+        clean[7:9, :3] = n
+        assert torch.equal(native.conv(xin.contiguous(), bad, native.pack_weight(weight, dtype), bias, relu),
+                           native.conv(xin.contiguous(), clean, native.pack_weight(weight, dtype), bias, relu))
 
 
 def test_native_kernels_reject_wrong_buffers():

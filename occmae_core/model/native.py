@@ -140,12 +140,19 @@ def _ptr(t: torch.Tensor) -> int:
 
 
 def _check(t: torch.Tensor, dtype: torch.dtype, shape: tuple, name: str) -> None:
+    """ValueError naming ``name`` unless ``t`` is a contiguous CPU tensor of ``dtype`` and ``shape`` (None: any)."""
     if t.dtype != dtype or not t.is_contiguous() or t.device.type != "cpu":
         raise ValueError(f"{name}: expected a contiguous CPU {dtype} tensor, got {t.dtype} on {t.device}"
                          f"{'' if t.is_contiguous() else ', not contiguous'}")
-    if tuple(t.shape) != tuple(shape) and not (len(shape) == t.dim() and all(
-            s is None or s == n for s, n in zip(shape, t.shape))):
-        raise ValueError(f"{name}: expected shape {shape}, got {tuple(t.shape)}")
+    if t.dim() != len(shape) or any(s is not None and s != n for s, n in zip(shape, t.shape)):
+        raise ValueError(f"{name}: expected shape {tuple(shape)}, got {tuple(t.shape)}")
+
+
+def _check_grid(shape, coords: torch.Tensor, name: str) -> None:
+    """The kernels pack (b, z, y, x) into 16 bits each (the hash's keys): say so where a grid or batch is larger."""
+    if max(int(n) for n in shape) >= 1 << 16 or (len(coords) and int(coords[:, 0].max()) >= 1 << 15):
+        raise ValueError(f"{name}: grid {tuple(int(n) for n in shape)} or batch too large for the native kernels' "
+                         "16-bit keys")
 
 
 def _triple(v) -> torch.Tensor:
@@ -160,6 +167,7 @@ def conv_map(in_coords: torch.Tensor, out_coords: torch.Tensor, shape, kernel, s
     lib = library()
     _check(in_coords, torch.int32, (None, 4), "in_coords")
     _check(out_coords, torch.int32, (None, 4), "out_coords")
+    _check_grid(shape, in_coords, "in_coords")
     k = int(kernel[0]) * int(kernel[1]) * int(kernel[2])
     nbr = torch.empty((len(out_coords), k), dtype=torch.int32)
     keep = [_triple(v) for v in (shape, kernel, stride, padding)]
@@ -173,8 +181,7 @@ def strided_outputs(in_coords: torch.Tensor, out_shape, kernel, stride, padding)
     ((M_in, 4) int32 (b, z, y, x)), sorted by (b, z, y, x)."""
     lib = library()
     _check(in_coords, torch.int32, (None, 4), "in_coords")
-    if max(out_shape) >= 1 << 16 or (len(in_coords) and int(in_coords[:, 0].max()) >= 1 << 15):
-        raise ValueError(f"grid {tuple(out_shape)} or batch too large for the native kernels' 16-bit keys")
+    _check_grid(out_shape, in_coords, "in_coords")
     k = int(kernel[0]) * int(kernel[1]) * int(kernel[2])
     buf = torch.empty((len(in_coords) * k, 4), dtype=torch.int32)
     keep = [_triple(v) for v in (out_shape, kernel, stride, padding)]
@@ -188,24 +195,24 @@ def conv(x: torch.Tensor, neighbours: torch.Tensor, weight: torch.Tensor, bias: 
 
     Args:
         x: (N, C_in) float32 or bfloat16 features (bfloat16: C_in even).
-        neighbours: (M, K) int32 rows of x, N where absent (:func:`conv_map`).
+        neighbours: (M, K) int32 rows of x, N where absent (:func:`conv_map`); any row outside 0 .. N - 1 reads
+            as absent, so a wrong table can give wrong sums but never a read outside x.
         weight: float32 (K, C_in, C_out), or bfloat16 (K, C_in / 2, C_out, 2) (:func:`pack_weight`).
         bias: (C_out,) float32.
         relu: apply ReLU.
     """
     lib = library()
+    _check(x, x.dtype, (None, None), "x")
+    _check(neighbours, torch.int32, (None, None), "neighbours")
+    _check(bias, torch.float32, (None,), "bias")
     n, c_in = x.shape
     m, k = neighbours.shape
     c_out = bias.shape[0]
-    _check(neighbours, torch.int32, (m, k), "neighbours")
-    _check(bias, torch.float32, (c_out,), "bias")
     out = torch.empty((m, c_out), dtype=x.dtype)
     if x.dtype == torch.float32:
-        _check(x, torch.float32, (n, c_in), "x")
         _check(weight, torch.float32, (k, c_in, c_out), "weight")
         fn = lib.occ_conv_f32
     elif x.dtype == torch.bfloat16:
-        _check(x, torch.bfloat16, (n, c_in), "x")
         _check(weight, torch.bfloat16, (k, c_in // 2, c_out, 2), "weight")
         fn = lib.occ_conv_bf16
     else:

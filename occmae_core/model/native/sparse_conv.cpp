@@ -228,7 +228,8 @@ void conv(const T* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int
                 int64_t n = 0;
                 for (int64_t r = 0; r < rows; ++r) {
                     int32_t j = nbr[(o0 + r) * k + t];
-                    if (j != n_in) po[n] = int32_t(r), pj[n++] = j;
+                    // n_in marks an absent voxel; the unsigned compare also keeps any other bad row out of x
+                    if (uint32_t(j) < uint64_t(n_in)) po[n] = int32_t(r), pj[n++] = j;
                 }
                 const T* wt = w + t * w_tap;
                 int64_t i = 0;
