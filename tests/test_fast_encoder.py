@@ -271,3 +271,17 @@ def test_the_build_for_a_processor_without_avx512_gives_the_same_results(fresh_n
         test_native_convolution_matches_a_float64_reference(torch.float32, c_in, c_out)
     test_native_transposed_convolution_equals_pytorchs(3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1))
     test_native_transposed_convolution_equals_pytorchs(6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0))
+
+
+@pytest.mark.parametrize("dense_table", [True, False])
+def test_native_lookups_leave_voxels_off_the_grid_out(dense_table, request):
+    """A table voxel one cell beyond the grid (z = nz, x = nx) must not alias an in-grid cell of the next row or
+    sample: in a dense table (b, nz, y, x) is the cell of (b + 1, 0, y, x)."""
+    _need("native")
+    if not dense_table:
+        request.getfixturevalue("hash_lookups")
+    nz, ny, nx = 4, 5, 6
+    table = torch.tensor([[0, 0, 0, 0], [0, nz, 2, 3], [0, 1, 1, nx], [1, 3, 3, 3]], dtype=torch.int32)
+    query = torch.tensor([[1, 0, 2, 3], [0, 1, 2, 0], [0, 0, 0, 0], [1, 3, 3, 3]], dtype=torch.int32)
+    rows = native.conv_map(table, query, (nz, ny, nx), (1, 1, 1), (1, 1, 1), (0, 0, 0))[:, 0]
+    assert rows.tolist() == [4, 4, 0, 3]

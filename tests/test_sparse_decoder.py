@@ -240,7 +240,8 @@ def test_the_shortcut_without_a_grid_equals_the_grid_it_replaces(monkeypatch):
 
 @pytest.mark.parametrize("autocast", [False, True])
 def test_inference_on_the_native_kernels_equals_the_pytorch_path(autocast, monkeypatch):
-    """Under no_grad the refinement convolutions run on the native kernels: the same proposals at every level
+    """Under no_grad the refinement convolutions and the lookups (skip features, the input's cells kept) run on
+    the native kernels: the same proposals at every level
     and the same logits as the PyTorch gather-GEMM (float32 within 1e-4 of the largest; under bfloat16 autocast,
     as the node runs it, every level's logits within 3e-2 of the largest where both propose), on a batch of two
     asymmetric scenes with BatchNorm statistics that are not the identity."""
@@ -271,7 +272,7 @@ def test_inference_on_the_native_kernels_equals_the_pytorch_path(autocast, monke
     monkeypatch.setattr(native, "conv", lambda *a, **k: calls.append(1) or real_conv(*a, **k))
     fast = stages()
     assert len(calls) == 3, "the three refinement convolutions ran on the native kernel"
-    monkeypatch.setattr(native, "supports", lambda c_out: False)
+    monkeypatch.setattr(native, "library", lambda: None)  # every step on PyTorch: maps, lookups, shortcut
     slow = stages()
     for a, b in zip(fast, slow):
         if not autocast:

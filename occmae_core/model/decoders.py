@@ -267,10 +267,9 @@ class SparseDecoder(nn.Module):
         b = encoded.batch_size
         x4 = multi["x_conv4"]
         coords = x4.indices.long()
-        enc_index = LevelIndex(encoded.indices.long(), tuple(encoded.spatial_shape), b)
         parent = coords.clone()
         parent[:, 1] = torch.clamp(coords[:, 1] // 2, max=encoded.spatial_shape[0] - 1)
-        enc_feats = gather_rows(encoded.features, enc_index.rows(enc_index.keys(parent)))
+        enc_feats = gather_rows(encoded.features, self._rows(encoded.indices, parent, encoded.spatial_shape, b))
         x = F.relu(self.mix_norm(self.mix(torch.cat([x4.features, enc_feats], dim=1))))
         stages: list[Stage] = []
         skips = [multi["x_conv3"], multi["x_conv2"], multi["x_conv1"]]
@@ -289,15 +288,14 @@ class SparseDecoder(nn.Module):
                 inside = (coords[:, 1] < height) & (coords[:, 2] < shape[1]) & (coords[:, 3] < shape[2])
                 x, coords = x[inside], coords[inside]
                 skip = skips[i]
-                skip_index = LevelIndex(skip.indices.long(), tuple(skip.spatial_shape), b)
-                skip_feats = gather_rows(skip.features, skip_index.rows(skip_index.keys(coords)))
+                skip_feats = gather_rows(skip.features, self._rows(skip.indices, coords, skip.spatial_shape, b))
                 x = F.relu(self.norm[i](x + self.skip[i](skip_feats)))
             if level > 0:  # context: a 3 x 3 x 3 convolution over this level's voxels
                 r = 3 - level
                 x = F.relu(self.refine_norm[r](x + self._refine(r, x, coords, shape, b)))
             logits = self.heads[3 - level](x).squeeze(1)
-            if level == 0 and shortcut is not None:  # level 0's skip index holds exactly the visible voxels
-                logits = logits + shortcut.at(coords, skip_index)
+            if level == 0 and shortcut is not None:  # level 0's skip voxels are exactly the visible voxels
+                logits = logits + shortcut.at(coords, LevelIndex(skip.indices.long(), tuple(skip.spatial_shape), b))
             true = contains(pooled_keys(target, level, shape), coords, shape) if target is not None else None
             stages.append(Stage(coords, logits, shape, level, true))
             if level == 0:
@@ -307,13 +305,28 @@ class SparseDecoder(nn.Module):
         final = stages[-1]
         return stages, SparseLogits(final.coords, final.logits, (b, *self.sparse_shape))
 
+    @staticmethod
+    def _native(x: torch.Tensor) -> bool:
+        """Whether this step may run on the native kernels: inference (no autograd) on the CPU, where they build."""
+        return not torch.is_grad_enabled() and x.device.type == "cpu" and native.library() is not None
+
+    def _rows(self, table: torch.Tensor, query: torch.Tensor, shape, batch_size: int) -> torch.Tensor:
+        """(K,) row of ``table`` ((M, 4) (b, z, y, x) voxels of a level grid of ``shape``) holding each of
+        ``query`` (K, 4), M where none (what :func:`gather_rows` reads as zeros)."""
+        shape = tuple(int(v) for v in shape)
+        if self._native(query) and len(query):
+            return native.conv_map(table.to(torch.int32).contiguous(), query.to(torch.int32).contiguous(), shape,
+                                   (1, 1, 1), (1, 1, 1), (0, 0, 0))[:, 0]
+        index = LevelIndex(table.long(), shape, batch_size)
+        return index.rows(index.keys(query.long()))
+
     def _refine(self, r: int, x: torch.Tensor, coords: torch.Tensor, shape, batch_size: int) -> torch.Tensor:
         """Refinement convolution ``r`` of (K, C) features at ``coords`` (K, 4) on a level grid of ``shape``. In
         inference on the CPU, the native kernels (hash or table map, absent taps skipped) where they serve x's
         dtype; else the PyTorch gather-GEMM, which autograd goes through."""
         conv = self.refine[r]
         c_out = conv.weight.shape[0]
-        if (not torch.is_grad_enabled() and x.device.type == "cpu" and len(coords) and native.supports(c_out)
+        if (self._native(x) and len(coords) and native.supports(c_out)
                 and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and native.has_bf16()))):
             c32 = coords.to(torch.int32).contiguous()
             neighbours = native.conv_map(c32, c32, shape, (3, 3, 3), (1, 1, 1), (1, 1, 1))
@@ -327,7 +340,12 @@ class SparseDecoder(nn.Module):
         """Indices of the voxels that go on to the next level: the likely ones, the cells of the encoder's input
         voxels (a cell holding a return is occupied at every level) and, in training, the ``true`` ones."""
         keep = logits >= self.keep_logit
-        keep |= contains(pooled_keys(visible, level, shape), coords, shape)
+        if self._native(coords) and len(coords):  # cells of the input's voxels: a native lookup, no sort
+            pooled = visible.clone()
+            pooled[:, 1:] >>= level
+            keep |= self._rows(pooled, coords, shape, batch_size) != len(pooled)
+        else:
+            keep |= contains(pooled_keys(visible, level, shape), coords, shape)
         score = logits
         if true is not None:
             keep |= true

@@ -46,16 +46,20 @@ class LevelIndex:
         self.coords, self.shape, self.batch_size = coords, tuple(int(v) for v in shape), batch_size
         self.padded = tuple(n + 2 for n in self.shape)
         self.missing = len(coords)
+        self._built = False  # the table or sorted keys: on the first lookup (a caller may need only the coords)
+
+    def _build(self) -> None:
         pz, py, px = self.padded
-        keys = self.keys(coords)
-        cells = batch_size * pz * py * px
+        keys = self.keys(self.coords)
+        cells = self.batch_size * pz * py * px
         if cells <= DENSE_TABLE_LIMIT:
             self.table = torch.full((cells,), self.missing, dtype=torch.int32)
-            self.table[keys] = torch.arange(len(coords), dtype=torch.int32)
+            self.table[keys] = torch.arange(len(self.coords), dtype=torch.int32)
             self.sorted_keys = self.order = None
         else:
             self.table = None
             self.sorted_keys, self.order = torch.sort(keys)
+        self._built = True
 
     def keys(self, c: torch.Tensor) -> torch.Tensor:
         """Keys of (..., 4) (b, z, y, x) coordinates, each of z, y, x in -1 .. n."""
@@ -64,6 +68,8 @@ class LevelIndex:
 
     def rows(self, keys: torch.Tensor) -> torch.Tensor:
         """Row of each key, ``missing`` where there is no voxel."""
+        if not self._built:
+            self._build()
         if self.table is not None:
             return self.table[keys]
         if not len(self.sorted_keys):

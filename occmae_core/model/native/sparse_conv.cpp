@@ -98,14 +98,24 @@ struct VoxelIndex {
             static thread_local std::vector<int32_t> table;
             if (int64_t(table.size()) < cells) table.assign(size_t(cells), -1);
             dense = &table;
-            for (int64_t i = 0; i < m; ++i) (*dense)[cell(coords + 4 * i)] = int32_t(i);
+            for (int64_t i = 0; i < m; ++i)
+                if (inside(coords + 4 * i)) (*dense)[cell(coords + 4 * i)] = int32_t(i);
         } else {
-            hash = VoxelHash(coords, m);
+            hash = VoxelHash(int64_t(m));
+            for (int64_t i = 0; i < m; ++i) {
+                const int32_t* c = coords + 4 * i;
+                if (inside(c)) hash.insert(VoxelHash::key(c[0], c[1], c[2], c[3]), int32_t(i));
+            }
         }
     }
     ~VoxelIndex() {
         if (dense)
-            for (int64_t i = 0; i < m; ++i) (*dense)[cell(coords + 4 * i)] = -1;
+            for (int64_t i = 0; i < m; ++i)
+                if (inside(coords + 4 * i)) (*dense)[cell(coords + 4 * i)] = -1;
+    }
+    // A voxel off the grid is left out (no in-grid lookup can reach it), and so never written outside the table.
+    bool inside(const int32_t* c) const {
+        return c[0] >= 0 && c[1] >= 0 && c[1] < nz && c[2] >= 0 && c[2] < ny && c[3] >= 0 && c[3] < nx;
     }
     VoxelIndex(const VoxelIndex&) = delete;
     VoxelIndex& operator=(const VoxelIndex&) = delete;
