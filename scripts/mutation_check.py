@@ -387,8 +387,9 @@ def copy_tree(dst: Path) -> None:
 
 
 def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, float]:
-    env = dict(os.environ, PYTHONPATH=str(copy), OCCMAE_REALDATA=os.environ.get(
-        "OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
+    # the native kernels' builds of the mutants go to the scratch copy, not to the user's cache
+    env = dict(os.environ, PYTHONPATH=str(copy), OCCMAE_CACHE=str(copy / ".occmae-cache"),
+               OCCMAE_REALDATA=os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
     t0 = time.time()
     try:
         rc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
