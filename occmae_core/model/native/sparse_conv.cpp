@@ -154,13 +154,24 @@ constexpr int64_t CHUNK = 128;  // output rows per block: their f32 accumulators
 
 // One tap's contribution for up to R present pairs: acc[o_r] += x[j_r] @ w_t. C_OUT a multiple of 16.
 #ifdef __AVX512F__
+// R rows of V accumulator vectors in registers, loaded from and stored back to the block's f32 rows
+template <int R, int V>
+inline void load_rows(__m512 (&a)[R][V], float* const* acc) {
+    for (int r = 0; r < R; ++r)
+        for (int v = 0; v < V; ++v) a[r][v] = _mm512_loadu_ps(acc[r] + 16 * v);
+}
+template <int R, int V>
+inline void store_rows(const __m512 (&a)[R][V], float* const* acc) {
+    for (int r = 0; r < R; ++r)
+        for (int v = 0; v < V; ++v) _mm512_storeu_ps(acc[r] + 16 * v, a[r][v]);
+}
+
 template <int C_OUT, int R>
 inline void tap_f32(const float* __restrict x, int c_in, const float* __restrict wt, const int32_t* j,
                     float* const* acc) {
     constexpr int V = C_OUT / 16;
     __m512 a[R][V];
-    for (int r = 0; r < R; ++r)
-        for (int v = 0; v < V; ++v) a[r][v] = _mm512_loadu_ps(acc[r] + 16 * v);
+    load_rows(a, acc);
     const float* xr[R];
     for (int r = 0; r < R; ++r) xr[r] = x + int64_t(j[r]) * c_in;
     for (int ci = 0; ci < c_in; ++ci) {
@@ -171,8 +182,7 @@ inline void tap_f32(const float* __restrict x, int c_in, const float* __restrict
             for (int v = 0; v < V; ++v) a[r][v] = _mm512_fmadd_ps(s, w[v], a[r][v]);
         }
     }
-    for (int r = 0; r < R; ++r)
-        for (int v = 0; v < V; ++v) _mm512_storeu_ps(acc[r] + 16 * v, a[r][v]);
+    store_rows(a, acc);
 }
 
 #else  // no AVX-512: plain loops, which the compiler vectorizes for what the processor has
@@ -194,8 +204,7 @@ inline void tap_bf16(const uint16_t* __restrict x, int c_in, const uint16_t* __r
                      float* const* acc) {
     constexpr int V = C_OUT / 16;
     __m512 a[R][V];
-    for (int r = 0; r < R; ++r)
-        for (int v = 0; v < V; ++v) a[r][v] = _mm512_loadu_ps(acc[r] + 16 * v);
+    load_rows(a, acc);
     const uint16_t* xr[R];
     for (int r = 0; r < R; ++r) xr[r] = x + int64_t(j[r]) * c_in;
     for (int p = 0; p < c_in / 2; ++p) {
@@ -209,8 +218,7 @@ inline void tap_bf16(const uint16_t* __restrict x, int c_in, const uint16_t* __r
             for (int v = 0; v < V; ++v) a[r][v] = _mm512_dpbf16_ps(a[r][v], s, w[v]);
         }
     }
-    for (int r = 0; r < R; ++r)
-        for (int v = 0; v < V; ++v) _mm512_storeu_ps(acc[r] + 16 * v, a[r][v]);
+    store_rows(a, acc);
 }
 #endif
 
@@ -269,33 +277,29 @@ void conv(const T* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int
 template <class T>
 using ConvFn = void (*)(const T*, int64_t, int, const int32_t*, int64_t, int, const T*, const float*, int, T*, int);
 
+// A kernel family: Family<C>::fn is the convolution for C output channels.
 template <int C>
-constexpr ConvFn<float> conv_f32 = conv<float, C, tap_f32<C, 1>, tap_f32<C, 4>>;
-
-ConvFn<float> pick_f32(int c_out) {
-    switch (c_out) {
-        case 16: return conv_f32<16>;
-        case 32: return conv_f32<32>;
-        case 64: return conv_f32<64>;
-        case 128: return conv_f32<128>;
-        default: return nullptr;
-    }
-}
-
+struct F32 {
+    static constexpr ConvFn<float> fn = conv<float, C, tap_f32<C, 1>, tap_f32<C, 4>>;
+};
 #ifdef __AVX512BF16__
 template <int C>
-constexpr ConvFn<uint16_t> conv_bf16 = conv<uint16_t, C, tap_bf16<C, 1>, tap_bf16<C, 4>>;
+struct BF16 {
+    static constexpr ConvFn<uint16_t> fn = conv<uint16_t, C, tap_bf16<C, 1>, tap_bf16<C, 4>>;
+};
+#endif
 
-ConvFn<uint16_t> pick_bf16(int c_out) {
+// The family's kernel for c_out output channels (16, 32, 64, 128), or nullptr.
+template <class T, template <int> class Family>
+ConvFn<T> pick(int c_out) {
     switch (c_out) {
-        case 16: return conv_bf16<16>;
-        case 32: return conv_bf16<32>;
-        case 64: return conv_bf16<64>;
-        case 128: return conv_bf16<128>;
+        case 16: return Family<16>::fn;
+        case 32: return Family<32>::fn;
+        case 64: return Family<64>::fn;
+        case 128: return Family<128>::fn;
         default: return nullptr;
     }
 }
-#endif
 
 }  // namespace
 
@@ -318,7 +322,7 @@ int64_t occ_set_dense_cells(int64_t cells) {
 }
 
 // Whether a convolution with c_out output channels has a kernel here (1) or not (0).
-int occ_supports(int c_out) { return pick_f32(c_out) != nullptr; }
+int occ_supports(int c_out) { return pick<float, F32>(c_out) != nullptr; }
 
 // Neighbour table of a convolution: nbr[o * K + t] = the row of input voxel out_coords[o] * stride - padding +
 // tap t (taps in kz, ky, kx order, K = kz * ky * kx), or m_in where that voxel is absent or off the input grid
@@ -406,7 +410,7 @@ int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_
 // c_out (a multiple of 16 up to 128: 16, 32, 64, 128).
 int occ_conv_f32(const float* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k, const float* w,
                  const float* bias, int c_out, int relu, float* out, int threads) {
-    ConvFn<float> fn = pick_f32(c_out);
+    ConvFn<float> fn = pick<float, F32>(c_out);
     if (!fn) return -1;
     fn(x, n_in, c_in, nbr, m, k, w, bias, relu, out, threads);
     return 0;
@@ -417,7 +421,7 @@ int occ_conv_f32(const float* x, int64_t n_in, int c_in, const int32_t* nbr, int
 int occ_conv_bf16(const uint16_t* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k, const uint16_t* w,
                   const float* bias, int c_out, int relu, uint16_t* out, int threads) {
 #ifdef __AVX512BF16__
-    ConvFn<uint16_t> fn = pick_bf16(c_out);
+    ConvFn<uint16_t> fn = pick<uint16_t, BF16>(c_out);
     if (!fn) return -1;
     if (c_in % 2) return -3;
     fn(x, n_in, c_in, nbr, m, k, w, bias, relu, out, threads);
