@@ -1,19 +1,24 @@
 """A faster CPU inference path for the trained :class:`~occmae_core.model.encoder.VoxelBackBone8x`.
 
 Same weights (spconv's KRSC layout, untouched in the model and in checkpoints), same outputs within a stated
-tolerance, computed with plain PyTorch operations:
+tolerance, on one of two backends:
 
-    kernel maps   built once per stride level from the voxel coordinates (a dense index table where the level's
-                  grid has at most ``DENSE_TABLE_LIMIT`` cells, a sorted search otherwise) and reused by every
-                  layer of that level (the submanifold pair of each stage shares one map, as spconv's indice keys do)
-    convolution   gather-GEMM: the (M, K) neighbour table gathers an (M, K * C_in) matrix (a missing neighbour
-                  reads a zero row) and one matrix product with the (K * C_in, C_out) weight does the layer.
-                  That multiplies zeros where a neighbour is missing, but one large GEMM runs at 2-3x the rate of
-                  spconv's 27 small ones per layer, and in bfloat16 (AVX-512-BF16 here) at 2-3x again
-    BatchNorm     folded into the weights and a bias (inference statistics), ReLU applied in place
+    native   the C++ kernels of :mod:`occmae_core.model.native` (built on first use): kernel maps from a dense
+             table or a hash, and a convolution that skips absent taps (AVX-512, or AVX-512-BF16 dot products)
+    torch    plain PyTorch operations, where the native kernels cannot be built. Kernel maps come from a dense
+             index table where the level's grid has at most ``DENSE_TABLE_LIMIT`` cells, a sorted search
+             otherwise. The convolution is a gather-GEMM: the (M, K) neighbour table gathers an (M, K * C_in)
+             matrix (a missing neighbour reads a zero row) and one matrix product with the (K * C_in, C_out)
+             weight does the layer. That multiplies zeros where a neighbour is missing, but one large GEMM runs
+             at 2-3x the rate of spconv's 27 small ones per layer, and in bfloat16 at 2-3x again
 
-Why: the node's budget is one LiDAR period (100 ms) and spconv's CPU path spends 64 ms on the realtime preset's
-encoder, under a fifth of the arithmetic rate these cores reach (``benchmarks/bench_pipeline.py``).
+On both, BatchNorm is folded into the weights and a bias (inference statistics), ReLU is applied in place, and
+each kernel map is built once per stride level and shared by its layers (the submanifold pair of each stage, as
+spconv's indice keys do).
+
+Why: the node's budget is one LiDAR period (100 ms) and spconv's CPU path spends 64-73 ms on the realtime preset's
+encoder, a quarter of the arithmetic rate these cores reach; the native bfloat16 path takes 24-25 ms
+(``benchmarks/bench_pipeline.py``).
 
 The tensors it returns are ``spconv.SparseConvTensor`` objects like the encoder's, with the same index sets in
 another order; features are float32 whatever the compute type.
