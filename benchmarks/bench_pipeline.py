@@ -183,7 +183,8 @@ def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeat
         for label, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
             if dtype == torch.bfloat16 and not bf16_supported():
                 continue
-            if backend == "native" and (native.library() is None or (dtype == torch.bfloat16 and not native.has_bf16())):
+            native_missing = native.library() is None or (dtype == torch.bfloat16 and not native.has_bf16())
+            if backend == "native" and native_missing:
                 continue
             title = "PyTorch gather-GEMM" if backend == "torch" else "native kernels"
             impls.append((f"{title} {label}", FastEncoder(model.encoder, dtype, backend)))

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
-from occmae_core.model.fast_encoder import FastEncoder, bf16_supported, native_unfit
+from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE, Prediction
 from occmae_core.truth import ray_crossings
 from occmae_core.voxelize import occupied_coords, voxel_centers
@@ -104,7 +104,7 @@ class OnlinePredictor:
             return self.encoder_kind
         if self.fast_encoder.backend == "native":
             return f"{self.encoder_kind}, native kernels"
-        why = native_unfit(self.fast_encoder.stages, self.fast_encoder.dtype)
+        why = self.fast_encoder.native_unfit
         return f"{self.encoder_kind}, PyTorch" + (f" (native kernels unavailable: {why})" if why else "")
 
     @staticmethod

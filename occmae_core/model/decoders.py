@@ -57,8 +57,8 @@ class FoldedDenseDecoder:
     transposed convolution's weight and a bias, ReLU in place. The same convolutions, without the two BatchNorm
     passes over the large intermediate grids: 30 -> 20 ms on the realtime preset's grid on 2 threads
     (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``); the
-    few-channel output layer on the native kernel (:func:`occmae_core.model.native.conv_transpose3d`) where it
-    builds. Build it again after the weights change.
+    few-channel layers (``NATIVE_MAX_CHANNELS``) on the native kernel
+    (:func:`occmae_core.model.native.conv_transpose3d`) where it builds. Build it again after the weights change.
 
     Where the encoder's output leaves part of the bird's-eye view empty (a sparse sensor, an open scene), only the
     rectangle of columns that an active cell can reach is decoded (with a margin); the rest is the decoder's output
@@ -87,8 +87,7 @@ class FoldedDenseDecoder:
 
     def _decode(self, x: torch.Tensor) -> torch.Tensor:
         for w, bias, stride, padding, output_padding, relu in self.layers:
-            if (w.shape[1] <= self.NATIVE_MAX_CHANNELS and x.device.type == "cpu" and x.dtype == torch.float32
-                    and native.library() is not None):
+            if w.shape[1] <= self.NATIVE_MAX_CHANNELS and x.dtype == torch.float32 and native.serves(x):
                 x = native.conv_transpose3d(x.contiguous(), w, bias, stride, padding, output_padding, relu)
                 continue
             x = F.conv_transpose3d(x, w, bias, stride, padding, output_padding)
@@ -166,12 +165,17 @@ class SparseLogits:
         return grid.index_put((voxel_keys(self.coords, (nz, ny, nx)),), self.logits).view(self.shape)
 
 
-def pooled_keys(coords: torch.Tensor, level: int, shape: tuple[int, int, int]) -> torch.Tensor:
-    """Sorted unique keys ((b * nz + z) * ny + y) * nx + x of full-resolution ``coords`` (M, 4) pooled to
-    ``level`` (coordinates >> level) on a grid of ``shape``."""
+def pooled(coords: torch.Tensor, level: int) -> torch.Tensor:
+    """(M, 4) long: full-resolution (b, z, y, x) ``coords`` pooled to ``level`` (z, y, x >> level)."""
     c = coords.long().clone()
     c[:, 1:] >>= level
-    return torch.unique(voxel_keys(c, shape))
+    return c
+
+
+def pooled_keys(coords: torch.Tensor, level: int, shape: tuple[int, int, int]) -> torch.Tensor:
+    """Sorted unique keys ((b * nz + z) * ny + y) * nx + x of full-resolution ``coords`` (M, 4) pooled to
+    ``level`` on a grid of ``shape``."""
+    return torch.unique(voxel_keys(pooled(coords, level), shape))
 
 
 def contains(sorted_keys: torch.Tensor, coords: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
@@ -305,16 +309,11 @@ class SparseDecoder(nn.Module):
         final = stages[-1]
         return stages, SparseLogits(final.coords, final.logits, (b, *self.sparse_shape))
 
-    @staticmethod
-    def _native(x: torch.Tensor) -> bool:
-        """Whether this step may run on the native kernels: inference (no autograd) on the CPU, where they build."""
-        return not torch.is_grad_enabled() and x.device.type == "cpu" and native.library() is not None
-
     def _rows(self, table: torch.Tensor, query: torch.Tensor, shape, batch_size: int) -> torch.Tensor:
         """(K,) row of ``table`` ((M, 4) (b, z, y, x) voxels of a level grid of ``shape``) holding each of
         ``query`` (K, 4), M where none (what :func:`gather_rows` reads as zeros)."""
         shape = tuple(int(v) for v in shape)
-        if self._native(query) and len(query):
+        if native.serves(query) and len(query):
             return native.conv_map(table.to(torch.int32).contiguous(), query.to(torch.int32).contiguous(), shape,
                                    (1, 1, 1), (1, 1, 1), (0, 0, 0))[:, 0]
         index = LevelIndex(table.long(), shape, batch_size)
@@ -326,7 +325,7 @@ class SparseDecoder(nn.Module):
         dtype; else the PyTorch gather-GEMM, which autograd goes through."""
         conv = self.refine[r]
         c_out = conv.weight.shape[0]
-        if (self._native(x) and len(coords) and native.supports(c_out)
+        if (native.serves(x) and len(coords) and native.supports(c_out)
                 and (x.dtype == torch.float32 or (x.dtype == torch.bfloat16 and native.has_bf16()))):
             c32 = coords.to(torch.int32).contiguous()
             neighbours = native.conv_map(c32, c32, shape, (3, 3, 3), (1, 1, 1), (1, 1, 1))
@@ -340,10 +339,8 @@ class SparseDecoder(nn.Module):
         """Indices of the voxels that go on to the next level: the likely ones, the cells of the encoder's input
         voxels (a cell holding a return is occupied at every level) and, in training, the ``true`` ones."""
         keep = logits >= self.keep_logit
-        if self._native(coords) and len(coords):  # cells of the input's voxels: a native lookup, no sort
-            pooled = visible.clone()
-            pooled[:, 1:] >>= level
-            keep |= self._rows(pooled, coords, shape, batch_size) != len(pooled)
+        if native.serves(coords) and len(coords):  # cells of the input's voxels: a native lookup, no sort
+            keep |= self._rows(pooled(visible, level), coords, shape, batch_size) != len(visible)
         else:
             keep |= contains(pooled_keys(visible, level, shape), coords, shape)
         score = logits

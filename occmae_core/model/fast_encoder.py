@@ -213,10 +213,11 @@ class FastEncoder:
         self.sparse_shape = tuple(encoder.sparse_shape)
         self.stages = [[FoldedConv(c, n, dtype) for c, n in _blocks(getattr(encoder, name))]
                        for name in ("conv_input", "conv1", "conv2", "conv3", "conv4", "conv_out")]
-        why_not = native_unfit(self.stages, dtype)
-        if backend == "native" and why_not:
-            raise RuntimeError(f"the native backend cannot run this encoder: {why_not}")
-        self.backend = "native" if backend == "native" or (backend == "auto" and not why_not) else "torch"
+        #: why the native kernels cannot run this encoder (None: they can)
+        self.native_unfit = native_unfit(self.stages, dtype)
+        if backend == "native" and self.native_unfit:
+            raise RuntimeError(f"the native backend cannot run this encoder: {self.native_unfit}")
+        self.backend = "native" if backend == "native" or (backend == "auto" and not self.native_unfit) else "torch"
         if self.backend == "native":
             for stage in self.stages:
                 for conv in stage:

@@ -129,6 +129,12 @@ def supports(c_out: int) -> bool:
     return bool(lib is not None and lib.occ_supports(int(c_out)))
 
 
+def serves(t: torch.Tensor) -> bool:
+    """Whether a step on ``t`` may run on these kernels: inference (no autograd: they have no backward) on the CPU,
+    where they are built."""
+    return not torch.is_grad_enabled() and t.device.type == "cpu" and library() is not None
+
+
 def set_dense_cells(cells: int) -> int:
     """Largest grid (cells, batch included) whose lookups use a dense table rather than the hash (default
     2 ** 24); returns the previous limit. For tests of the hash path."""

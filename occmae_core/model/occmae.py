@@ -22,9 +22,9 @@ from torch import nn
 
 from occmae_core.config import OccMAEConfig, VoxelConfig
 from occmae_core.masking import band_index, horizontal_range, range_aware_mask
+from occmae_core.model import native
 from occmae_core.model.decoders import DenseDecoder, SparseDecoder, SparseLogits, Stage, contains, pooled_keys
 from occmae_core.model.encoder import VoxelBackBone8x
-from occmae_core.model import native
 from occmae_core.model.fast_encoder import DENSE_TABLE_LIMIT, LevelIndex
 from occmae_core.model.losses import focal_loss
 from occmae_core.voxelize import Voxelizer, Voxels, occupied_coords
@@ -100,8 +100,7 @@ class VisibleShortcut(nn.Module):
         _, nz, ny, nx = logits.shape
         # the grid's top layer (OpenPCDet's sparse_shape is one higher than the range) holds no point: keep it out
         height = min(nz, self.voxel.grid_size[2])
-        if (not torch.is_grad_enabled() and logits.device.type == "cpu" and logits.dtype == torch.float32
-                and native.library() is not None):  # inference: the same adds in one native loop (5 -> 0.5 ms)
+        if logits.dtype == torch.float32 and native.serves(logits):  # the same adds in one native loop (5 -> 0.5 ms)
             return native.shortcut_add(logits, coords.to(torch.int32).contiguous(),
                                        values.float().contiguous(), height)
         z, y, x = (c[:, i, None] - self.offsets[None, :, i - 1] for i in (1, 2, 3))  # (M, 27) each

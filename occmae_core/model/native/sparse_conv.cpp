@@ -34,19 +34,8 @@ struct VoxelHash {
     // Fibonacci hashing: the top bits of the product mix every bit of the key
     uint64_t slot(int64_t k) const { return (uint64_t(k) * 0x9E3779B97F4A7C15ull) >> shift; }
 
-    VoxelHash(const int32_t* coords, int64_t m) {
-        uint64_t cap = 64;
-        shift = 58;
-        while (cap < uint64_t(2 * m)) cap <<= 1, --shift;
-        keys.assign(cap, -1);
-        rows.assign(cap, 0);
-        mask = cap - 1;
-        for (int64_t i = 0; i < m; ++i) {
-            const int32_t* c = coords + 4 * i;
-            insert(key(c[0], c[1], c[2], c[3]), int32_t(i));
-        }
-    }
-    explicit VoxelHash(int64_t m) : VoxelHash(nullptr, 0) {
+    // Room for up to `m` keys at a load factor of at most one half.
+    explicit VoxelHash(int64_t m) {
         uint64_t cap = 64;
         shift = 58;
         while (cap < uint64_t(2 * m)) cap <<= 1, --shift;
@@ -89,7 +78,7 @@ struct VoxelIndex {
     VoxelHash hash;
 
     VoxelIndex(const int32_t* coords_, int64_t m_, const int32_t* shape)
-        : nz(shape[0]), ny(shape[1]), nx(shape[2]), missing(int32_t(m_)), coords(coords_), m(m_), hash(int64_t(0)) {
+        : nz(shape[0]), ny(shape[1]), nx(shape[2]), missing(int32_t(m_)), coords(coords_), m(m_), hash(0) {
         int32_t batches = 0;
         for (int64_t i = 0; i < m; ++i) batches = std::max(batches, coords[4 * i] + 1);
         cells = int64_t(batches) * nz * ny * nx;
@@ -101,7 +90,7 @@ struct VoxelIndex {
             for (int64_t i = 0; i < m; ++i)
                 if (inside(coords + 4 * i)) (*dense)[cell(coords + 4 * i)] = int32_t(i);
         } else {
-            hash = VoxelHash(int64_t(m));
+            hash = VoxelHash(m);
             for (int64_t i = 0; i < m; ++i) {
                 const int32_t* c = coords + 4 * i;
                 if (inside(c)) hash.insert(VoxelHash::key(c[0], c[1], c[2], c[3]), int32_t(i));
