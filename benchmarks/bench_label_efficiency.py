@@ -23,16 +23,21 @@ The table is printed and the curve (mIoU against labelled scans) drawn to ``--ou
 temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults; session 10's run
 (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --probe-steps 100 --backbone-lr-scale 0.1 --keep-bn-stats
 --recalibrate-passes 8``) about 50; session 11's (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --frames 1 2
-5 15 30 --recalibrate-passes 8``) 58.
+5 15 30 --recalibrate-passes 8``) 58. ``--jobs 2`` runs two fine-tunings at once, each on one core: about 1.4x
+sooner on 2 cores.
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
+import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import torch
@@ -92,6 +97,34 @@ def check_held_out(ckpt: Path, held: list[str]) -> dict:
     return loaded
 
 
+def fine_tune_and_score(job: dict, tune: list[str], held: list[str]) -> tuple[dict, dict]:
+    """(``job``, ``occmae segment eval``'s result) of one fine-tuning run: ``job`` holds ``train_segmentation``'s
+    keyword arguments, its output folder as ``run`` and a ``tag`` naming its table cell."""
+    kwargs = {k: v for k, v in job.items() if k not in ("tag", "run")}
+    final = train_segmentation(tune, job["run"], progress=False, **kwargs)
+    return job, evaluate_segmentation(str(final), held, progress=False)
+
+
+def _worker_threads(threads: int) -> None:
+    torch.set_num_threads(threads)
+
+
+def run_jobs(jobs: list[dict], tune: list[str], held: list[str], workers: int) -> Iterator[tuple[dict, dict]]:
+    """Each job's (job, result) as it finishes: in order in this process, or over ``workers`` processes that
+    share the cores (each run is batch 1 and small: on 2 cores two single-threaded runs at once finish about 1.4x
+    sooner than one after the other with two threads)."""
+    if workers <= 1:
+        for job in jobs:
+            yield fine_tune_and_score(job, tune, held)
+        return
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    # spawn: a forked child of a process whose OpenMP pool is running can hang in it
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_threads,
+                             initargs=(threads,)) as pool:
+        for done in as_completed([pool.submit(fine_tune_and_score, job, tune, held) for job in jobs]):
+            yield done.result()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pretrain-epochs", type=int, default=3)
@@ -120,6 +153,8 @@ def main() -> None:
     ap.add_argument("--pretrain-on-held-out", action="store_true", help="also pretrain on the held-out drives' scans, "
                     "unlabelled (transductive: a team pretraining on all its own recordings, then scoring where it "
                     "drives; the labels there still only score). Not the issue's protocol: say so when reporting")
+    ap.add_argument("--jobs", type=int, default=1, help="fine-tuning runs at once, in as many processes sharing the "
+                    "cores (2 on a 2-core machine: about 1.4x sooner)")
     ap.add_argument("--probe-only", action="store_true", help="only the frozen-backbone probe (pretrained against "
                     "random features), on the largest of --frames: no fine-tuning curve, no PNG")
     args = ap.parse_args()
@@ -156,29 +191,29 @@ def main() -> None:
                   f"{f', and {len(sim)} x {args.sim_sweeps} simulated sweeps' if sim else ''} "
                   f"({args.pretrain_epochs} epochs) in {time.time() - t0:.0f} s")
         results: dict[str, dict[int, list[float]]] = {"pretrained": {}, "scratch": {}}
+        probe: dict[str, list[float]] = {"pretrained": [], "random": []}
+        jobs = []
         for n in ([] if args.probe_only else args.frames):
             for name, init in (("pretrained", str(ckpt)), ("scratch", "scratch")):
-                for seed in args.seeds:
-                    run = tmp / f"{name}_{n}_{seed}"
-                    final = train_segmentation(tune, run, init=init, seed=seed, frames=n, steps=args.steps,
-                                               progress=False, backbone_lr_scale=args.backbone_lr_scale
-                                               if name == "pretrained" else 1.0,
-                                               keep_bn_stats=args.keep_bn_stats and name == "pretrained",
-                                               probe_steps=args.probe_steps if name == "pretrained" else 0,
-                                               recalibrate_passes=args.recalibrate_passes
-                                               if name == "pretrained" else 0)
-                    r = evaluate_segmentation(str(final), held, progress=False)
-                    results[name].setdefault(n, []).append(r["miou"])
-                    print(f"  {name:10s} {n:3d} scans seed {seed}: mIoU {r['miou']:.3f} accuracy {r['accuracy']:.3f}"
-                          f"  ({time.time() - t0:.0f} s)", flush=True)
-        probe: dict[str, list[float]] = {"pretrained": [], "random": []}
+                mine = name == "pretrained"  # the pretrained encoder's own options; scratch trains as it is
+                jobs += [dict(tag=(name, n), run=str(tmp / f"{name}_{n}_{seed}"), init=init, seed=seed, frames=n,
+                              steps=args.steps, backbone_lr_scale=args.backbone_lr_scale if mine else 1.0,
+                              keep_bn_stats=args.keep_bn_stats and mine,
+                              probe_steps=args.probe_steps if mine else 0,
+                              recalibrate_passes=args.recalibrate_passes if mine else 0) for seed in args.seeds]
         for name, init in (("pretrained", str(ckpt)), ("random", "scratch")):
-            for seed in args.seeds:
-                final = train_segmentation(tune, tmp / f"probe_{name}_{seed}", init=init, seed=seed,
-                                           frames=max(args.frames), steps=args.steps, freeze=True, progress=False)
-                r = evaluate_segmentation(str(final), held, progress=False)
-                probe[name].append(r["miou"])
-                print(f"  probe {name:10s} seed {seed}: mIoU {r['miou']:.3f}  ({time.time() - t0:.0f} s)", flush=True)
+            jobs += [dict(tag=("probe", name), run=str(tmp / f"probe_{name}_{seed}"), init=init, seed=seed,
+                          frames=max(args.frames), steps=args.steps, freeze=True) for seed in args.seeds]
+        for job, r in run_jobs(jobs, tune, held, args.jobs):
+            kind, key = job["tag"]
+            if kind == "probe":
+                probe[key].append(r["miou"])
+                print(f"  probe {key:10s} seed {job['seed']}: mIoU {r['miou']:.3f}  ({time.time() - t0:.0f} s)",
+                      flush=True)
+            else:
+                results[kind].setdefault(key, []).append(r["miou"])
+                print(f"  {kind:10s} {key:3d} scans seed {job['seed']}: mIoU {r['miou']:.3f} accuracy "
+                      f"{r['accuracy']:.3f}  ({time.time() - t0:.0f} s)", flush=True)
         absent = r["absent"]
 
     def cell(v: list[float]) -> str:
