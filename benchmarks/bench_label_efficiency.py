@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import sys
 import tempfile
+import textwrap
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
@@ -75,7 +76,7 @@ def curve_png(frames: list[int], results: dict[str, dict[int, list[float]]], pat
     ax.set_xticklabels([str(n) for n in frames])
     ax.set_xlabel("labelled scans used for fine-tuning")
     ax.set_ylabel(f"mIoU (%) on held-out drives {', '.join(held_out)}")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(textwrap.fill(title, 90), fontsize=8)  # the whole title, within the figure
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
