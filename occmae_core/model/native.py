@@ -273,7 +273,7 @@ def shortcut_add(logits: torch.Tensor, coords: torch.Tensor, values: torch.Tenso
     (b, z, y, x) of ``coords`` ((M, 4) int32) adds ``values[m, t]`` at (z - oz, y - oy, x - ox) for tap t of the
     offsets (oz, oy, ox) in -1 .. 1 (kz, ky, kx order), inside the grid's lowest ``height`` layers."""
     lib = library()
-    _check(logits, torch.float32, tuple(logits.shape), "logits")
+    _check(logits, torch.float32, (None, None, None, None), "logits")
     _check(coords, torch.int32, (None, 4), "coords")
     _check(values, torch.float32, (len(coords), 27), "values")
     _, nz, ny, nx = logits.shape

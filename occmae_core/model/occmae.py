@@ -96,13 +96,13 @@ class VisibleShortcut(nn.Module):
         logits = logits.contiguous()  # a no-op for the decoder's output
         band = band_index(horizontal_range(coords, self.voxel), self.band_edges)
         values = self.weight.reshape(len(self.weight), 27)[band]  # (M, 27)
-        c = coords.long()
         _, nz, ny, nx = logits.shape
         # the grid's top layer (OpenPCDet's sparse_shape is one higher than the range) holds no point: keep it out
         height = min(nz, self.voxel.grid_size[2])
         if logits.dtype == torch.float32 and native.serves(logits):  # the same adds in one native loop (5 -> 0.5 ms)
             return native.shortcut_add(logits, coords.to(torch.int32).contiguous(),
                                        values.float().contiguous(), height)
+        c = coords.long()
         z, y, x = (c[:, i, None] - self.offsets[None, :, i - 1] for i in (1, 2, 3))  # (M, 27) each
         inside = (z >= 0) & (z < height) & (y >= 0) & (y < ny) & (x >= 0) & (x < nx)
         flat = ((c[:, 0, None] * nz + z) * ny + y) * nx + x

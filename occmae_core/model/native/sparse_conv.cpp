@@ -422,14 +422,6 @@ int occ_conv_bf16(const uint16_t* x, int64_t n_in, int c_in, const int32_t* nbr,
 #endif
 }
 
-// Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
-// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
-// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
-// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
-// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. With AVX-512 a phase row
-// goes in segments of up to 16 * MAX_V values, each held in registers through every tap and channel (masked loads
-// at the row's ends).
-// Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
 // logits [B, nz, ny, nx] += at every visible voxel's 27 neighbours the voxel's values: for voxel m at (b, z, y, x)
 // and tap t = (oz + 1) * 9 + (oy + 1) * 3 + (ox + 1), offsets in -1 .. 1, values[m, t] goes to (z - oz, y - oy,
 // x - ox) where that lies in the grid below `height` layers. Serial: the scattered adds would race.
@@ -505,6 +497,14 @@ PhaseRow pick_phase_row(int v, std::integer_sequence<int, Vs...>) {
 
 extern "C" {
 
+// Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
+// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
+// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
+// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
+// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. With AVX-512 a phase row
+// goes in segments of up to 16 * MAX_V values, each held in registers through every tap and channel (masked loads
+// at the row's ends).
+// Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
 int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
                              int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
                              int z_out, int y_out, int x_out, int relu, float* out, int threads) {
