@@ -262,7 +262,7 @@ def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, strid
 def test_the_build_for_a_processor_without_avx512_gives_the_same_results(fresh_native, monkeypatch):
     """The kernels as built for an AVX2-only processor (x86-64-v3: the plain-loop paths, no bfloat16): maps,
     convolution and transposed convolution pass the same checks as the AVX-512 build."""
-    monkeypatch.setattr(native, "FLAGS", [f for f in native.FLAGS if f != "-march=native"] + ["-march=x86-64-v3"])
+    monkeypatch.setenv(native.TARGET_VARIABLE, "x86-64-v3")
     if native.library() is None:
         pytest.skip(f"no x86-64-v3 build here: {native.unavailable_reason()}")
     assert not native.has_bf16()

@@ -1,9 +1,12 @@
 """The native sparse-convolution kernels (``native/sparse_conv.cpp``): built on first use, loaded with ctypes.
 
-The C++ file needs no PyTorch headers, so it compiles in seconds with the system's ``g++`` (``-O3 -march=native``:
-AVX-512 and AVX-512-BF16 where the processor has them). The library is cached under ``$OCCMAE_CACHE`` (default
-``~/.cache/occmae``) by a hash of the source, the compiler command and the processor, written atomically, so a
-second process, or a changed processor, never loads a stale or half-written build.
+The C++ file needs no PyTorch headers, so it compiles in seconds with the system's ``g++``, for the processor it
+runs on (``-march=native``): AVX-512 and AVX-512-BF16 kernels where the processor has them, elsewhere portable
+vector code that the compiler lowers to AVX2 + FMA on x86-64 or NEON on aarch64 (:func:`isa` names which).
+``OCCMAE_NATIVE_TARGET`` sets another ``-march`` target, e.g. ``x86-64-v3`` to run the AVX2 kernels on a processor
+with AVX-512 (to time the path an AVX2-only robot computer runs). The library is cached under ``$OCCMAE_CACHE``
+(default ``~/.cache/occmae``) by a hash of the source, the compiler command and the processor, written atomically,
+so a second process, or a changed processor, never loads a stale or half-written build.
 
 :func:`library` returns None, and :func:`unavailable_reason` says why, where there is no compiler, the build fails,
 or ``OCCMAE_NATIVE=0`` turns it off; callers then use the PyTorch path.
@@ -28,7 +31,10 @@ import torch
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).resolve().parent / "native" / "sparse_conv.cpp"
-FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fopenmp"]
+#: the compiler flags but the target's ``-march``; fused multiply-adds allowed (the portable vector code's
+#: ``a += s * w`` is one FMA instruction)
+FLAGS = ["-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp", "-ffp-contract=fast"]
+TARGET_VARIABLE = "OCCMAE_NATIVE_TARGET"
 
 _lib: ctypes.CDLL | None = None
 _reason: str | None = None
@@ -48,30 +54,37 @@ def _processor() -> str:
     return "\n".join(sorted(set(lines)))
 
 
+def target() -> str:
+    """The ``-march`` target the kernels are built for: ``$OCCMAE_NATIVE_TARGET``, default ``native``."""
+    return os.environ.get(TARGET_VARIABLE, "").strip() or "native"
+
+
 def _build(compiler: str) -> Path:
+    flags = [*FLAGS, f"-march={target()}"]
     digest = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), " ".join([compiler, *FLAGS]).encode(), _processor().encode()):
+    for part in (SOURCE.read_bytes(), " ".join([compiler, *flags]).encode(), _processor().encode()):
         digest.update(part)
-    target = _cache_dir() / f"sparse_conv-{digest.hexdigest()[:16]}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+    built = _cache_dir() / f"sparse_conv-{digest.hexdigest()[:16]}.so"
+    if built.exists():
+        return built
+    built.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=built.parent)
     os.close(fd)
     try:
-        run = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+        run = subprocess.run([compiler, *flags, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
         if run.returncode:
-            raise RuntimeError(f"{compiler} failed on {SOURCE}: {run.stderr.strip()[-2000:]}")
-        os.replace(tmp, target)
+            raise RuntimeError(f"{compiler} failed on {SOURCE} (-march={target()}): {run.stderr.strip()[-2000:]}")
+        os.replace(tmp, built)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return target
+    return built
 
 
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
     lib.occ_has_bf16.restype = i32
+    lib.occ_isa.restype = ctypes.c_char_p
     lib.occ_supports.argtypes, lib.occ_supports.restype = [i32], i32
     lib.occ_set_dense_cells.argtypes, lib.occ_set_dense_cells.restype = [i64], i64
     lib.occ_conv_map.argtypes = [p, i64, p, i64, p, p, p, p, p, i32]
@@ -115,6 +128,13 @@ def library() -> ctypes.CDLL | None:
 def unavailable_reason() -> str | None:
     """Why :func:`library` returned None (None while it is loaded or not yet tried)."""
     return _reason
+
+
+def isa() -> str | None:
+    """The instruction set of the loaded build's kernels: ``avx512-bf16``, ``avx512``, ``avx2``, ``neon`` or
+    ``portable``; None where there is no build (:func:`unavailable_reason`)."""
+    lib = library()
+    return None if lib is None else lib.occ_isa().decode()
 
 
 def has_bf16() -> bool:

@@ -9,15 +9,21 @@
 //
 // The convolution skips the absent taps (the PyTorch gather-GEMM multiplies a zero row for each) and keeps the
 // arithmetic dense where it is: per block of output rows and per tap, the weights of that tap stay in L1 while
-// up to four present (output, input) pairs share every weight load.
+// several present (output, input) pairs share every weight load, their accumulators held in registers.
+//
+// Two instruction sets: AVX-512 intrinsics (-march on a processor with AVX-512F; bfloat16 with AVX-512-BF16), and
+// portable code on GCC's vector extensions for every other target, which the compiler lowers to AVX2 + FMA on
+// x86-64-v3 and to NEON on aarch64. occ_isa() names the one a build has.
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <utility>
 #include <vector>
 
-#include <immintrin.h>
 #include <omp.h>
+#ifdef __AVX512F__
+#include <immintrin.h>
+#endif
 
 namespace {
 
@@ -140,8 +146,25 @@ void parallel_rows(int64_t n, int threads, F&& body) {
 
 // ---------------------------------------------------------------- convolution, per block of output rows
 constexpr int64_t CHUNK = 128;  // output rows per block: their f32 accumulators (<= 64 KB at C_out 128) stay hot
+// present pairs per call of the float32 tap kernel, and output channels per call (0: all)
+#ifdef __AVX512F__
+constexpr int ISA_F32_ROWS = 4, ISA_F32_COLS = 0;
+#else
+constexpr int ISA_F32_ROWS = 6, ISA_F32_COLS = 16;
+#endif
 
-// One tap's contribution for up to R present pairs: acc[o_r] += x[j_r] @ w_t. C_OUT a multiple of 16.
+// Portable 8-lane vectors (one AVX2 register; two NEON registers), loaded and stored unaligned.
+constexpr int W = 8;
+typedef float vf __attribute__((vector_size(4 * W)));
+inline vf vload(const float* p) {
+    vf v;
+    std::memcpy(&v, p, sizeof v);
+    return v;
+}
+inline void vstore(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+
+// One tap's contribution for R present pairs: acc[o_r] += x[j_r] @ w_t over a tile of the output channels (all
+// C_OUT of them with AVX-512, 16 in the portable code), w_t and acc[r] pointing at the tile's first column.
 #ifdef __AVX512F__
 // R rows of V accumulator vectors in registers, loaded from and stored back to the block's f32 rows
 template <int R, int V>
@@ -174,16 +197,28 @@ inline void tap_f32(const float* __restrict x, int c_in, const float* __restrict
     store_rows(a, acc);
 }
 
-#else  // no AVX-512: plain loops, which the compiler vectorizes for what the processor has
+#else  // portable vectors: GCC lowers them to AVX2 + FMA (x86-64-v3) or NEON (aarch64)
+// One tile of 16 output channels (of C_OUT, the weights' row length) for R <= 6 rows: 12 accumulators, 2 weight
+// vectors and a broadcast fit the 16 registers of AVX2 (NEON has 32 for the same 8-lane vectors, two each).
 template <int C_OUT, int R>
 inline void tap_f32(const float* __restrict x, int c_in, const float* __restrict wt, const int32_t* j,
                     float* const* acc) {
-    for (int r = 0; r < R; ++r) {
-        const float* xr = x + int64_t(j[r]) * c_in;
-        float* a = acc[r];
-        for (int ci = 0; ci < c_in; ++ci)
-            for (int c = 0; c < C_OUT; ++c) a[c] += xr[ci] * wt[int64_t(ci) * C_OUT + c];
+    constexpr int V = 2;
+    const float* xr[R];
+    for (int r = 0; r < R; ++r) xr[r] = x + int64_t(j[r]) * c_in;
+    vf a[R][V];
+    for (int r = 0; r < R; ++r)
+        for (int v = 0; v < V; ++v) a[r][v] = vload(acc[r] + W * v);
+    for (int ci = 0; ci < c_in; ++ci, wt += C_OUT) {
+        vf w[V];
+        for (int v = 0; v < V; ++v) w[v] = vload(wt + W * v);
+        for (int r = 0; r < R; ++r) {
+            const float s = xr[r][ci];
+            for (int v = 0; v < V; ++v) a[r][v] += s * w[v];
+        }
     }
+    for (int r = 0; r < R; ++r)
+        for (int v = 0; v < V; ++v) vstore(acc[r] + W * v, a[r][v]);
 }
 #endif
 
@@ -219,35 +254,45 @@ inline uint16_t to_bf16(float f) {  // round to nearest even, as torch's float -
     return uint16_t(u >> 16);
 }
 
-// out[o] = act(bias + sum over present taps t of x[nbr[o, t]] @ w[t]), T the element type of x, w and out.
-template <class T, int C_OUT, void (*TAP1)(const T*, int, const T*, const int32_t*, float* const*),
-          void (*TAP4)(const T*, int, const T*, const int32_t*, float* const*)>
-void conv(const T* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k, const T* w, const float* bias,
-          int relu, T* out, int threads) {
+// The tap kernel for n rows, 1 <= n <= R (K::tap<C_OUT, n>), chosen at run time.
+template <class K, int C_OUT, int R, class T>
+inline void tap_rows(int n, const T* x, int c_in, const T* wt, const int32_t* j, float* const* acc) {
+    if constexpr (R > 1)
+        if (n < R) return tap_rows<K, C_OUT, R - 1>(n, x, c_in, wt, j, acc);
+    K::template tap<C_OUT, R>(x, c_in, wt, j, acc);
+}
+
+// out[o] = act(bias + sum over present taps t of x[nbr[o, t]] @ w[t]). K is a kernel family: its element type T
+// (of x, w and out), its group size K::ROWS (present pairs per call of its tap kernel) and K::tap<C_OUT, R>.
+template <class K, int C_OUT>
+void conv(const typename K::T* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k,
+          const typename K::T* w, const float* bias, int relu, typename K::T* out, int threads) {
+    using T = typename K::T;
+    constexpr int R = K::ROWS;
     const int64_t w_tap = int64_t(c_in) * C_OUT;  // elements per tap (bf16: c_in / 2 pairs of 2 per column)
     parallel_rows(m, threads, [&](int64_t begin, int64_t end) {
         std::vector<float> acc(CHUNK * C_OUT);
-        std::vector<int32_t> po(CHUNK), pj(CHUNK);
+        std::vector<int32_t> po(CHUNK + 1), pj(CHUNK + 1);
         for (int64_t o0 = begin; o0 < end; o0 += CHUNK) {
             const int64_t rows = std::min(CHUNK, end - o0);
             for (int64_t r = 0; r < rows; ++r) std::memcpy(&acc[r * C_OUT], bias, C_OUT * sizeof(float));
             for (int t = 0; t < k; ++t) {
                 int64_t n = 0;
-                for (int64_t r = 0; r < rows; ++r) {
-                    int32_t j = nbr[(o0 + r) * k + t];
+                for (int64_t r = 0; r < rows; ++r) {  // branch-free: about half the taps are absent, unpredictably
+                    const int32_t j = nbr[(o0 + r) * k + t];
+                    po[n] = int32_t(r), pj[n] = j;
                     // n_in marks an absent voxel; the unsigned compare also keeps any other bad row out of x
-                    if (uint32_t(j) < uint64_t(n_in)) po[n] = int32_t(r), pj[n++] = j;
+                    n += uint32_t(j) < uint64_t(n_in);
                 }
-                const T* wt = w + t * w_tap;
-                int64_t i = 0;
-                for (; i + 4 <= n; i += 4) {
-                    float* dst[4] = {&acc[po[i] * C_OUT], &acc[po[i + 1] * C_OUT], &acc[po[i + 2] * C_OUT],
-                                     &acc[po[i + 3] * C_OUT]};
-                    TAP4(x, c_in, wt, &pj[i], dst);
-                }
-                for (; i < n; ++i) {
-                    float* dst[1] = {&acc[po[i] * C_OUT]};
-                    TAP1(x, c_in, wt, &pj[i], dst);
+                // tile by tile, so that one tile's weights and accumulators stay in L1 through the groups
+                for (int c0 = 0; c0 < C_OUT; c0 += K::template cols<C_OUT>()) {
+                    const T* wt = w + t * w_tap + c0 * (sizeof(T) == 4 ? 1 : 2);
+                    for (int64_t i = 0; i < n; i += R) {
+                        const int here = int(std::min<int64_t>(R, n - i));
+                        float* dst[R];
+                        for (int r = 0; r < here; ++r) dst[r] = &acc[po[i + r] * C_OUT + c0];
+                        tap_rows<K, C_OUT, R>(here, x, c_in, wt, &pj[i], dst);
+                    }
                 }
             }
             for (int64_t r = 0; r < rows; ++r) {
@@ -266,15 +311,40 @@ void conv(const T* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int
 template <class T>
 using ConvFn = void (*)(const T*, int64_t, int, const int32_t*, int64_t, int, const T*, const float*, int, T*, int);
 
+// Kernel families. AVX-512 holds a row's C_OUT / 16 vectors for 4 rows; the portable tile holds 16 channels for
+// 6 rows (16 registers on AVX2).
+struct F32Kernels {
+    using T = float;
+    static constexpr int ROWS = ISA_F32_ROWS;
+    template <int C>
+    static constexpr int cols() { return ISA_F32_COLS ? ISA_F32_COLS : C; }
+    template <int C, int R>
+    static void tap(const float* x, int c_in, const float* w, const int32_t* j, float* const* acc) {
+        tap_f32<C, R>(x, c_in, w, j, acc);
+    }
+};
+#ifdef __AVX512BF16__
+struct BF16Kernels {
+    using T = uint16_t;
+    static constexpr int ROWS = 4;
+    template <int C>
+    static constexpr int cols() { return C; }
+    template <int C, int R>
+    static void tap(const uint16_t* x, int c_in, const uint16_t* w, const int32_t* j, float* const* acc) {
+        tap_bf16<C, R>(x, c_in, w, j, acc);
+    }
+};
+#endif
+
 // A kernel family: Family<C>::fn is the convolution for C output channels.
 template <int C>
 struct F32 {
-    static constexpr ConvFn<float> fn = conv<float, C, tap_f32<C, 1>, tap_f32<C, 4>>;
+    static constexpr ConvFn<float> fn = conv<F32Kernels, C>;
 };
 #ifdef __AVX512BF16__
 template <int C>
 struct BF16 {
-    static constexpr ConvFn<uint16_t> fn = conv<uint16_t, C, tap_bf16<C, 1>, tap_bf16<C, 4>>;
+    static constexpr ConvFn<uint16_t> fn = conv<BF16Kernels, C>;
 };
 #endif
 
@@ -293,6 +363,22 @@ ConvFn<T> pick(int c_out) {
 }  // namespace
 
 extern "C" {
+
+// The instruction set this build's kernels use: "avx512-bf16", "avx512", "avx2" (AVX2 + FMA), "neon" (aarch64),
+// or "portable" (the vector code on whatever the target has).
+const char* occ_isa() {
+#if defined(__AVX512BF16__)
+    return "avx512-bf16";
+#elif defined(__AVX512F__)
+    return "avx512";
+#elif defined(__AVX2__) && defined(__FMA__)
+    return "avx2";
+#elif defined(__aarch64__) && defined(__ARM_NEON)
+    return "neon";
+#else
+    return "portable";
+#endif
+}
 
 // 1 where this build has the bfloat16 kernels (compiled for a processor with AVX-512-BF16), else 0.
 int occ_has_bf16() {
@@ -320,20 +406,40 @@ void occ_conv_map(const int32_t* in_coords, int64_t m_in, const int32_t* out_coo
                   const int32_t* shape, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
                   int32_t* nbr, int threads) {
     VoxelIndex index(in_coords, m_in, shape);
-    const int k = kernel[0] * kernel[1] * kernel[2];
+    // the geometry in locals: the int32 stores into nbr could alias the int32 arrays, which the compiler would
+    // then read again after every store
+    const int kz = kernel[0], ky = kernel[1], kx = kernel[2], k = kz * ky * kx;
+    const int sz = stride[0], sy = stride[1], sx = stride[2], pz = padding[0], py = padding[1], px = padding[2];
+    const uint32_t nz = uint32_t(shape[0]), ny = uint32_t(shape[1]), nx = uint32_t(shape[2]);
+    const int32_t missing = int32_t(m_in);
+    const int32_t* table = index.dense ? index.dense->data() : nullptr;
+    const int64_t batches = index.dense ? index.cells / (int64_t(nz) * ny * nx) : 0;
     parallel_rows(m_out, threads, [&](int64_t begin, int64_t end) {
         for (int64_t o = begin; o < end; ++o) {
             const int32_t* c = out_coords + 4 * o;
+            const int32_t b = c[0], z0 = c[1] * sz - pz, y0 = c[2] * sy - py, x0 = c[3] * sx - px;
             int32_t* row = nbr + o * k;
-            int t = 0;
-            for (int dz = 0; dz < kernel[0]; ++dz) {
-                int32_t z = c[1] * stride[0] - padding[0] + dz;
-                for (int dy = 0; dy < kernel[1]; ++dy) {
-                    int32_t y = c[2] * stride[1] - padding[1] + dy;
-                    for (int dx = 0; dx < kernel[2]; ++dx, ++t) {
-                        int32_t x = c[3] * stride[2] - padding[2] + dx;
-                        bool inside = z >= 0 && z < shape[0] && y >= 0 && y < shape[1] && x >= 0 && x < shape[2];
-                        row[t] = inside ? index.find(c[0], z, y, x) : int32_t(m_in);
+            const bool dense_row = table && b >= 0 && b < batches;
+            for (int dz = 0; dz < kz; ++dz) {
+                const int32_t z = z0 + dz;
+                for (int dy = 0; dy < ky; ++dy, row += kx) {
+                    const int32_t y = y0 + dy;
+                    if (uint32_t(z) >= nz || uint32_t(y) >= ny) {  // the unsigned compare also rejects z, y < 0
+                        for (int dx = 0; dx < kx; ++dx) row[dx] = missing;
+                        continue;
+                    }
+                    if (dense_row) {  // one row of the table: kx neighbouring cells
+                        const int32_t* cells = table + ((int64_t(b) * nz + z) * ny + y) * nx;
+                        for (int dx = 0; dx < kx; ++dx) {
+                            const int32_t x = x0 + dx;
+                            const int32_t at = uint32_t(x) < nx ? cells[x] : -1;
+                            row[dx] = at < 0 ? missing : at;
+                        }
+                    } else {
+                        for (int dx = 0; dx < kx; ++dx) {
+                            const int32_t x = x0 + dx;
+                            row[dx] = uint32_t(x) < nx ? index.find(b, z, y, x) : missing;
+                        }
                     }
                 }
             }
@@ -346,39 +452,47 @@ void occ_conv_map(const int32_t* in_coords, int64_t m_in, const int32_t* out_coo
 int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_t* out_shape, const int32_t* kernel,
                             const int32_t* stride, const int32_t* padding, int32_t* out_coords) {
     const int64_t nz = out_shape[0], ny = out_shape[1], nx = out_shape[2];
+    const int k[3] = {kernel[0], kernel[1], kernel[2]}, st[3] = {stride[0], stride[1], stride[2]};
+    const int pad[3] = {padding[0], padding[1], padding[2]};
+    const int64_t n[3] = {nz, ny, nx};
     int32_t batches = 0;
     for (int64_t i = 0; i < m_in; ++i) batches = std::max(batches, in_coords[4 * i] + 1);
     const int64_t cells = int64_t(batches) * nz * ny * nx;
-    // visit(b, z, y, x) for every output some tap reaches from an input voxel (with repeats)
+    // visit(b, z, y, x) for every output some tap reaches from an input voxel (with repeats): on each axis the
+    // outputs o with o * stride = i + padding - tap for a tap in 0 .. kernel - 1, i.e. o in lo .. hi
     auto each_output = [&](auto&& visit) {
         for (int64_t i = 0; i < m_in; ++i) {
             const int32_t* c = in_coords + 4 * i;
-            for (int dz = 0; dz < kernel[0]; ++dz) {
-                int32_t z = c[1] + padding[0] - dz;  // o * stride = i + padding - tap
-                if (z < 0 || z % stride[0] || z / stride[0] >= nz) continue;
-                for (int dy = 0; dy < kernel[1]; ++dy) {
-                    int32_t y = c[2] + padding[1] - dy;
-                    if (y < 0 || y % stride[1] || y / stride[1] >= ny) continue;
-                    for (int dx = 0; dx < kernel[2]; ++dx) {
-                        int32_t x = c[3] + padding[2] - dx;
-                        if (x < 0 || x % stride[2] || x / stride[2] >= nx) continue;
-                        visit(c[0], z / stride[0], y / stride[1], x / stride[2]);
-                    }
-                }
+            int32_t lo[3], hi[3];
+            bool any = true;
+            for (int a = 0; a < 3; ++a) {
+                const int32_t top = c[1 + a] + pad[a], bottom = top - k[a] + 1;  // o * stride in bottom .. top
+                lo[a] = bottom <= 0 ? 0 : (bottom + st[a] - 1) / st[a];
+                hi[a] = top < 0 ? -1 : int32_t(std::min<int64_t>(top / st[a], n[a] - 1));
+                any = any && lo[a] <= hi[a];
             }
+            if (!any) continue;
+            for (int32_t z = lo[0]; z <= hi[0]; ++z)
+                for (int32_t y = lo[1]; y <= hi[1]; ++y)
+                    for (int32_t x = lo[2]; x <= hi[2]; ++x) visit(c[0], z, y, x);
         }
     };
-    int64_t n = 0;
+    int64_t count = 0;
     if (cells <= DENSE_CELLS) {  // mark the grid, then read it in order: sorted and unique without a sort
         std::vector<uint8_t> hit(size_t(cells), 0);
-        each_output([&](int32_t b, int32_t z, int32_t y, int32_t x) { hit[((b * nz + z) * ny + y) * nx + x] = 1; });
+        uint8_t* marks = hit.data();
+        each_output([&](int32_t b, int32_t z, int32_t y, int32_t x) { marks[((b * nz + z) * ny + y) * nx + x] = 1; });
         for (int64_t at = 0; at < cells; ++at) {
-            if (!hit[at]) continue;
-            int32_t* o = out_coords + 4 * n++;
+            if (!marks[at]) {  // most of the grid is empty: skip it eight cells at a time
+                uint64_t eight;
+                while (at + 8 <= cells && (std::memcpy(&eight, marks + at, 8), eight == 0)) at += 8;
+                if (at >= cells || !marks[at]) continue;
+            }
+            int32_t* o = out_coords + 4 * count++;
             o[0] = int32_t(at / (nz * ny * nx)), o[1] = int32_t(at / (ny * nx) % nz);
             o[2] = int32_t(at / nx % ny), o[3] = int32_t(at % nx);
         }
-        return n;
+        return count;
     }
     std::vector<int64_t> keys;
     VoxelHash seen(m_in * 4);
@@ -388,11 +502,11 @@ int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_
     });
     std::sort(keys.begin(), keys.end());
     for (int64_t key : keys) {
-        int32_t* o = out_coords + 4 * n++;
+        int32_t* o = out_coords + 4 * count++;
         o[0] = int32_t(key >> 48), o[1] = int32_t((key >> 32) & 0xffff);
         o[2] = int32_t((key >> 16) & 0xffff), o[3] = int32_t(key & 0xffff);
     }
-    return n;
+    return count;
 }
 
 // out (m, c_out) = act(bias + sum over present taps of x[nbr] @ w), float32. Returns 0, or -1 for an unsupported
@@ -451,7 +565,8 @@ void occ_shortcut_add(float* logits, int32_t nz, int32_t ny, int32_t nx, int32_t
 
 namespace {
 
-constexpr int MAX_V = 10;
+#ifdef __AVX512F__
+constexpr int MAX_V = 10;  // a segment: up to 10 vectors of 16 (32 registers)
 
 struct Tap {  // one (tz, ty, j) contribution to a phase row
     const float* src;  // x[0, iz, iy, -j]: add ci * volume for channel ci
@@ -459,7 +574,6 @@ struct Tap {  // one (tz, ty, j) contribution to a phase row
     int j;
 };
 
-#ifdef __AVX512F__
 // acc_out[a - a0] for a in a0 .. a0 + 16 V - 1 of one phase row
 template <int V>
 void phase_row(const Tap* taps, int n_taps, int c_in, int64_t volume, const float* w, int64_t w_ci, int x_in, int a0,
@@ -493,21 +607,48 @@ PhaseRow pick_phase_row(int v, std::integer_sequence<int, Vs...>) {
 }
 #endif
 
-}  // namespace
+#ifndef __AVX512F__
+constexpr int MAX_V = 12;  // a segment: up to 12 vectors of 8, 12 accumulators and a broadcast in 16 registers
 
-extern "C" {
+// acc_out[a - a0] for a in a0 .. a0 + W V - 1 of one phase row: for each tap and channel, a broadcast weight times
+// whole vectors of a packed input row (zero beyond the row's ends, so no lane needs a mask).
+template <int V>
+void phase_segment(const float* const* src, const int64_t* wo, int n_taps, int c_in, int64_t pitch, const float* w,
+                   int64_t w_ci, int a0, float* acc_out) {
+    vf acc[V];
+    for (int v = 0; v < V; ++v) acc[v] = vf{};
+    for (int t = 0; t < n_taps; ++t) {
+        const float* s = src[t] + a0;
+        const float* wp = w + wo[t];
+        for (int ci = 0; ci < c_in; ++ci, s += pitch, wp += w_ci) {
+            const float wv = *wp;
+            for (int v = 0; v < V; ++v) acc[v] += wv * vload(s + W * v);
+        }
+    }
+    for (int v = 0; v < V; ++v) vstore(acc_out + W * v, acc[v]);
+}
 
-// Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
-// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
-// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
-// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
-// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. With AVX-512 a phase row
-// goes in segments of up to 16 * MAX_V values, each held in registers through every tap and channel (masked loads
-// at the row's ends).
-// Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
-int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
-                             int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
-                             int z_out, int y_out, int x_out, int relu, float* out, int threads) {
+using PhaseSegment = void (*)(const float* const*, const int64_t*, int, int, int64_t, const float*, int64_t, int,
+                              float*);
+template <int... Vs>
+PhaseSegment pick_phase_segment(int v, std::integer_sequence<int, Vs...>) {
+    PhaseSegment table[] = {phase_segment<Vs + 1>...};
+    return v >= 1 && v <= int(sizeof...(Vs)) ? table[v - 1] : nullptr;
+}
+
+// occ_conv_transpose3d_f32 without AVX-512. Output rows go by (yo, zo), all output channels of one together. The
+// input rows (iz, iy) that a (zo, yo) reads are first copied, every channel of them, into a cache of rows:
+// - in x the channels of a row lie Z * Y * X floats apart, a multiple of 4 KiB on the usual power-of-two grids, so
+//   they all fall into the same cache sets and evict each other (measured on the 32 -> 8 layer: 30 ms on a 64-wide
+//   grid against 16 ms on a 63-wide one, one thread);
+// - a tap j reads the row shifted by j, which would make most vector loads straddle two cache lines (1.5x slower
+//   measured); the cache holds one copy per shift, copy j starting j floats into a 32-byte aligned row, so that
+//   every load is aligned and the zeros around the copy stand for the row's ends.
+// The cache keeps every iz for the last few iy, so each row of x is copied about once per shift.
+int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w,
+                            const float* bias, int c_out, const int32_t* kernel, const int32_t* stride,
+                            const int32_t* padding, int z_out, int y_out, int x_out, int relu, float* out,
+                            int threads) {
     constexpr int ROW = 4096;
     const int kz = kernel[0], ky = kernel[1], kx = kernel[2];
     const int sz = stride[0], sy = stride[1], sx = stride[2];
@@ -516,12 +657,127 @@ int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x
     const int64_t w_ci = int64_t(c_out) * kz * ky * kx, w_co = int64_t(kz) * ky * kx;
     const int phase_len = (x_out + px) / sx + 1;  // a = (xo + px) / sx runs over 0 .. phase_len - 1
     if (phase_len > ROW) return -1;
-#ifdef __AVX512F__
+    const int vectors = (phase_len + W - 1) / W, span = vectors * W;
+    const int shifts = (kx - 1) / sx + 1;  // the taps' j: 0 .. shifts - 1
+    // a cached row, per shift j: j zeros, the row, zeros to the last vector's end; a whole number of vectors
+    const int64_t pitch = (std::max(span, x_in + shifts - 1) + W - 1) / W * W;
+    const int64_t row_floats = int64_t(shifts) * c_in * pitch;  // one (iz, iy): every shift and channel
+    const int per_y = (ky + sy - 1) / sy + 1;  // iy rows alive at once: those of yo and of yo + 1
+    const int max_rows = ((kz + sz - 1) / sz) * ((ky + sy - 1) / sy);  // (iz, iy) rows one (zo, yo) reads
+    PhaseSegment segment[MAX_V + 1] = {nullptr};
+    for (int v = 1; v <= MAX_V; ++v) segment[v] = pick_phase_segment(v, std::make_integer_sequence<int, MAX_V>{});
+    // the weights as [c_out][tap][c_in]: the channels of one tap adjacent, so that one (zo, yo) touches only the
+    // few taps it uses (in PyTorch's [c_in][c_out][tap] every tap's weights share the cache lines)
+    std::vector<float> wt(size_t(c_in) * w_ci);
+    for (int ci = 0; ci < c_in; ++ci)
+        for (int co = 0; co < c_out; ++co)
+            for (int64_t t = 0; t < w_co; ++t) wt[(co * w_co + t) * c_in + ci] = w[ci * w_ci + co * w_co + t];
+    parallel_rows(int64_t(z_out) * y_out, threads, [&](int64_t begin, int64_t end) {
+        // cache slot (iz, iy % per_y) holds row iy of plane iz (tag), every shift and channel at `pitch`
+        std::vector<float> storage(size_t(z_in) * per_y * row_floats + W, 0.f);
+        float* cache = storage.data();
+        while (reinterpret_cast<uintptr_t>(cache) % (W * sizeof(float))) ++cache;  // 32-byte aligned rows
+        std::vector<int> tag(size_t(z_in) * per_y, -1);
+        std::vector<float> acc(size_t(sx) * span), interleaved(size_t(sx) * span + px + 1);
+        std::vector<const float*> src(size_t(max_rows) * kx), rows(max_rows);
+        std::vector<int64_t> wo(size_t(max_rows) * kx), row_w(max_rows);
+        for (int64_t g = begin; g < end; ++g) {
+            const int yo = int(g / z_out), zo = int(g % z_out);
+            int n_rows = 0;
+            for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {
+                const int iz = (zo + pz - tz) / sz;
+                if (iz < 0 || iz >= z_in) continue;
+                for (int ty = (yo + py) % sy; ty < ky; ty += sy) {
+                    const int iy = (yo + py - ty) / sy;
+                    if (iy < 0 || iy >= y_in) continue;
+                    const int64_t slot = int64_t(iz) * per_y + iy % per_y;
+                    float* row = cache + slot * row_floats;
+                    if (tag[slot] != iy) {
+                        for (int j = 0; j < shifts; ++j)
+                            for (int ci = 0; ci < c_in; ++ci)
+                                std::memcpy(row + (int64_t(j) * c_in + ci) * pitch + j,
+                                            x + ci * volume + iz * plane + int64_t(iy) * x_in,
+                                            size_t(x_in) * sizeof(float));
+                        tag[slot] = iy;
+                    }
+                    rows[n_rows] = row, row_w[n_rows] = (tz * ky + ty) * kx, ++n_rows;
+                }
+            }
+            for (int co = 0; co < c_out; ++co) {
+                for (int r = 0; r < sx; ++r) {
+                    float* phase = acc.data() + r * span;
+                    int n_taps = 0;
+                    for (int i = 0; i < n_rows; ++i)
+                        for (int j = 0; r + sx * j < kx; ++j, ++n_taps)
+                            src[n_taps] = rows[i] + int64_t(j) * c_in * pitch,
+                            wo[n_taps] = (co * w_co + row_w[i] + r + sx * j) * c_in;
+                    if (!n_taps) {
+                        std::fill(phase, phase + span, 0.f);
+                        continue;
+                    }
+                    for (int v0 = 0; v0 < vectors; v0 += MAX_V) {
+                        const int len = std::min(MAX_V, vectors - v0);
+                        segment[len](src.data(), wo.data(), n_taps, c_in, pitch, wt.data(), 1, v0 * W,
+                                     phase + v0 * W);
+                    }
+                }
+                // output xo = a * sx + r - px: the phases interleaved (index xo + px), then bias and ReLU
+                float* il = interleaved.data();
+                if (sx == 1) {
+                    il = acc.data();
+                } else if (sx == 2) {
+                    const float *p0 = acc.data(), *p1 = acc.data() + span;
+                    for (int i = 0; i < span; ++i) il[2 * i] = p0[i], il[2 * i + 1] = p1[i];
+                } else {
+                    for (int r = 0; r < sx; ++r)
+                        for (int i = 0; i < span; ++i) il[i * sx + r] = acc[r * span + i];
+                }
+                const float b = bias ? bias[co] : 0.f;
+                float* dst = out + ((int64_t(co) * z_out + zo) * y_out + yo) * x_out;
+                const float* from = il + px;
+                if (relu)
+                    for (int xo = 0; xo < x_out; ++xo) dst[xo] = std::max(from[xo] + b, 0.f);
+                else
+                    for (int xo = 0; xo < x_out; ++xo) dst[xo] = from[xo] + b;
+            }
+        }
+    });
+    return 0;
+}
+#endif
+
+}  // namespace
+
+extern "C" {
+
+// Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
+// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
+// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
+// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
+// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. A phase row goes in
+// segments of vectors held in registers through every tap and channel: with AVX-512, up to 10 vectors of 16 read
+// from x with masked loads at the rows' ends; in the portable code, up to 12 vectors of 8 read from a zero-padded
+// copy of the input rows that one (zo, yo) needs (see conv_transpose3d_packed).
+// Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
+int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
+                             int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
+                             int z_out, int y_out, int x_out, int relu, float* out, int threads) {
+#ifndef __AVX512F__
+    return conv_transpose3d_packed(x, c_in, z_in, y_in, x_in, w, bias, c_out, kernel, stride, padding, z_out, y_out,
+                                   x_out, relu, out, threads);
+#else
+    constexpr int ROW = 4096;
+    const int kz = kernel[0], ky = kernel[1], kx = kernel[2];
+    const int sz = stride[0], sy = stride[1], sx = stride[2];
+    const int pz = padding[0], py = padding[1], px = padding[2];
+    const int64_t plane = int64_t(y_in) * x_in, volume = int64_t(z_in) * plane;
+    const int64_t w_ci = int64_t(c_out) * kz * ky * kx, w_co = int64_t(kz) * ky * kx;
+    const int phase_len = (x_out + px) / sx + 1;  // a = (xo + px) / sx runs over 0 .. phase_len - 1
+    if (phase_len > ROW) return -1;
     // a phase row in segments of MAX_V vectors, the last one shorter
     const int vectors = (phase_len + 15) / 16, tail = vectors % MAX_V;
     const PhaseRow full = pick_phase_row(MAX_V, std::make_integer_sequence<int, MAX_V>{});
     const PhaseRow last = tail ? pick_phase_row(tail, std::make_integer_sequence<int, MAX_V>{}) : nullptr;
-#endif
     const int64_t rows = int64_t(c_out) * z_out * y_out;
     parallel_rows(rows, threads, [&](int64_t begin, int64_t end) {
         std::vector<float> acc(ROW + 16 * MAX_V);
@@ -545,26 +801,10 @@ int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x
                     }
                 }
                 if (!n_taps) continue;
-#ifdef __AVX512F__
                 int a0 = 0;
                 for (int seg = 0; seg < vectors / MAX_V; ++seg, a0 += 16 * MAX_V)
                     full(taps.data(), n_taps, c_in, volume, w, w_ci, x_in, a0, acc.data() + a0);
                 if (last) last(taps.data(), n_taps, c_in, volume, w, w_ci, x_in, a0, acc.data() + a0);
-#else
-                {
-                    std::fill(acc.begin(), acc.begin() + phase_len, 0.f);
-                    for (int t = 0; t < n_taps; ++t) {
-                        // acc[a] += x[ci, iz, iy, a - j] for a - j in 0 .. x_in - 1
-                        const int a0 = taps[t].j, a1 = std::min(phase_len, x_in + taps[t].j);
-                        for (int ci = 0; ci < c_in; ++ci) {
-                            const float wv = w[ci * w_ci + taps[t].w];
-                            const float* src = taps[t].src + ci * volume;
-                            float* __restrict a = acc.data();
-                            for (int k = a0; k < a1; ++k) a[k] += wv * src[k];
-                        }
-                    }
-                }
-#endif
                 // xo = a * sx + r - px for the a whose xo lies in 0 .. x_out - 1
                 for (int a = (px - r + sx - 1) / sx; a < phase_len; ++a) {
                     const int xo = a * sx + r - px;
@@ -577,6 +817,7 @@ int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x
         }
     });
     return 0;
+#endif
 }
 
 }  // extern "C"
