@@ -358,12 +358,23 @@ def _describe_cloud(msg: SerializedCloud | None) -> str:
     return f"stamp {stamp // 1_000_000_000}.{stamp % 1_000_000_000:09d}, frame {msg.header.frame_id!r}"
 
 
+def _shut_down_by_signal(exc: BaseException) -> bool:
+    """Whether ``exc`` is how a step ends when a signal (SIGINT, or SIGTERM from docker stop / systemd) shuts ROS
+    down under it: the shutdown itself, or any error of an rclpy call on the context the signal invalidated (a
+    timer's ``count_publishers`` while the node waits for its first publisher, the constructor's subscription
+    while the checkpoint loads)."""
+    if isinstance(exc, (rclpy.executors.ExternalShutdownException, KeyboardInterrupt)):
+        return True
+    return isinstance(exc, Exception) and not rclpy.ok()
+
+
 def _spin(executor) -> None:
-    """The executor's loop; a shutdown by signal (SIGINT, or SIGTERM from docker stop / systemd) ends it quietly."""
+    """The executor's loop; a shutdown by signal ends it quietly, whatever callback it was running."""
     try:
         executor.spin()
-    except (rclpy.executors.ExternalShutdownException, KeyboardInterrupt):
-        pass
+    except BaseException as exc:
+        if not _shut_down_by_signal(exc):
+            raise
 
 
 def main(args=None) -> None:
@@ -379,8 +390,9 @@ def main(args=None) -> None:
         spinner = threading.Thread(target=_spin, args=(executor,), name="occmae-executor", daemon=True)
         spinner.start()
         node.run_worker()
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
+    except BaseException as exc:
+        if not _shut_down_by_signal(exc):
+            raise
     finally:
         # the executor thread must have left spin() before the node is destroyed under it (else a segfault)
         if node is not None:

@@ -348,24 +348,42 @@ def test_layout_changes_and_new_or_extra_publishers_do_not_stop_the_node(node):
     assert proc.poll() is None
 
 
-def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros):
+@pytest.mark.parametrize("moment", ["starting", "waiting for a publisher", "processing clouds"])
+def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros, moment):
+    """At each moment of the node's life: while it is still being built (the signal arrives as soon as its name is
+    in the graph, while the checkpoint loads), while it waits for its first publisher (its timer polls the graph),
+    and while clouds arrive at 10 Hz. SIGINT only at the second: the moments are the same for both signals."""
     import signal
 
-    for sig in (signal.SIGTERM, signal.SIGINT):
+    if moment == "waiting for a publisher":
+        runs = [(signal.SIGTERM, 1.0), (signal.SIGINT, 1.0)]
+    elif moment == "starting":  # the build takes about a second: three points in it
+        runs = [(signal.SIGTERM, 0.0), (signal.SIGTERM, 0.4), (signal.SIGTERM, 0.8)]
+    else:
+        runs = [(signal.SIGTERM, 0.0)]
+    for sig, delay in runs:
+        topic = f"/term_points_{moment.split()[0]}"
         proc = subprocess.Popen([str(BIN / "occupancy_node"), "--ros-args", "-r", "__node:=term_node", "-r",
-                                 "points:=/term_points"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                 f"points:={topic}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         node = rclpy.create_node(f"term_test_{os.getpid()}")
         try:
             end = time.time() + 90
             while time.time() < end and "term_node" not in node.get_node_names():
-                time.sleep(0.2)
-            time.sleep(1.0)
+                time.sleep(0.05)
+            time.sleep(delay)
+            if moment == "processing clouds":
+                pub = node.create_publisher(PointCloud2, topic, 10)
+                cloud = _good_cloud()
+                for _ in range(40):
+                    pub.publish(cloud)
+                    time.sleep(0.1)
             proc.send_signal(sig)
             out, _ = proc.communicate(timeout=30)
         finally:
             node.destroy_node()
-        assert proc.returncode in (0, -sig, 128 + sig), (sig, proc.returncode, out[-2000:])
+        assert proc.returncode in (0, -sig, 128 + sig), (moment, sig, delay, proc.returncode, out[-2000:])
         assert "Traceback" not in out and "ExternalShutdownException" not in out, out[-3000:]
+        assert "RCLError" not in out and "Error" not in out.replace("ErrorCode", ""), out[-3000:]
 
 
 def test_raising_the_threshold_or_carving_nearer_publishes_fewer_voxels(node):
