@@ -1,7 +1,9 @@
-"""Helpers shared by the benchmark scripts: timing and a plain-text table."""
+"""Helpers shared by the benchmark scripts: timing, a plain-text table, and the processor each figure was measured on."""
 from __future__ import annotations
 
 import os
+import platform
+import sys
 import time
 from pathlib import Path
 from typing import Callable, Sequence
@@ -93,3 +95,47 @@ def ouster_like(scan, nan_share: float = 0.1):
         arr[name][:n] = scan[:, j]
         arr[name][n:] = np.nan if j < 3 else 0.0
     return arr
+
+
+def processor() -> str:
+    """This machine's processor and the instruction sets that decide occmae's speed, in one line: every speed
+    figure is printed under it (figures from different processors are not comparable)."""
+    try:
+        info = open("/proc/cpuinfo").read().splitlines()
+    except OSError:
+        info = []
+    model = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), platform.processor())
+    family = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("cpu family")), "?")
+    number = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model\t")), "?")
+    flags = set(next((ln.split(":", 1)[1] for ln in info if ln.startswith(("flags", "Features"))), "").split())
+    have = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "asimd", "sve") if f in flags]
+    from occmae_core.model import native
+
+    built = native.isa() or f"unavailable ({native.unavailable_reason()})"
+    import torch
+
+    return (f"processor: {model} (family {family} model {number}, {platform.machine()}), {os.cpu_count()} cores, "
+            f"flags {' '.join(have) or 'none of avx2/avx512'}; native kernels {built} (-march={native.target()}); "
+            f"PyTorch CPU kernels {torch.backends.cpu.get_cpu_capability()}")
+
+
+#: what limits PyTorch's own kernels to AVX2 (MKL's BLAS, oneDNN, ATen), so that a floor or a reference row is
+#: measured with the instruction set of an AVX2 build of the native kernels
+AVX2_ONLY = {"MKL_ENABLE_INSTRUCTIONS": "AVX2", "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+
+
+def same_isa_as_the_kernels() -> None:
+    """Where the native kernels are forced to AVX2 (``OCCMAE_NATIVE_TARGET=x86-64-v3``) on a processor with
+    AVX-512, run this script again with PyTorch limited to AVX2 too (it reads those variables only at start-up):
+    the arithmetic floor and the PyTorch rows then use the instruction set of the kernels they are compared with."""
+    target = os.environ.get("OCCMAE_NATIVE_TARGET", "")
+    if target != "x86-64-v3" or all(os.environ.get(k) == v for k, v in AVX2_ONLY.items()):
+        return
+    try:
+        avx512 = " avx512f" in open("/proc/cpuinfo").read()
+    except OSError:
+        avx512 = False
+    if avx512:
+        print("OCCMAE_NATIVE_TARGET=x86-64-v3 on an AVX-512 processor: running again with PyTorch limited to AVX2 "
+              f"({' '.join(f'{k}={v}' for k, v in AVX2_ONLY.items())})", flush=True)
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **AVX2_ONLY})

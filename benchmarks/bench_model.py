@@ -26,12 +26,12 @@ from occmae_core.model.losses import focal_loss  # noqa: E402
 from occmae_core.model.occmae import OccupancyMAE  # noqa: E402
 
 
-def matmul_peak_gflops(threads: int) -> float:
-    """Best of a few 2048^3 float32 matmuls: what these cores reach on dense arithmetic."""
+def matmul_peak_gflops(threads: int, tries: int = 5) -> float:
+    """Best of ``tries`` 2048^3 float32 matmuls: what these cores reach on dense arithmetic."""
     torch.set_num_threads(threads)
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     best = float("inf")
-    for _ in range(5):
+    for _ in range(tries):
         t = time.perf_counter()
         a @ b
         best = min(best, time.perf_counter() - t)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, ouster_like, table  # noqa: E402
+from _common import REALDATA, ouster_like, processor, table  # noqa: E402
 
 from occmae_core.checkpoint import model_checkpoint, save_atomic  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
@@ -54,7 +54,9 @@ def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndar
     return scans
 
 
-def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto") -> dict[str, float]:
+def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto") -> tuple[dict[str, float], str]:
+    """The predictor's stages (ms, median over repeated scans) in this process, and the path it ran (precision,
+    backend, instruction set): the node runs the same one, which its diagnostics report."""
     from occmae_core.checkpoint import load_model
 
     model, _ = load_model(ckpt)
@@ -63,7 +65,9 @@ def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "a
     for s in scans[:3] * 2:
         pts = np.concatenate([s, np.zeros((len(s), model.config.features.num_features - 4), np.float32)], axis=1)
         rows.append(pred.process(np.ascontiguousarray(pts)).timings_ms)
-    return {k: float(np.median([r[k] for r in rows[1:]])) for k in rows[0]}
+    path = pred.compute_path()
+    return ({k: float(np.median([r[k] for r in rows[1:]])) for k in rows[0]},
+            f"{path['precision']}, {path['backend']}, {path['instruction_set']}")
 
 
 def main() -> None:
@@ -101,19 +105,21 @@ def main() -> None:
             cfg = load_checkpoint(c)["config"]
             runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c, []))
         for name, ckpt, extra in runs:
-            st = stage_times(name, ckpt, scans, "spconv" if "encoder:=spconv" in extra else "auto")
+            st, path = stage_times(name, ckpt, scans, "spconv" if "encoder:=spconv" in extra else "auto")
             s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra])
             goal = name.startswith("realtime")
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
                             and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"
-            rows.append([name, s["frames_in"], s["frames_answered"], s["frames_dropped"], f"{s['latency_ms_p50']:.0f}",
+            rows.append([name, path, s["frames_in"], s["frames_answered"], s["frames_dropped"], f"{s['latency_ms_p50']:.0f}",
                          f"{s['latency_ms_p90']:.0f}", f"{s['latency_ms_p99']:.0f}",
                          f"{s['processing_ms_p50']:.0f} / {s['processing_ms_p99']:.0f}",
                          " / ".join(f"{st[k]:.0f}" for k in ("filter", "model", "occupancy", "features")),
                          met if goal else "-"])
-    print(f"10 Hz, {args.frames} real HDL-64E clouds per preset ({args.layout} layout), 2 CPU threads in the node; "
-          "times in ms; goal (realtime): p50 <= 100, p99 <= 150, >= 95 % answered")
-    print(table(["preset", "in", "answered", "dropped", "e2e p50", "e2e p90", "e2e p99", "node p50 / p99",
+    print(processor())
+    transport = "Fast DDS's defaults" if args.dds_defaults else "occmae's large-data profile"
+    print(f"10 Hz, {args.frames} real HDL-64E clouds per preset ({args.layout} layout), 2 CPU threads in the node, "
+          f"node and player on {transport}; times in ms; goal (realtime): p50 <= 100, p99 <= 150, >= 95 % answered")
+    print(table(["preset", "encoder path", "in", "answered", "dropped", "e2e p50", "e2e p90", "e2e p99", "node p50 / p99",
                  "stages: filter / model / occupancy / features", "goal met"], rows))
 
 

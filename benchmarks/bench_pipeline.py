@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import REALDATA, ouster_like, table  # noqa: E402
+from _common import REALDATA, ouster_like, processor, same_isa_as_the_kernels, table  # noqa: E402
 
 from occmae_core.checkpoint import load_model  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
@@ -166,10 +166,13 @@ def agreement(model: OccupancyMAE, scans: list[np.ndarray], threshold: float) ->
     return rows
 
 
-def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeats: int, peak: float) -> list[list]:
+def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeats: int, threads: int) -> list[list]:
     """The encoder alone, per implementation, on the first three scans: median ms, spconv's time over it, and its
-    time over the float32 arithmetic floor (spconv's kernel-map pairs x 2 C_in C_out, at the matmul peak)."""
-    from bench_model import encoder_gflop
+    time over the float32 arithmetic floor (spconv's kernel-map pairs x 2 C_in C_out, at the matmul peak). The
+    machine's speed drifts (by 1.3x within an hour, measured), so the floor is not measured once: each round times
+    every implementation on one scan and then the matmul peak, and each ratio to the floor is the median over the
+    rounds of that round's ratio."""
+    from bench_model import encoder_gflop, matmul_peak_gflops
 
     from occmae_core.model import native
     from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
@@ -177,7 +180,6 @@ def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeat
     voxels = [model.voxelizer()([torch.from_numpy(s)], training=False) for s in scans[:3]]
     with torch.no_grad():
         gflop = float(np.median([encoder_gflop(model, model.encode(v)[0], len(v.coords)) for v in voxels]))
-    floor = gflop / peak * 1e3
     impls = [("spconv float32 (reference)", model.encoder)]
     for backend in ("torch", "native"):
         for label, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
@@ -186,22 +188,28 @@ def encoder_rows(name: str, model: OccupancyMAE, scans: list[np.ndarray], repeat
             native_missing = native.library() is None or (dtype == torch.bfloat16 and not native.has_bf16())
             if backend == "native" and native_missing:
                 continue
-            title = "PyTorch gather-GEMM" if backend == "torch" else "native kernels"
+            title = "PyTorch gather-GEMM" if backend == "torch" else f"native kernels ({native.isa()})"
             impls.append((f"{title} {label}", FastEncoder(model.encoder, dtype, backend)))
-    times = {}
+    times: dict[str, list[float]] = {label: [] for label, _ in impls}
+    floors: list[float] = []
     with torch.no_grad():
-        for label, enc in impls:
+        for _, enc in impls:
             enc(voxels[0].features, voxels[0].coords, 1)
-            runs = []
-            for r in range(repeats * len(voxels)):
-                v = voxels[r % len(voxels)]
+        for r in range(repeats * len(voxels)):
+            v = voxels[r % len(voxels)]
+            for label, enc in impls:
                 t0 = time.perf_counter()
                 enc(v.features, v.coords, 1)
-                runs.append(_ms(t0))
-            times[label] = float(np.median(runs))
-    ref = times[impls[0][0]]
-    return [[name, label, f"{t:.1f}", f"{ref / t:.1f}x", f"{t / floor:.1f}x"] for label, t in times.items()] + [
-        [name, f"float32 floor: {gflop:.2f} GFLOP at {peak:.0f} GFLOP/s", f"{floor:.1f}", "", "1.0x"]]
+                times[label].append(_ms(t0))
+            floors.append(gflop / matmul_peak_gflops(threads, tries=2) * 1e3)
+    ref = float(np.median(times[impls[0][0]]))
+    rows = []
+    for label, t in times.items():
+        over = float(np.median([a / f for a, f in zip(t, floors)]))
+        rows.append([name, label, f"{np.median(t):.1f}", f"{ref / np.median(t):.1f}x", f"{over:.2f}x"])
+    floor = float(np.median(floors))
+    return rows + [[name, f"float32 floor: {gflop:.2f} GFLOP at {gflop / floor * 1e3:.0f} GFLOP/s (median of "
+                          f"{len(floors)} rounds)", f"{floor:.1f}", "", "1.00x"]]
 
 
 def voxel_order(t) -> torch.Tensor:
@@ -231,6 +239,7 @@ def main() -> None:
     ap.add_argument("--sparse-checkpoint", help="weights for occmae's rows of the checkpoint's preset")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    same_isa_as_the_kernels()
     torch.set_num_threads(args.threads)
     files = sorted((REALDATA / "kitti_sequence").glob("*.bin"))
     if not files:
@@ -238,12 +247,10 @@ def main() -> None:
     scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in files]
     clouds = ouster_clouds(scans)
     header = messages.header_of(0, "os_sensor")
+    print(processor())
     print(f"{args.threads} threads; {len(scans)} real KITTI scans ({np.mean([len(s) for s in scans]):.0f} points), "
           f"Ouster-like 48-byte clouds of {np.mean([len(c.data) for c in clouds]) / 1e6:.1f} MB; median of "
           f"{args.repeats}; times in ms")
-    from bench_model import matmul_peak_gflops
-
-    peak = matmul_peak_gflops(args.threads)
     stage_rows, decoder_rows, peer_rows, agree_rows, enc_rows = [], [], [], [], []
     for name in args.presets:
         cfg = preset(name)
@@ -291,7 +298,7 @@ def main() -> None:
         peer_rows.append([name, f"{cfg.voxel.voxel_size[0]:g}", f"{octo:.0f}", f"{occ['total']:.0f}",
                           f"{occ['total'] / octo:.2f}"])
         agree_rows += [[name, *r] for r in agreement(model, scans[:2], model.config.train.node_threshold)]
-        enc_rows += encoder_rows(name, model, scans, args.repeats, peak)
+        enc_rows += encoder_rows(name, model, scans, args.repeats, args.threads)
         print(f"{name}: done (weights dense {weights['dense']}, sparse {weights['sparse']})", flush=True)
     print("\nthe node's pipeline per cloud, stage by stage")
     print(table(["preset", "pipeline", *STAGES, "total", "published voxels"], stage_rows))

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from occmae_core.model import native
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
 from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE, Prediction
@@ -98,14 +99,32 @@ class OnlinePredictor:
         self._column_range = torch.from_numpy(r)  # [ny, nx] horizontal range of each column's centre, m
 
     def encoder_description(self) -> str:
-        """What runs the encoder, in words: ``spconv``, or the fast path's dtype and backend (``bfloat16, native
-        kernels``; ``float32, PyTorch (native kernels unavailable: <why>)``)."""
+        """What runs the encoder, in words: ``spconv``, or the fast path's dtype, backend and instruction set
+        (``bfloat16, native kernels (avx512-bf16)``; ``float32, PyTorch (native kernels unavailable: <why>)``)."""
         if self.fast_encoder is None:
             return self.encoder_kind
         if self.fast_encoder.backend == "native":
-            return f"{self.encoder_kind}, native kernels"
+            return f"{self.encoder_kind}, native kernels ({native.isa()})"
         why = self.fast_encoder.native_unfit
         return f"{self.encoder_kind}, PyTorch" + (f" (native kernels unavailable: {why})" if why else "")
+
+    def compute_path(self) -> dict[str, str]:
+        """The path the encoder runs, for start-up lines, diagnostics and benchmark rows, so that two measurements
+        can be compared: ``precision`` (float32, bfloat16), ``backend`` (native, PyTorch, spconv) and
+        ``instruction_set``: the native build's (avx512-bf16, avx512, avx2, neon, portable) where it runs, else
+        what PyTorch's CPU kernels use (``torch.backends.cpu.get_cpu_capability()``, e.g. AVX2), or the device."""
+        if self.fast_encoder is None:
+            precision, backend = "float32", "spconv"
+        else:
+            precision = self.encoder_kind
+            backend = "native" if self.fast_encoder.backend == "native" else "PyTorch"
+        if self.model.device.type != "cpu":
+            isa = self.model.device.type
+        elif backend == "native":
+            isa = native.isa()
+        else:
+            isa = torch.backends.cpu.get_cpu_capability()
+        return {"precision": precision, "backend": backend, "instruction_set": isa}
 
     @staticmethod
     def resolve_encoder(name: str, device: torch.device) -> str:

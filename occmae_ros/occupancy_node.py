@@ -342,7 +342,7 @@ class OccupancyNode(Node):
                   "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
                   "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
                   "lost_in_transport": self.lost_in_transport,
-                  "device": str(self.device), "checkpoint": self.checkpoint}
+                  "device": str(self.device), "checkpoint": self.checkpoint, **self.predictor.compute_path()}
         self.pub_diag.publish(messages.diagnostics("occmae: occupancy_node", self.get_fully_qualified_name(), level,
                                                    message, values, self.get_clock().now().to_msg()))
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -212,6 +213,22 @@ def test_bad_clouds_are_rejected_and_good_ones_answered(node):
                     and int(lst.diag_value("processed") or 0) >= processed0 + answered, timeout=10), \
         (lst.diag_value("rejected"), lst.diag_value("processed"))
     assert proc.poll() is None  # still alive
+
+
+def test_diagnostics_name_the_path_the_processor_runs(node):
+    """precision, backend and instruction set in /diagnostics, as this processor's flags say they must be: the
+    bundled checkpoint on the native kernels (a compiler is there), bfloat16 only with AVX-512-BF16."""
+    _, lst = node
+    flags = next((ln for ln in open("/proc/cpuinfo") if ln.startswith(("flags", "Features"))), "").split()
+    if platform.machine() == "x86_64":
+        isa = "avx512-bf16" if "avx512_bf16" in flags else "avx512" if "avx512f" in flags else \
+            "avx2" if {"avx2", "fma"} <= set(flags) else "portable"
+    else:
+        isa = "neon" if platform.machine() == "aarch64" else "portable"
+    assert lst.wait(lambda: lst.diag_value("instruction_set") is not None, timeout=10)
+    assert lst.diag_value("instruction_set") == isa
+    assert lst.diag_value("backend") == "native"
+    assert lst.diag_value("precision") == ("bfloat16" if isa == "avx512-bf16" else "float32")
 
 
 def _walls_cloud(stamp_ns: int) -> tuple[PointCloud2, np.ndarray]:
