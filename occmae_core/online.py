@@ -197,9 +197,10 @@ class OnlinePredictor:
         return 2, ny // 8, nx // 8
 
     def in_range(self, points: np.ndarray) -> np.ndarray:
-        """The points within [min_range, max_range] horizontally."""
-        r = np.hypot(points[:, 0], points[:, 1])
-        return points[(r >= self.min_range) & (r <= self.max_range)]
+        """The points within [min_range, max_range] horizontally (``points`` itself where all of them are)."""
+        r2 = np.square(points[:, 0]) + np.square(points[:, 1])  # squared: no square root per point
+        keep = (r2 >= self.min_range ** 2) & (r2 <= self.max_range ** 2)
+        return points if keep.all() else points[keep]
 
     def occupancy_logits(self, points: np.ndarray) -> torch.Tensor:
         """[nz, ny, nx] logits of what :meth:`process` publishes (the input's voxels at ``OBSERVED_LOGIT`` when

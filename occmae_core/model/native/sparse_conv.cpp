@@ -127,9 +127,12 @@ struct VoxelIndex {
     }
 };
 
-// body(begin, end) over `threads` contiguous parts of 0 .. n. OpenMP, because loaded into a process that has
-// imported torch, this library binds to torch's own libgomp (same soname) and so shares its thread pool: separate
-// threads would compete for the cores with torch's workers, which spin for a while after each of its operations.
+// body(begin, end) over contiguous parts of 0 .. n, on up to `threads` threads. OpenMP, because loaded into a
+// process that has imported torch, this library binds to torch's own libgomp (same soname) and so shares its
+// thread pool: separate threads would compete for the cores with torch's workers, which spin for a while after
+// each of its operations. Up to eight parts per thread, handed out as threads finish: where another process
+// shares a core (a driver, the bag player), the thread on it takes fewer parts, where one fixed half per thread
+// made every parallel step wait for the slower core (measured: the encoder 36 -> 88 ms beside one busy core).
 template <class F>
 void parallel_rows(int64_t n, int threads, F&& body) {
     threads = int(std::max<int64_t>(1, std::min<int64_t>(threads, n / 512)));
@@ -137,11 +140,10 @@ void parallel_rows(int64_t n, int threads, F&& body) {
         body(int64_t(0), n);
         return;
     }
-#pragma omp parallel num_threads(threads)
-    {
-        const int64_t parts = omp_get_num_threads(), step = (n + parts - 1) / parts, t = omp_get_thread_num();
-        body(std::min(n, t * step), std::min(n, (t + 1) * step));
-    }
+    const int64_t parts = std::max<int64_t>(threads, std::min<int64_t>(n / 256, int64_t(threads) * 8));
+    const int64_t step = (n + parts - 1) / parts;
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 1)
+    for (int64_t p = 0; p < parts; ++p) body(std::min(n, p * step), std::min(n, (p + 1) * step));
 }
 
 // ---------------------------------------------------------------- convolution, per block of output rows
