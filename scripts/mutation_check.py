@@ -3,12 +3,14 @@
 should catch it. Prints a table (caught or survived) and the catch rate.
 
     .venv/bin/python scripts/mutation_check.py            # every mutation
-    .venv/bin/python scripts/mutation_check.py -k slerp   # those whose name contains "slerp"
+    .venv/bin/python scripts/mutation_check.py -k slerp   # those whose name contains "slerp" (-k again: or)
 
 Each mutation replaces one exact snippet of one file (it must occur exactly once, or the script says so). The
 scratch copy is imported ahead of the editable install through PYTHONPATH, in the tests and in the processes
 they start. The named tests run first on the unmutated copy: a mutation only counts as caught when those tests
-pass without it and fail with it.
+pass without it and fail with it. A run that outlasts ``--timeout`` (a machine loaded by another job slows the
+suite) decides nothing: it runs once more with twice the time, and if that too runs out the mutation is
+reported undecided, neither caught nor survived.
 """
 from __future__ import annotations
 
@@ -47,6 +49,7 @@ SHORTCUT = ("tests/test_model.py::test_shortcut_is_a_per_band_3x3x3_filter_on_th
             "tests/test_model.py::test_untrained_model_scores_a_voxel_by_its_visible_neighbours")
 FAST = ("tests/test_fast_encoder.py",)
 SPARSE = ("tests/test_sparse_decoder.py",)
+NATIVE = ("tests/test_native_builds.py", "tests/test_fast_encoder.py")
 MUTATIONS = [
     # --- poses and multi-frame targets
     M("fused target: rotation not transposed", "occmae_core/train/dataset.py",
@@ -378,6 +381,38 @@ MUTATIONS = [
     M("resume forgets the learning-rate schedule", "occmae_core/train/loop.py",
       "        sched.load_state_dict(ckpt[\"scheduler\"])\n", "",
       ("tests/test_train.py::test_sigterm_saves_a_checkpoint_exits_cleanly_and_resume_matches_an_uninterrupted_run",)),
+    M("calibration over every known voxel, not those near the input", "occmae_core/evaluate_online.py",
+      "        sel = support & known\n", "        sel = known\n",
+      ("tests/test_evaluate.py::test_calibration_is_taken_near_the_input_not_over_all_known_voxels",)),
+    M("DDS profile: /dev/shm with room for one segment accepted", "occmae_ros/dds_profile.py",
+      "        if free < 4 * SEGMENT_BYTES:", "        if free < SEGMENT_BYTES:",
+      ("tests/test_dds_profile.py::test_shared_memory_with_room_for_one_segment_keeps_the_defaults",)),
+    # --- the native kernels' portable (AVX2, NEON) code, and what runs them
+    M("kernels (portable): a 16-channel tile advanced as if 32 wide", "occmae_core/model/native/sparse_conv.cpp",
+      "constexpr int ISA_F32_ROWS = 6, ISA_F32_COLS = 16;", "constexpr int ISA_F32_ROWS = 6, ISA_F32_COLS = 32;",
+      NATIVE),
+    M("kernels (portable): the absent row counted as present", "occmae_core/model/native/sparse_conv.cpp",
+      "n += uint32_t(j) < uint64_t(n_in);", "n += uint32_t(j) <= uint64_t(n_in);", NATIVE),
+    M("kernels (portable): transposed rows cached without their shift", "occmae_core/model/native/sparse_conv.cpp",
+      "std::memcpy(row + (int64_t(j) * c_in + ci) * pitch + j,", "std::memcpy(row + (int64_t(j) * c_in + ci) * pitch,",
+      NATIVE),
+    M("kernels (portable): a cached row never refreshed", "occmae_core/model/native/sparse_conv.cpp",
+      "if (tag[slot] != iy) {", "if (tag[slot] < 0) {", NATIVE),
+    M("kernels: a map's x edge lets x = nx in", "occmae_core/model/native/sparse_conv.cpp",
+      "const int32_t at = uint32_t(x) < nx ? cells[x] : -1;", "const int32_t at = uint32_t(x) <= nx ? cells[x] : -1;",
+      NATIVE),
+    M("kernels: strided outputs from a floored lower bound", "occmae_core/model/native/sparse_conv.cpp",
+      "lo[a] = bottom <= 0 ? 0 : (bottom + st[a] - 1) / st[a];", "lo[a] = bottom <= 0 ? 0 : bottom / st[a];",
+      NATIVE),
+    M("kernels: each thread's part one row short", "occmae_core/model/native/sparse_conv.cpp",
+      "body(std::min(n, p * step), std::min(n, (p + 1) * step));",
+      "body(std::min(n, p * step), std::min(n, (p + 1) * step - 1));", NATIVE),
+    M("diagnostics: PyTorch's instruction set named where the native kernels run", "occmae_core/online.py",
+      "            isa = native.isa()\n", "            isa = torch.backends.cpu.get_cpu_capability()\n",
+      ("tests/test_ros_node.py::test_diagnostics_name_the_path_the_processor_runs",)),
+    M("node: an rclpy error after a signal's shutdown not taken for the shutdown", "occmae_ros/occupancy_node.py",
+      "    return isinstance(exc, Exception) and not rclpy.ok()", "    return False",
+      ("tests/test_ros_node.py::test_sigterm_ends_the_node_as_cleanly_as_sigint",)),
 ]
 
 
@@ -397,21 +432,31 @@ def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, 
                             cwd=copy, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             timeout=timeout).returncode
     except subprocess.TimeoutExpired:
-        rc = -1
+        rc = None
     return rc, time.time() - t0
+
+
+def decide(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int | None, float]:
+    """``run_tests``, once more with twice the time where the first run ran out; rc None: undecided."""
+    rc, secs = run_tests(copy, tests, timeout)
+    if rc is None:
+        rc, more = run_tests(copy, tests, 2 * timeout)
+        secs += more
+    return rc, secs
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("-k", default="", help="only mutations whose name contains this text")
+    ap.add_argument("-k", action="append", default=[], help="only mutations whose name contains this text "
+                    "(given again: any of them)")
     ap.add_argument("--timeout", type=float, default=900, help="seconds per test run (default 900)")
     args = ap.parse_args()
-    chosen = [m for m in MUTATIONS if args.k in m.name]
+    chosen = [m for m in MUTATIONS if not args.k or any(k in m.name for k in args.k)]
     with tempfile.TemporaryDirectory(prefix="occmae-mutants-") as tmp:
         copy = Path(tmp) / "occmae"
         copy_tree(copy)
         baseline: dict[tuple[str, ...], int] = {}
-        rows, caught = [], 0
+        rows, caught, undecided = [], 0, 0
         for m in chosen:
             target = copy / m.path
             text = target.read_text()
@@ -420,24 +465,27 @@ def main() -> int:
                 rows.append((m.name, f"snippet found {n} times in {m.path}", ""))
                 continue
             if m.tests not in baseline:
-                baseline[m.tests], _ = run_tests(copy, m.tests, args.timeout)
+                baseline[m.tests], _ = decide(copy, m.tests, args.timeout)
             if baseline[m.tests] != 0:
-                rows.append((m.name, f"tests fail without the mutation (rc {baseline[m.tests]})", ""))
+                why = "ran out of time" if baseline[m.tests] is None else f"rc {baseline[m.tests]}"
+                rows.append((m.name, f"tests fail without the mutation ({why})", ""))
                 continue
             target.write_text(text.replace(m.old, m.new))
             try:
-                rc, secs = run_tests(copy, m.tests, args.timeout)
+                rc, secs = decide(copy, m.tests, args.timeout)
             finally:
                 target.write_text(text)
-            ok = rc != 0
-            caught += ok
-            rows.append((m.name, "caught" if ok else "SURVIVED", f"{secs:.0f} s"))
-            print(f"{'caught  ' if ok else 'SURVIVED'} {m.name}", flush=True)
+            result = "UNDECIDED" if rc is None else "caught" if rc != 0 else "SURVIVED"
+            caught += result == "caught"
+            undecided += result == "UNDECIDED"
+            rows.append((m.name, result, f"{secs:.0f} s"))
+            print(f"{result:<9} {m.name}", flush=True)
     width = max(len(r[0]) for r in rows)
     print(f"\n| {'mutation':<{width}} | result | time |\n|{'-' * (width + 2)}|--------|------|")
     for name, result, secs in rows:
         print(f"| {name:<{width}} | {result} | {secs} |")
-    print(f"\ncaught {caught} of {len(chosen)} mutations ({100 * caught / max(len(chosen), 1):.0f} %)")
+    print(f"\ncaught {caught} of {len(chosen)} mutations ({100 * caught / max(len(chosen), 1):.0f} %)"
+          + (f"; {undecided} undecided (the tests ran out of time twice: rerun on a quieter machine)" if undecided else ""))
     return 0 if caught == len(chosen) else 1
 
 

@@ -46,6 +46,40 @@ def test_without_room_in_shared_memory_keeps_the_defaults(tmp_path):
     assert PROFILE_VARIABLE not in env and "--shm-size" in line and f"{4 * SEGMENT_BYTES // 2**20} MB" in line
 
 
+
+@pytest.fixture
+def small_shm(tmp_path):
+    """mount(size_mb) -> path: a real tmpfs of that size, as a container's small /dev/shm (docker's default is
+    64 MB); unmounted afterwards. Skips where this user may not mount."""
+    mounts = []
+
+    def mount(size_mb: int) -> str:
+        where = tmp_path / f"shm_{size_mb}"
+        where.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)],
+                              capture_output=True, text=True)
+        if done.returncode:
+            pytest.skip(f"cannot mount a tmpfs here ({done.stderr.strip() or 'not root'})")
+        mounts.append(where)
+        return str(where)
+
+    yield mount
+    for where in mounts:
+        subprocess.run(["umount", str(where)], capture_output=True)
+
+
+def test_shared_memory_with_room_for_one_segment_keeps_the_defaults(small_shm):
+    """The driver's participant and the node's each create a segment of SEGMENT_BYTES: a /dev/shm that holds one
+    but not two must keep Fast DDS's defaults (else the second participant fails at run time); one with room to
+    spare takes the profile."""
+    one = SEGMENT_BYTES // 2**20 + 4  # MB: one segment and a little
+    env: dict[str, str] = {}
+    line = apply_large_data_profile(env, shm=small_shm(one))
+    assert PROFILE_VARIABLE not in env and "--shm-size" in line, line
+    env = {}
+    assert apply_large_data_profile(env, shm=small_shm(6 * SEGMENT_BYTES // 2**20)).startswith("Fast DDS profile")
+    assert env[PROFILE_VARIABLE] == str(bundled_profile())
+
 #: a process that makes a ROS 2 participant and prints the sizes (bytes) of the Fast DDS segments it created
 _SEGMENTS = r"""
 import os, re, sys, rclpy

@@ -109,3 +109,23 @@ def test_best_iou_threshold_picks_the_iou_optimal_cut():
     prob = torch.tensor([[[0.9, 0.6, 0.3, 0.25, 0.1]]])
     thr = best_iou_threshold([prob], [OccupancyTruth(occ, free, 1)], bins=100)
     assert 0.3 < thr <= 0.6
+
+
+def test_calibration_is_taken_near_the_input_not_over_all_known_voxels():
+    """Hand-worked: 40 known voxels, 4 of them near the input (the support) at p = 0.95 with 2 occupied; the 36
+    far ones free at p = 0.02. Near the input the model is badly calibrated: ECE = |0.95 - 0.5| = 0.45. Over all
+    known voxels the far, free, near-zero ones would hide it: 0.1 x 0.45 + 0.9 x 0.02 = 0.063."""
+    from occmae_core.evaluate_online import Scores
+    from occmae_core.truth import OccupancyTruth
+
+    shape = (1, 4, 10)
+    prob = torch.full(shape, 0.02)
+    support = torch.zeros(shape, dtype=torch.bool)
+    support[0, 0, :4] = True
+    prob[support] = 0.95
+    occupied = torch.zeros(shape, dtype=torch.bool)
+    occupied[0, 0, 1] = occupied[0, 0, 3] = True
+    truth = OccupancyTruth(occupied=occupied, free=~occupied, sweeps=3)
+    scores = Scores()
+    scores.add(prob, 0.5, truth, torch.zeros(shape, dtype=torch.long), support)
+    assert scores.ece() == pytest.approx(0.45, abs=1e-6)
