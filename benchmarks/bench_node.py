@@ -54,13 +54,14 @@ def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndar
     return scans
 
 
-def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto") -> tuple[dict[str, float], str]:
+def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto", max_range: float = 200.0
+                ) -> tuple[dict[str, float], str]:
     """The predictor's stages (ms, median over repeated scans) in this process, and the path it ran (precision,
     backend, instruction set): the node runs the same one, which its diagnostics report."""
     from occmae_core.checkpoint import load_model
 
     model, _ = load_model(ckpt)
-    pred = OnlinePredictor(model, encoder=encoder)
+    pred = OnlinePredictor(model, encoder=encoder, max_range=max_range)
     rows = []
     for s in scans[:3] * 2:
         pts = np.concatenate([s, np.zeros((len(s), model.config.features.num_features - 4), np.float32)], axis=1)
@@ -77,6 +78,8 @@ def main() -> None:
     ap.add_argument("--layout", choices=("velodyne", "ouster"), default="velodyne")
     ap.add_argument("--checkpoint", nargs="*", default=[], help="checkpoints to run as well (each in its own row, "
                     "on its own preset)")
+    ap.add_argument("--node-param", action="append", default=[], metavar="NAME:=VALUE", help="a parameter of the "
+                    "node for the default row (again for more), e.g. max_range:=40; the stage times use max_range too")
     ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in the node and the "
                     "bag player (default: occmae's large-data profile, occmae_ros.dds_profile)")
     args = ap.parse_args()
@@ -94,7 +97,7 @@ def main() -> None:
             if name == "realtime":
                 # the reference first: the same node with spconv's encoder, then the default (fast encoder)
                 runs.append((f"{name} (encoder spconv)", default_checkpoint(), ["encoder:=spconv"]))
-                runs.append((name, default_checkpoint(), []))
+                runs.append((name + "".join(f", {p}" for p in args.node_param), default_checkpoint(), args.node_param))
             else:
                 torch.manual_seed(0)
                 runs.append((name, str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))),
@@ -105,7 +108,9 @@ def main() -> None:
             cfg = load_checkpoint(c)["config"]
             runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c, []))
         for name, ckpt, extra in runs:
-            st, path = stage_times(name, ckpt, scans, "spconv" if "encoder:=spconv" in extra else "auto")
+            params = dict(p.split(":=", 1) for p in extra)
+            st, path = stage_times(name, ckpt, scans, params.get("encoder", "auto"),
+                                   float(params.get("max_range", 200.0)))
             s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra])
             goal = name.startswith("realtime")
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150

@@ -65,7 +65,8 @@ def _eval_online(args: argparse.Namespace) -> int:
     from occmae_core.evaluate_online import METHODS, evaluate_online
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
-                          args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond)
+                          args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond,
+                          max_range=args.max_range)
     carves = math.isfinite(res["carve_beyond"])
     carve = f"own free space carved beyond {res['carve_beyond']:g} m" if carves else "nothing carved"
     print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}, ground truth from "
@@ -314,6 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--carve-beyond", type=float, help="with --online: horizontal range (m) beyond which the voxels "
                    "the sweep's own rays crossed are not published, as the node's carve_beyond; inf: none (default: "
                    "the checkpoint's train.online_carve_beyond)")
+    q.add_argument("--max-range", type=float, default=200.0, help="with --online: points farther than this "
+                   "(horizontal, m) are left out of the input, as the node's max_range (default 200, the node's)")
     q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
                    "t - window .. t + window")
     q.add_argument("--min-sweeps", type=int, default=2, help="with --online: sweeps other than frame t that must "
