@@ -81,8 +81,9 @@ class FoldedDenseDecoder:
         self._background: dict[tuple[int, ...], torch.Tensor] = {}
 
     #: layers with at most this many output channels run on the native kernel where it is available: PyTorch's
-    #: CPU path for these is slow (the output layer, 8 -> 1 channels onto the full realtime grid, 11-15 ms against
-    #: 3 ms; the 32 -> 8 layer 6 against 4.6 ms); the 128 -> 32 layer is faster in PyTorch (3.7 against 16 ms)
+    #: CPU path for these is slow (AVX-512, the output layer onto the full realtime grid: 11-15 ms against 3 ms; the
+    #: 32 -> 8 layer 6 against 4.6 ms). The 128 -> 32 layer is faster in PyTorch (oneDNN): 3.7 against 16 ms with
+    #: AVX-512, 6.5 against 13 ms with AVX2 (AMD Zen 3)
     NATIVE_MAX_CHANNELS = 8
 
     def _decode(self, x: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,8 @@ Same weights (spconv's KRSC layout, untouched in the model and in checkpoints), 
 tolerance, on one of two backends:
 
     native   the C++ kernels of :mod:`occmae_core.model.native` (built on first use): kernel maps from a dense
-             table or a hash, and a convolution that skips absent taps (AVX-512, or AVX-512-BF16 dot products)
+             table or a hash, and a convolution that skips absent taps (AVX-512, AVX-512-BF16 dot products, or
+             portable vector code: AVX2 + FMA, NEON)
     torch    plain PyTorch operations, where the native kernels cannot be built. Kernel maps come from a dense
              index table where the level's grid has at most ``DENSE_TABLE_LIMIT`` cells, a sorted search
              otherwise. The convolution is a gather-GEMM: the (M, K) neighbour table gathers an (M, K * C_in)
