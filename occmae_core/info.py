@@ -100,7 +100,7 @@ def _field_dicts(fields: Iterable[Any]) -> list[dict[str, Any]]:
 
 def bag_report(path: Path, topic: str | None = None) -> SourceReport:
     """Report for one bag; only ``topic`` gets cloud statistics when given, otherwise every PointCloud2 topic."""
-    health = check_bag(path, topic)
+    health = check_bag(path, topic, every_cloud_topic=True)
     rep = SourceReport(str(path), problems=health.problems, notes=health.notes)
     if not health.ok:
         rep.readable, rep.declared = health.readable, health.declared

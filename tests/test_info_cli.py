@@ -45,6 +45,25 @@ def test_info_text_and_topic_choice(realdata):
     assert res.returncode == 2 and "no topic /nope" in res.stderr
 
 
+
+def test_info_lists_every_pointcloud2_topic_of_a_bag_with_several(realdata):
+    """info is where a user finds the topic to choose: on a bag with three PointCloud2 topics it reports each
+    one's layout and statistics (the counts and point steps of the SICK bag's three cloud topics); a command that
+    reads frames still needs --topic there."""
+    bag = str(realdata / "bags_ros1/sick_lms1xx_rms1xxx.bag")
+    res = run("info", "--json", bag)
+    assert res.returncode == 0, res.stderr
+    clouds = {t["topic"]: t for t in json.loads(res.stdout)["sources"][0]["topics"]
+              if t["type"] == "sensor_msgs/msg/PointCloud2"}
+    assert {k: (v["count"], v["point_step"]) for k, v in clouds.items()} == {
+        "/cloud": (89, 16), "/cloud_radar_track": (108, 32), "/cloud_radar_rawtarget": (139, 20)}
+    assert all(v["points_min"] > 0 and v["fields"] for v in clouds.values())
+    res = run("info", bag)
+    assert res.returncode == 0 and res.stdout.count("points/frame") == 3, res.stderr
+    ckpt = str(Path(__file__).resolve().parents[1] / "occmae_ros" / "checkpoints" / "realtime_sim.pth")
+    res = run("eval", "--online", ckpt, bag)
+    assert res.returncode == 2 and "3 PointCloud2 topics; choose one with --topic" in res.stderr, res.stderr
+
 def test_damaged_files_exit_nonzero_with_one_line(tmp_path):
     sample = Path(__file__).resolve().parents[1] / "bags/sample_vlp16/sample_vlp16.mcap"
     bad = tmp_path / "cut.mcap"

@@ -331,21 +331,35 @@ class BagHealth:
                 f"{self.topic or 'PointCloud2'} messages are readable")
 
 
-def check_bag(path: str | Path, topic: str | None = None) -> BagHealth:
+def _cloud_topics(bag, topic: str | None, every_cloud_topic: bool) -> list:
+    """The topics to check: ``topic`` (or the bag's only PointCloud2 topic), or with ``every_cloud_topic`` and no
+    ``topic``, every PointCloud2 topic of the bag (``bag.pointcloud_topic`` raises where none is there)."""
+    if every_cloud_topic and topic is None:
+        clouds = [t for t in bag.topics() if t.is_pointcloud2]
+        if clouds:
+            return clouds
+    return [bag.pointcloud_topic(topic)]
+
+
+def check_bag(path: str | Path, topic: str | None = None, every_cloud_topic: bool = False) -> BagHealth:
     """Read all of a bag once, through the salvaging readers, and compare with what it declares.
 
-    Raises :class:`~occmae_core.sources.bags.BagReadError` for a question the bag cannot answer that is not
-    damage (a topic it lacks, several PointCloud2 topics and no choice).
+    ``every_cloud_topic`` (with no ``topic``): the counts of all its PointCloud2 topics together, for ``occmae
+    info``, which reports every one; without, a bag with several PointCloud2 topics needs ``topic``. Raises
+    :class:`~occmae_core.sources.bags.BagReadError` for a question the bag cannot answer that is not damage (a
+    topic it lacks, several PointCloud2 topics and no choice).
     """
     from occmae_core.sources.bags import Bag, BagReadError
 
     path = Path(path)
     problems: list[str] = []
     declared = None
+    names = topic
     try:
         with Bag(path) as bag:
-            info = bag.pointcloud_topic(topic)
-            declared, topic = info.count, info.topic
+            infos = _cloud_topics(bag, topic, every_cloud_topic)
+            declared, names = sum(i.count for i in infos), ", ".join(i.topic for i in infos)
+            topic = infos[0].topic if len(infos) == 1 else topic
     except BagReadError as exc:
         if "choose one with --topic" in str(exc) or "no topic " in str(exc) or ", not sensor_msgs" in str(exc):
             raise
@@ -355,13 +369,14 @@ def check_bag(path: str | Path, topic: str | None = None) -> BagHealth:
             problems = list(bag.problems)
         notes = list(bag.notes)
         try:
-            info = bag.pointcloud_topic(topic)
+            infos = _cloud_topics(bag, topic, every_cloud_topic)
         except BagReadError:
             return BagHealth(str(path), topic, declared, 0, problems or ["no readable PointCloud2 message"], notes)
-        readable = info.count
-        topic = info.topic
+        readable = sum(i.count for i in infos)
+        names = ", ".join(i.topic for i in infos)
+        topic = infos[0].topic if len(infos) == 1 else topic
     if declared is not None and readable != declared and not problems:
-        problems.append(f"it declares {declared} {topic} messages and holds {readable}")
+        problems.append(f"it declares {declared} {names} messages and holds {readable}")
     return BagHealth(str(path), topic, declared, readable, problems, notes)
 
 
