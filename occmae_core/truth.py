@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from occmae_core.config import VoxelConfig
+from occmae_core.model import native
 from occmae_core.voxelize import occupied_coords
 
 if TYPE_CHECKING:
@@ -62,14 +63,15 @@ CHUNK_SAMPLES = 8_000_000
 
 
 def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = CHUNK_SAMPLES,
-                   min_range: float = 0.0) -> torch.Tensor:
+                   min_range: float = 0.0, use_native: bool | None = None) -> torch.Tensor:
     """Bool grid [nz, ny, nx] of the voxels crossed by the rays from ``origin`` (3,) to each of (N, 3) ``points``,
     the returns' own voxels included (callers remove what is occupied).
 
     One ray per lattice cell holding returns (:func:`end_points`), clipped to the grid's box first, so rays that
     start or end outside still mark what they cross; ``chunk_samples`` bounds the crossings held at once.
     ``min_range`` (m): only the part of each ray farther than this from ``origin`` horizontally (the rest costs
-    nothing: the node carves beyond 50 m only).
+    nothing: the node carves beyond 50 m only). ``use_native``: False for the PyTorch enumeration of the
+    crossings (the same voxels; default: the native kernels where they build).
     """
     shape = _grid_shape(voxel)
     grid = torch.zeros(shape[0] * shape[1] * shape[2], dtype=torch.bool)
@@ -77,27 +79,31 @@ def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, c
     def mark(flat: torch.Tensor) -> None:
         grid[flat] = True
 
-    _traverse(origin, points, voxel, chunk_samples, min_range, mark)
+    _traverse(origin, points, voxel, chunk_samples, min_range, mark, use_native)
     return grid.view(shape)
 
 
-def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, min_range: float = 0.0
-                  ) -> torch.Tensor:
-    """The voxels :func:`ray_free_space` marks, as flat indices into [nz, ny, nx] (z-major; repeats possible),
-    without a grid of the volume: what the node uses when few rays count (``min_range``)."""
+def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, min_range: float = 0.0,
+                  use_native: bool | None = None) -> torch.Tensor:
+    """The voxels :func:`ray_free_space` marks, as flat indices into [nz, ny, nx] (z-major; repeats possible, in
+    no particular order), without a grid of the volume: what the node uses when few rays count (``min_range``).
+    ``use_native``: False for the PyTorch enumeration (the same voxels)."""
     parts: list[torch.Tensor] = []
-    _traverse(origin, points, voxel, CHUNK_SAMPLES, min_range, parts.append)
+    _traverse(origin, points, voxel, CHUNK_SAMPLES, min_range, parts.append, use_native)
     return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
 
 
 def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int, min_range: float,
-              mark_flat) -> None:
-    """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time."""
+              mark_flat, use_native: bool | None = None) -> None:
+    """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time. The crossings are
+    enumerated by the native kernels where they build (``use_native`` None or True; False: PyTorch), which give
+    the same voxels."""
     nz, ny, nx = _grid_shape(voxel)
     if min_range > 0 and len(points):
         # the horizontal distance from the origin grows along every ray: a ray ending nearer never gets there
         o_xy = np.asarray(origin, dtype=np.float64)[:2]
-        points = points[np.hypot(points[:, 0] - o_xy[0], points[:, 1] - o_xy[1]) > min_range]
+        dx, dy = points[:, 0] - o_xy[0], points[:, 1] - o_xy[1]
+        points = points[dx * dx + dy * dy > min_range * min_range]  # squared: no square root per point
     if len(points) == 0:
         return
     lo = torch.tensor(voxel.point_cloud_range[:3], dtype=torch.float64)
@@ -131,10 +137,21 @@ def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_
         idx = torch.minimum(torch.maximum(idx, torch.zeros_like(bound)), bound - 1)  # rounding at the box faces
         mark_flat((idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0])
 
-    mark(torch.floor(p_in).long())  # the voxel each ray starts in
-    # every other voxel is entered through one integer plane x = k, y = k or z = k: enumerate the crossings
     first_cell = torch.floor(p_in)
     crossings = (torch.floor(p_out) - first_cell).abs().long()  # (R, 3) planes crossed per axis
+    if use_native is not False and native.library() is not None:
+        # the same enumeration in C++ (native.ray_cells), a chunk of rays of about chunk_samples voxels at a time
+        ends = torch.cumsum(1 + crossings.sum(dim=1), 0)
+        start = 0
+        while start < len(u):
+            done = int(ends[start - 1]) if start else 0
+            stop = max(start + 1, int(torch.searchsorted(ends, done + chunk_samples, right=True)))
+            mark_flat(native.ray_cells(o.contiguous(), u[start:stop].contiguous(), p_in[start:stop].contiguous(),
+                                       crossings[start:stop].contiguous(), (nz, ny, nx)))
+            start = stop
+        return
+    mark(torch.floor(p_in).long())  # the voxel each ray starts in
+    # every other voxel is entered through one integer plane x = k, y = k or z = k: enumerate the crossings
     for a in range(3):
         n = crossings[:, a]
         rays = torch.nonzero(n > 0).squeeze(1)

@@ -214,3 +214,28 @@ def test_online_samples_take_the_scene_target_from_the_drives_own_simulation(sim
         # the two targets really differ (grazing rays, range noise): on about 5 % of the known voxels here
         changed = int((scene[t][1].occupied != multi.occupied).sum())
         assert 0 < changed < 0.1 * int(multi.known.sum())
+
+
+def test_native_and_pytorch_traversals_give_the_same_voxels():
+    """Exactly the same flat indices, repeats included: random rays from an asymmetric origin, rays that start
+    outside the grid, rays along an axis, and rays from a voxel corner to voxel corners (where a rounding
+    difference would pick another voxel); with and without a minimum range, and in chunks of a few voxels."""
+    from occmae_core.model import native
+    from occmae_core.truth import ray_crossings
+
+    if native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
+    grid = VoxelConfig((-20.0, -20.0, -3.0, 20.0, 20.0, 3.0), (0.4, 0.4, 0.2))
+    rng = np.random.default_rng(3)
+    random_ends = np.c_[rng.uniform(-30, 30, (400, 2)), rng.uniform(-4, 4, 400)]
+    corners = np.c_[rng.integers(-50, 50, (200, 2)) * 0.4, rng.integers(-15, 15, 200) * 0.2]
+    axis = np.array([[17.0, 0.2, 0.1], [0.2, -19.0, 0.1], [0.2, 0.2, -2.9], [-19.6, 0.2, 0.1]])
+    for origin, ends in ((np.array([0.13, -0.07, 0.31]), random_ends), (np.array([-31.0, 4.1, 0.5]), random_ends),
+                         (np.array([0.0, 0.0, 0.0]), corners), (np.array([0.2, 0.2, 0.1]), axis)):
+        ends = ends.astype(np.float32)
+        for min_range in (0.0, 7.5):
+            a = ray_crossings(origin, ends, grid, min_range, use_native=True)
+            b = ray_crossings(origin, ends, grid, min_range, use_native=False)
+            assert len(a) > 0 and torch.equal(torch.sort(a).values, torch.sort(b).values), (origin, min_range)
+        chunked = ray_free_space(origin, ends, grid, chunk_samples=7, use_native=True)
+        assert torch.equal(chunked, ray_free_space(origin, ends, grid, use_native=False))

@@ -15,6 +15,7 @@
 // portable code on GCC's vector extensions for every other target, which the compiler lowers to AVX2 + FMA on
 // x86-64-v3 and to NEON on aarch64. occ_isa() names the one a build has.
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <utility>
@@ -509,6 +510,48 @@ int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_
         o[2] = int32_t((key >> 16) & 0xffff), o[3] = int32_t(key & 0xffff);
     }
     return count;
+}
+
+// The voxels that rays cross, as flat indices (z * ny + y) * nx + x into a grid of shape (nz, ny, nx), the
+// enumeration of occmae_core/truth.py's ray traversal: per ray, in voxel units (every voxel a unit cube), o + s u
+// from its entry point p_in, the voxel p_in lies in, then for each axis a the crossings[a] integer planes it
+// passes, each giving the voxel beyond it. Every operation is the PyTorch version's, in the same order and float64,
+// and FMA contraction is off for this function, so both give the same voxels even where a ray meets a plane at a
+// voxel's edge. Writes rays + the sum of crossings indices to out; returns that count.
+__attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double* o, const double* u,
+                                                                    const double* p_in, const int64_t* crossings,
+                                                                    int64_t rays, const int32_t* shape,
+                                                                    int64_t* out) {
+    const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
+    const int64_t bound[3] = {nx, ny, nz};  // the voxel units' axes are x, y, z
+    int64_t n = 0;
+    auto emit = [&](const int64_t* idx) {
+        int64_t c[3];
+        for (int b = 0; b < 3; ++b) c[b] = std::min(std::max(idx[b], int64_t(0)), bound[b] - 1);  // box faces
+        out[n++] = (c[2] * ny + c[1]) * nx + c[0];
+    };
+    for (int64_t r = 0; r < rays; ++r) {
+        const double* ur = u + 3 * r;
+        const double* pr = p_in + 3 * r;
+        double first[3];
+        int64_t idx[3];
+        for (int b = 0; b < 3; ++b) first[b] = std::floor(pr[b]), idx[b] = int64_t(first[b]);
+        emit(idx);
+        for (int a = 0; a < 3; ++a) {
+            const bool forward = ur[a] > 0;
+            for (int64_t k = 0; k < crossings[3 * r + a]; ++k) {
+                const double plane = forward ? first[a] + 1 + double(k) : first[a] - double(k);
+                const double t = (plane - o[a]) / ur[a];
+                for (int b = 0; b < 3; ++b) {
+                    const double along = ur[b] * t;
+                    idx[b] = int64_t(std::floor(o[b] + along));
+                }
+                idx[a] = int64_t(forward ? plane : plane - 1);  // the cell beyond the plane, exactly
+                emit(idx);
+            }
+        }
+    }
+    return n;
 }
 
 // out (m, c_out) = act(bias + sum over present taps of x[nbr] @ w), float32. Returns 0, or -1 for an unsupported
