@@ -34,6 +34,9 @@ class Mutation:
     old: str
     new: str
     tests: tuple[str, ...]
+    #: a processor flag (/proc/cpuinfo) without which the mutated code never runs (the AVX-512 kernels): such a
+    #: mutation is reported "not run here" and left out of the count
+    needs: str = ""
 
 
 M = Mutation
@@ -215,23 +218,34 @@ MUTATIONS = [
       FAST),
     # --- native kernels (C++; the build cache is keyed by the source, so each mutant compiles afresh)
     M("native: kernel map taps mirrored in x", "occmae_core/model/native/sparse_conv.cpp",
-      "int32_t x = c[3] * stride[2] - padding[2] + dx;", "int32_t x = c[3] * stride[2] - padding[2] - dx + 2;",
-      FAST),
-    M("native: strided outputs reached with the tap's sign flipped in z", "occmae_core/model/native/sparse_conv.cpp",
-      "int32_t z = c[1] + padding[0] - dz;", "int32_t z = c[1] - padding[0] + dz;", FAST),
+      "const int32_t x = x0 + dx;\n                            const int32_t at",
+      "const int32_t x = x0 - dx + 2;\n                            const int32_t at", FAST),
+    M("native: strided outputs reached with the padding's sign flipped", "occmae_core/model/native/sparse_conv.cpp",
+      "const int32_t top = c[1 + a] + pad[a],", "const int32_t top = c[1 + a] - pad[a],", FAST),
     M("native: hash lookup trusts any filled slot", "occmae_core/model/native/sparse_conv.cpp",
       "if (here == k) return rows[s];", "if (here != -1) return rows[s];", FAST),
     M("native: dense table not reset after a call", "occmae_core/model/native/sparse_conv.cpp",
       "if (inside(coords + 4 * i)) (*dense)[cell(coords + 4 * i)] = -1;", "(void)0;", FAST),
-    M("native: four-pair block writes two outputs swapped", "occmae_core/model/native/sparse_conv.cpp",
-      "float* dst[4] = {&acc[po[i] * C_OUT], &acc[po[i + 1] * C_OUT], &acc[po[i + 2] * C_OUT],",
-      "float* dst[4] = {&acc[po[i] * C_OUT], &acc[po[i + 2] * C_OUT], &acc[po[i + 1] * C_OUT],", FAST),
+    M("native: a group's rows written to each other's outputs", "occmae_core/model/native/sparse_conv.cpp",
+      "dst[r] = &acc[po[i + r] * C_OUT + c0];", "dst[r] = &acc[po[i + (here > 1 ? r ^ 1 : r)] * C_OUT + c0];",
+      FAST),
     M("native: ReLU clips below -1", "occmae_core/model/native/sparse_conv.cpp",
       "float v = relu && a[c] < 0.f ? 0.f : a[c];", "float v = relu && a[c] < -1.f ? 0.f : a[c];", FAST),
-    M("native transposed convolution: z phase without the padding", "occmae_core/model/native/sparse_conv.cpp",
-      "for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {", "for (int tz = zo % sz; tz < kz; tz += sz) {", FAST),
-    M("native transposed convolution: x phase written one voxel off", "occmae_core/model/native/sparse_conv.cpp",
-      "const int xo = a * sx + r - px;", "const int xo = a * sx + r - px + (r == 0);", FAST),
+    M("native transposed convolution (AVX-512): z phase without the padding", "occmae_core/model/native/sparse_conv.cpp",
+      "for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {\n                    const int iz = (zo + pz - tz) / sz;\n"
+      "                    if (iz < 0 || iz >= z_in) continue;",
+      "for (int tz = zo % sz; tz < kz; tz += sz) {\n                    const int iz = (zo + pz - tz) / sz;\n"
+      "                    if (iz < 0 || iz >= z_in) continue;", FAST, needs="avx512f"),
+    M("native transposed convolution (AVX-512): x phase written one voxel off",
+      "occmae_core/model/native/sparse_conv.cpp",
+      "const int xo = a * sx + r - px;", "const int xo = a * sx + r - px + (r == 0);", FAST, needs="avx512f"),
+    M("native transposed convolution (portable): z phase without the padding",
+      "occmae_core/model/native/sparse_conv.cpp",
+      "for (int tz = (zo + pz) % sz; tz < kz; tz += sz) {\n                const int iz = (zo + pz - tz) / sz;",
+      "for (int tz = zo % sz; tz < kz; tz += sz) {\n                const int iz = (zo + pz - tz) / sz;", FAST),
+    M("native transposed convolution (portable): outputs read one phase index off",
+      "occmae_core/model/native/sparse_conv.cpp",
+      "const float* from = il + px;", "const float* from = il + px + 1;", FAST),
     M("sparse decoder, native refinement: weight's in and out channels swapped", "occmae_core/model/decoders.py",
       "w = conv.weight.detach().float().reshape(c_out, 27, -1).permute(1, 2, 0)",
       "w = conv.weight.detach().float().reshape(c_out, 27, -1).permute(1, 0, 2)", SPARSE),
@@ -249,7 +263,7 @@ MUTATIONS = [
       "self._rows(pooled(visible, 0), coords, shape, batch_size)", SPARSE),
     M("native: bfloat16 weight pairs not interleaved", "occmae_core/model/native.py",
       "return weight.reshape(k, -1, 2, c_out).transpose(2, 3).contiguous().to(torch.bfloat16)",
-      "return weight.reshape(k, -1, c_out, 2).contiguous().to(torch.bfloat16)", FAST),
+      "return weight.reshape(k, -1, c_out, 2).contiguous().to(torch.bfloat16)", FAST, needs="avx512_bf16"),
     M("sparse decoder: true cells not kept in training", "occmae_core/model/decoders.py",
       "            keep |= true\n", "            pass\n", SPARSE),
     M("sparse decoder: children not doubled in z", "occmae_core/model/decoders.py",
@@ -344,7 +358,8 @@ MUTATIONS = [
       "metres = torch.linalg.norm(u * vs, dim=1)",
       ("tests/test_truth.py::test_min_range_keeps_only_the_part_of_a_ray_beyond_it_horizontally_in_metres",)),
     M("ray min_range: far rays dropped, near ones kept", "occmae_core/truth.py",
-      "points[:, 1] - o_xy[1]) > min_range]", "points[:, 1] - o_xy[1]) < min_range]",
+      "points = points[dx * dx + dy * dy > min_range * min_range]",
+      "points = points[dx * dx + dy * dy < min_range * min_range]",
       ("tests/test_truth.py::test_min_range_keeps_only_the_part_of_a_ray_beyond_it_horizontally_in_metres",)),
     M("carve: the grid's centre ranges ignored (ray parts beyond the range only)", "occmae_core/online.py",
       "        flat = flat[self._column_range.view(-1)[flat % (ny * nx)] >= self.carve_beyond]\n", "",
@@ -458,6 +473,12 @@ def main() -> int:
     ap.add_argument("--timeout", type=float, default=900, help="seconds per test run (default 900)")
     args = ap.parse_args()
     chosen = [m for m in MUTATIONS if not args.k or any(k in m.name for k in args.k)]
+    try:
+        flags = set(next(ln for ln in open("/proc/cpuinfo") if ln.startswith(("flags", "Features"))).split())
+    except (OSError, StopIteration):
+        flags = set()
+    absent = [m for m in chosen if m.needs and m.needs not in flags]
+    chosen = [m for m in chosen if m not in absent]
     with tempfile.TemporaryDirectory(prefix="occmae-mutants-") as tmp:
         copy = Path(tmp) / "occmae"
         copy_tree(copy)
@@ -486,6 +507,7 @@ def main() -> int:
             undecided += result == "UNDECIDED"
             rows.append((m.name, result, f"{secs:.0f} s"))
             print(f"{result:<9} {m.name}", flush=True)
+    rows += [(m.name, f"not run here: the processor lacks {m.needs}", "") for m in absent]
     width = max(len(r[0]) for r in rows)
     print(f"\n| {'mutation':<{width}} | result | time |\n|{'-' * (width + 2)}|--------|------|")
     for name, result, secs in rows:
