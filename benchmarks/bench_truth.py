@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import kitti_drives, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.truth import fused_truth, ray_free_space, voxel_hits  # noqa: E402
+from occmae_core.rays import ray_free_space  # noqa: E402
+from occmae_core.truth import fused_truth, voxel_hits  # noqa: E402
 
 MOVING = np.arange(252, 260)
 

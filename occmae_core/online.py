@@ -19,7 +19,7 @@ from occmae_core.model import native
 from occmae_core.model.decoders import FoldedDenseDecoder, SparseLogits
 from occmae_core.model.fast_encoder import FastEncoder, bf16_supported
 from occmae_core.model.occmae import OccupancyMAE, Prediction
-from occmae_core.truth import ray_crossings
+from occmae_core.rays import ray_crossings
 from occmae_core.voxelize import occupied_coords, voxel_centers
 
 #: What ``OnlinePredictor(encoder=...)`` accepts: spconv's own path, or the PyTorch gather-GEMM path in float32 or

@@ -10,10 +10,7 @@ For frame t of a drive with poses, the sweeps t-k .. t+k are moved into frame t 
 - **unknown**: the rest: no ray reached it. Scoring and the online loss leave it out, as SemanticKITTI's scene
   completion leaves out its invalid voxels.
 
-Ray traversal is exact and vectorized: one ray per lattice cell holding returns (OctoMap's discretized insertion);
-in voxel units, every voxel a ray enters after its first is entered through one integer plane x = k, y = k or
-z = k, so the crossings of each axis are enumerated for all rays at once (the steps of Amanatides and Woo's walk,
-without the per-ray loop) and the entered voxels set in one flat bitmap.
+The rays are traversed by :func:`occmae_core.rays.ray_free_space` (exact; one ray per lattice cell holding returns).
 """
 from __future__ import annotations
 
@@ -24,7 +21,7 @@ import numpy as np
 import torch
 
 from occmae_core.config import VoxelConfig
-from occmae_core.model import native
+from occmae_core.rays import grid_shape, ray_free_space
 from occmae_core.voxelize import occupied_coords
 
 if TYPE_CHECKING:
@@ -45,146 +42,12 @@ class OccupancyTruth:
         return self.occupied | self.free
 
 
-def _grid_shape(voxel: VoxelConfig) -> tuple[int, int, int]:
-    nx, ny, nz = voxel.grid_size
-    return nz, ny, nx
-
-
 def voxel_hits(points: np.ndarray | torch.Tensor, voxel: VoxelConfig) -> torch.Tensor:
     """Bool grid [nz, ny, nx] of the voxels holding at least one of (N, >= 3) ``points`` (metres)."""
-    grid = torch.zeros(_grid_shape(voxel), dtype=torch.bool)
+    grid = torch.zeros(grid_shape(voxel), dtype=torch.bool)
     c = occupied_coords(torch.as_tensor(points)[:, :3], voxel).long()
     grid[c[:, 0], c[:, 1], c[:, 2]] = True
     return grid
-
-
-#: crossings held in memory at once by the ray traversal (about 0.5 GB of temporaries)
-CHUNK_SAMPLES = 8_000_000
-
-
-def ray_free_space(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int = CHUNK_SAMPLES,
-                   min_range: float = 0.0, use_native: bool | None = None) -> torch.Tensor:
-    """Bool grid [nz, ny, nx] of the voxels crossed by the rays from ``origin`` (3,) to each of (N, 3) ``points``,
-    the returns' own voxels included (callers remove what is occupied).
-
-    One ray per lattice cell holding returns (:func:`end_points`), clipped to the grid's box first, so rays that
-    start or end outside still mark what they cross; ``chunk_samples`` bounds the crossings held at once.
-    ``min_range`` (m): only the part of each ray farther than this from ``origin`` horizontally (the rest costs
-    nothing: the node carves beyond 50 m only). ``use_native``: False for the PyTorch enumeration of the
-    crossings (the same voxels; default: the native kernels where they build).
-    """
-    shape = _grid_shape(voxel)
-    grid = torch.zeros(shape[0] * shape[1] * shape[2], dtype=torch.bool)
-
-    def mark(flat: torch.Tensor) -> None:
-        grid[flat] = True
-
-    _traverse(origin, points, voxel, chunk_samples, min_range, mark, use_native)
-    return grid.view(shape)
-
-
-def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, min_range: float = 0.0,
-                  use_native: bool | None = None) -> torch.Tensor:
-    """The voxels :func:`ray_free_space` marks, as flat indices into [nz, ny, nx] (z-major; repeats possible, in
-    no particular order), without a grid of the volume: what the node uses when few rays count (``min_range``).
-    ``use_native``: False for the PyTorch enumeration (the same voxels)."""
-    parts: list[torch.Tensor] = []
-    _traverse(origin, points, voxel, CHUNK_SAMPLES, min_range, parts.append, use_native)
-    return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
-
-
-def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int, min_range: float,
-              mark_flat, use_native: bool | None = None) -> None:
-    """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time. The crossings are
-    enumerated by the native kernels where they build (``use_native`` None or True; False: PyTorch), which give
-    the same voxels."""
-    nz, ny, nx = _grid_shape(voxel)
-    if min_range > 0 and len(points):
-        # the horizontal distance from the origin grows along every ray: a ray ending nearer never gets there
-        o_xy = np.asarray(origin, dtype=np.float64)[:2]
-        dx, dy = points[:, 0] - o_xy[0], points[:, 1] - o_xy[1]
-        points = points[dx * dx + dy * dy > min_range * min_range]  # squared: no square root per point
-    if len(points) == 0:
-        return
-    lo = torch.tensor(voxel.point_cloud_range[:3], dtype=torch.float64)
-    vs = torch.tensor(voxel.voxel_size, dtype=torch.float64)
-    size = torch.tensor([nx, ny, nz], dtype=torch.float64)
-    # voxel units (every voxel a unit cube), float64 so that plane crossings are exact to far below a voxel
-    o = (torch.as_tensor(np.asarray(origin, dtype=np.float64)) - lo) / vs
-    ends = end_points(torch.as_tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32)),
-                      lo.float(), vs.float()).double()
-    d = (ends - lo) / vs - o
-    length = torch.linalg.norm(d, dim=1)
-    keep = length > 1e-9
-    d, length = d[keep], length[keep]
-    u = d / length[:, None]
-    # clip each segment [0, length] to the grid's box [0, size) (slab method)
-    inv = torch.where(u.abs() > 1e-12, 1.0 / u, torch.full_like(u, 1e12))
-    t0, t1 = (0.0 - o) * inv, (size - o) * inv
-    t_in = torch.minimum(t0, t1).amax(dim=1).clamp(min=0.0)
-    if min_range > 0:
-        # t is in voxel units along u; horizontally the ray covers |u_xy| (in metres) per unit of t
-        metres = torch.hypot(u[:, 0] * vs[0], u[:, 1] * vs[1])
-        t_in = torch.maximum(t_in, min_range / metres.clamp(min=1e-12))
-    t_out = torch.minimum(torch.maximum(t0, t1).amin(dim=1), length)
-    ok = t_out > t_in
-    u, t_in, t_out = u[ok], t_in[ok], t_out[ok]
-    p_in = o + u * t_in[:, None]
-    p_out = o + u * (t_out[:, None] - 1e-9)
-    bound = torch.tensor([nx, ny, nz])
-
-    def mark(idx: torch.Tensor) -> None:
-        idx = torch.minimum(torch.maximum(idx, torch.zeros_like(bound)), bound - 1)  # rounding at the box faces
-        mark_flat((idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0])
-
-    first_cell = torch.floor(p_in)
-    crossings = (torch.floor(p_out) - first_cell).abs().long()  # (R, 3) planes crossed per axis
-    if use_native is not False and native.library() is not None:
-        # the same enumeration in C++ (native.ray_cells), a chunk of rays of about chunk_samples voxels at a time
-        ends = torch.cumsum(1 + crossings.sum(dim=1), 0)
-        start = 0
-        while start < len(u):
-            done = int(ends[start - 1]) if start else 0
-            stop = max(start + 1, int(torch.searchsorted(ends, done + chunk_samples, right=True)))
-            mark_flat(native.ray_cells(o.contiguous(), u[start:stop].contiguous(), p_in[start:stop].contiguous(),
-                                       crossings[start:stop].contiguous(), (nz, ny, nx)))
-            start = stop
-        return
-    mark(torch.floor(p_in).long())  # the voxel each ray starts in
-    # every other voxel is entered through one integer plane x = k, y = k or z = k: enumerate the crossings
-    for a in range(3):
-        n = crossings[:, a]
-        rays = torch.nonzero(n > 0).squeeze(1)
-        if len(rays) == 0:
-            continue
-        per_chunk = max(1, len(rays) * chunk_samples // max(int(n[rays].sum()), 1))  # rays of ~chunk_samples
-        for lo_i in range(0, len(rays), per_chunk):
-            r = rays[lo_i:lo_i + per_chunk]
-            c = crossings[r, a]
-            ray = torch.repeat_interleave(r, c)
-            first = torch.cumsum(c, 0) - c
-            k = torch.arange(int(c.sum())) - torch.repeat_interleave(first, c)  # 0 .. c - 1
-            forward = u[ray, a] > 0
-            plane = torch.where(forward, first_cell[ray, a] + 1 + k, first_cell[ray, a] - k)
-            t = (plane - o[a]) / u[ray, a]
-            idx = torch.floor(o + u[ray] * t[:, None]).long()
-            idx[:, a] = torch.where(forward, plane, plane - 1).long()  # the cell beyond the plane, exactly
-            mark(idx)
-
-
-def end_points(points: torch.Tensor, lo: torch.Tensor, vs: torch.Tensor) -> torch.Tensor:
-    """(M, 3) one ray end per voxel lattice cell holding returns (inside the grid or not): the mean of its returns.
-
-    OctoMap's discretized insertion: 120k returns of a 64-beam sweep end in about 20k cells, and rays to the
-    same cell cross nearly the same voxels, so one ray per cell carves the same free space 6-7 times faster.
-    """
-    idx = torch.floor((points - lo) / vs).long() + 4096  # lattice cells, also beyond the grid (up to 800 m)
-    key = (idx[:, 0] * 8192 + idx[:, 1]) * 8192 + idx[:, 2]
-    cells, group = torch.unique(key, return_inverse=True)
-    sums = torch.zeros(len(cells), 3).index_add_(0, group, points)
-    n = torch.bincount(group, minlength=len(cells)).clamp(min=1).to(points.dtype)
-    return sums / n[:, None]
-
 
 def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_sweeps: int = 2) -> OccupancyTruth:
     """The ground truth of ``frames[t]`` from ``frames[t - window .. t + window]`` (those that exist), each with a
@@ -192,7 +55,7 @@ def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_s
     if frames[t].pose is None:
         raise ValueError(f"{frames[t].origin}: no pose; the online ground truth needs the drive's poses")
     inv_t = np.linalg.inv(frames[t].pose)
-    shape = _grid_shape(voxel)
+    shape = grid_shape(voxel)
     own = voxel_hits(frames[t].xyz, voxel)
     others = torch.zeros(shape, dtype=torch.int16)
     crossed = torch.zeros(shape, dtype=torch.bool)

@@ -165,7 +165,7 @@ MUTATIONS = [
     M("truth: rays from the frame's own origin", "occmae_core/truth.py",
       "crossed |= ray_free_space(m[:3, 3], pts, voxel)", "crossed |= ray_free_space(np.zeros(3), pts, voxel)",
       ("tests/test_truth.py",)),
-    M("rays: entered cell on the wrong side of the plane", "occmae_core/truth.py",
+    M("rays (PyTorch): entered cell on the wrong side of the plane", "occmae_core/rays.py",
       "idx[:, a] = torch.where(forward, plane, plane - 1).long()", "idx[:, a] = plane.long()", ("tests/test_truth.py",)),
     # --- reliability
     M("malformed clouds checked only by the worker", "occmae_ros/occupancy_node.py",
@@ -353,11 +353,11 @@ MUTATIONS = [
       "torch.sqrt(norm.running_var + norm.eps)", "torch.sqrt(norm.running_var)",
       ("tests/test_model.py::test_the_online_path_runs_the_folded_decoder_and_publishes_what_the_module_would",)),
     # carving the sweep's own free space (session 9)
-    M("ray min_range: measured in 3D, not horizontally", "occmae_core/truth.py",
+    M("ray min_range: measured in 3D, not horizontally", "occmae_core/rays.py",
       "metres = torch.hypot(u[:, 0] * vs[0], u[:, 1] * vs[1])",
       "metres = torch.linalg.norm(u * vs, dim=1)",
       ("tests/test_truth.py::test_min_range_keeps_only_the_part_of_a_ray_beyond_it_horizontally_in_metres",)),
-    M("ray min_range: far rays dropped, near ones kept", "occmae_core/truth.py",
+    M("ray min_range: far rays dropped, near ones kept", "occmae_core/rays.py",
       "points = points[dx * dx + dy * dy > min_range * min_range]",
       "points = points[dx * dx + dy * dy < min_range * min_range]",
       ("tests/test_truth.py::test_min_range_keeps_only_the_part_of_a_ray_beyond_it_horizontally_in_metres",)),

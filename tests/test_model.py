@@ -319,7 +319,7 @@ def test_warm_up_changes_no_output_and_leaves_the_first_small_cloud_nothing_to_b
 def test_the_predictor_carves_what_its_own_rays_crossed_beyond_the_range_only_in_metres():
     from occmae_core.model.occmae import OccupancyMAE
     from occmae_core.online import OBSERVED_LOGIT, OnlinePredictor
-    from occmae_core.truth import ray_free_space
+    from occmae_core.rays import ray_free_space
 
     model = OccupancyMAE(preset("realtime")).eval()
     _trained_like(model.decoder)

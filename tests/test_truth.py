@@ -8,7 +8,8 @@ import torch
 
 from occmae_core.config import VoxelConfig
 from occmae_core.sources.frame import Frame, FrameOrigin
-from occmae_core.truth import fused_truth, ray_free_space, voxel_hits
+from occmae_core.rays import ray_free_space
+from occmae_core.truth import fused_truth, voxel_hits
 
 #: 1 m voxels over x -10..10, y -5..15, z -2..2 (not symmetric: the y axis is offset)
 GRID = VoxelConfig((-10.0, -5.0, -2.0, 10.0, 15.0, 2.0), (1.0, 1.0, 1.0))
@@ -221,7 +222,7 @@ def test_native_and_pytorch_traversals_give_the_same_voxels():
     outside the grid, rays along an axis, and rays from a voxel corner to voxel corners (where a rounding
     difference would pick another voxel); with and without a minimum range, and in chunks of a few voxels."""
     from occmae_core.model import native
-    from occmae_core.truth import ray_crossings
+    from occmae_core.rays import ray_crossings
 
     if native.library() is None:
         pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")

@@ -208,7 +208,7 @@ def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossin
     """Flat indices (z * ny + y) * nx + x into a grid of ``shape`` (nz, ny, nx) of the voxels the rays cross:
     per ray (voxel units, float64: ``origin`` (3,), direction ``u`` (R, 3), entry point ``p_in`` (R, 3), and
     ``crossings`` (R, 3) int64, the integer planes it passes per axis), its entry voxel and the voxel beyond each
-    plane; what :func:`occmae_core.truth.ray_crossings` enumerates in PyTorch, the same voxels exactly."""
+    plane; what :func:`occmae_core.rays.ray_crossings` enumerates in PyTorch, the same voxels exactly."""
     lib = library()
     _check(origin, torch.float64, (3,), "origin")
     _check(u, torch.float64, (None, 3), "u")
