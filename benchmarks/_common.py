@@ -107,9 +107,10 @@ def processor() -> str:
     model = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model name")), platform.processor())
     family = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("cpu family")), "?")
     number = next((ln.split(":", 1)[1].strip() for ln in info if ln.startswith("model\t")), "?")
-    flags = set(next((ln.split(":", 1)[1] for ln in info if ln.startswith(("flags", "Features"))), "").split())
-    have = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "asimd", "sve") if f in flags]
     from occmae_core.model import native
+
+    flags = native.processor_flags()
+    have = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "asimd", "sve") if f in flags]
 
     built = native.isa() or f"unavailable ({native.unavailable_reason()})"
     import torch
@@ -131,11 +132,9 @@ def same_isa_as_the_kernels() -> None:
     target = os.environ.get("OCCMAE_NATIVE_TARGET", "")
     if target != "x86-64-v3" or all(os.environ.get(k) == v for k, v in AVX2_ONLY.items()):
         return
-    try:
-        avx512 = " avx512f" in open("/proc/cpuinfo").read()
-    except OSError:
-        avx512 = False
-    if avx512:
+    from occmae_core.model import native
+
+    if "avx512f" in native.processor_flags():
         print("OCCMAE_NATIVE_TARGET=x86-64-v3 on an AVX-512 processor: running again with PyTorch limited to AVX2 "
               f"({' '.join(f'{k}={v}' for k, v in AVX2_ONLY.items())})", flush=True)
         os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **AVX2_ONLY})

@@ -296,8 +296,4 @@ def native_unfit(stages: list[list[FoldedConv]], dtype: torch.dtype) -> str | No
 def bf16_supported() -> bool:
     """Whether this CPU multiplies bfloat16 natively (AVX-512-BF16 or AMX); elsewhere bfloat16 is emulated and
     slower than float32."""
-    try:
-        flags = open("/proc/cpuinfo").read()
-    except OSError:
-        return False
-    return " avx512_bf16" in flags or " amx_bf16" in flags
+    return bool({"avx512_bf16", "amx_bf16"} & native.processor_flags())

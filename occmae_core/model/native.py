@@ -45,6 +45,17 @@ def _cache_dir() -> Path:
     return Path(os.environ.get("OCCMAE_CACHE", str(Path.home() / ".cache" / "occmae"))) / "native"
 
 
+def processor_flags() -> set[str]:
+    """This processor's feature flags (``/proc/cpuinfo``: ``flags`` on x86, ``Features`` on ARM), e.g. ``avx2``,
+    ``avx512f``, ``avx512_bf16``, ``asimd``; empty where that file cannot be read."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            line = next((ln for ln in f if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        return set()
+    return set(line.partition(":")[2].split())
+
+
 def _processor() -> str:
     try:
         info = open("/proc/cpuinfo").read()
