@@ -93,11 +93,37 @@ def _eval_online(args: argparse.Namespace) -> int:
     return 0
 
 
+def _eval_map(args: argparse.Namespace) -> int:
+    from occmae_core.evaluate_map import AFTER, METHODS, evaluate_map
+
+    res = evaluate_map(args.checkpoint, args.sources, args.topic, args.min_sweeps, args.poses, skip_bad=args.skip_bad,
+                       png_dir=args.png, octomap=not args.no_octomap)
+    print(f"{res['frames']} clouds fused, {res['scored_frames']} scored against the truth of the next "
+          f"{AFTER} sweeps (each scored frame with its own); known voxels only")
+    for name in METHODS:
+        if res[name] is None:
+            continue
+        drives = "  ".join(f"{d} {iou:.3f}" for d, iou in res[name]["per_drive"].items())
+        print(f"{name:8s} IoU {res[name]['iou']:.3f}  P {res[name]['precision']:.3f}  R {res[name]['recall']:.3f}"
+              f"   per drive: {drives}")
+    cost = res["cost_ms"]
+    octo = "" if cost["octomap_per_cloud"] is None else f", OctoMap's insertion {cost['octomap_per_cloud']:.1f} ms"
+    print(f"per cloud: map fusion {cost['map_per_cloud']:.1f} ms{octo} (medians, this run)")
+    if args.json:
+        write_json(args.json, res, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
+                                                res["preset"]))
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from occmae_core.evaluate import evaluate_checkpoint
 
+    if args.online and args.map:
+        raise SystemExit("occmae eval: give --online or --map, not both")
     if args.online:
         return _eval_online(args)
+    if args.map:
+        return _eval_map(args)
 
     res = evaluate_checkpoint(args.checkpoint, args.sources, args.topic, args.seed, args.png, args.threshold,
                               args.skip_bad)
@@ -312,6 +338,14 @@ def build_parser() -> argparse.ArgumentParser:
                    "unmasked input, the input's voxels kept, the node's threshold) against multi-sweep ground truth "
                    "of drives with poses, beside the input voxels and their dilation: precision, recall, F1, IoU, "
                    "published/true count and calibration (ECE) over known voxels")
+    q.add_argument("--map", action="store_true", help="score the rolling local map causally: at each frame t the "
+                   "map fused from the node's output of frames 0..t (the node's fusion code and defaults), beside "
+                   "OctoMap fusing the raw clouds, the node's single-cloud output and the input, against the truth "
+                   "of frames t..t+5 over known voxels; JSON: frames, checkpoint, sources, voxel_size, map, octomap, "
+                   "single, input ({iou, precision, recall, per_drive}) and cost_ms {map_per_cloud, "
+                   "octomap_per_cloud}")
+    q.add_argument("--no-octomap", action="store_true", help="with --map: leave OctoMap out (it costs most of the "
+                   "run's time)")
     q.add_argument("--carve-beyond", type=float, help="with --online: horizontal range (m) beyond which the voxels "
                    "the sweep's own rays crossed are not published, as the node's carve_beyond; inf: none (default: "
                    "the checkpoint's train.online_carve_beyond)")
@@ -319,9 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(horizontal, m) are left out of the input, as the node's max_range (default 200, the node's)")
     q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
                    "t - window .. t + window")
-    q.add_argument("--min-sweeps", type=int, default=2, help="with --online: sweeps other than frame t that must "
+    q.add_argument("--min-sweeps", type=int, default=2, help="with --online or --map: sweeps other than frame t that must "
                    "hit a voxel for it to count as occupied (moving objects smear)")
-    q.add_argument("--poses", choices=("given", "estimate"), default="given", help="with --online: the drive's "
+    q.add_argument("--poses", choices=("given", "estimate"), default="given", help="with --online or --map: the drive's "
                    "own poses (/tf, Odometry, KITTI poses.txt), or estimate them with KISS-ICP")
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "

@@ -150,6 +150,37 @@ class TrainConfig:
 
 
 @dataclass
+class MapConfig:
+    """The rolling local map (:mod:`occmae_core.local_map`): the node's occupancy fused over clouds in a fixed frame.
+
+    size_m: the window (x, y, z, metres) that follows the sensor, axis-aligned in the fixed frame; z_below_m: how
+    far the window reaches below the sensor. Per cloud, every voxel's log-odds is first multiplied by ``decay``,
+    then changes by ``hit`` where a return lands (a voxel that read free first forgets that: a return is a surface
+    now, whatever was there before), by ``completion`` where the decoder publishes a voxel that holds no return,
+    and by ``miss`` (negative) where a ray from the sensor to a return crossed and the cloud publishes nothing; the
+    sum is clamped to [clamp_min, clamp_max]. threshold: probability at or above which a map voxel is occupied.
+
+    The defaults were chosen on KITTI drives 00, 01 and 03 (drives 02 and 04 held out), judged by what the next
+    half second reveals (``occmae eval --map``): with ``completion`` below the threshold's log-odds, a completion
+    is published once two clouds agree on it; ``decay`` 0.6 lets an unconfirmed return fade within about four
+    clouds (0.4 s), and ``miss`` at ``clamp_min`` makes a ray through a voxel now win over any history, so a
+    moving object's old voxels read free on the first cloud that sees through them. OctoMap's own values (hit 0.85,
+    miss -0.41, clamping -2.0 .. 3.5, no decay) keep a cell that a parked car saturated occupied for 9 clouds of
+    misses; ``decay`` 1.0 gives a map that keeps every return until a ray crosses it (measured in docs/results.md).
+    """
+
+    size_m: tuple[float, float, float] = (102.4, 102.4, 8.0)
+    z_below_m: float = 5.0
+    hit: float = 0.85
+    completion: float = 0.2
+    miss: float = -2.0
+    clamp_min: float = -2.0
+    clamp_max: float = 2.0
+    decay: float = 0.6
+    threshold: float = 0.6
+
+
+@dataclass
 class OccMAEConfig:
     """The whole configuration. ``name`` is the preset it came from."""
 
@@ -160,6 +191,7 @@ class OccMAEConfig:
     decoder: DecoderConfig = field(default_factory=DecoderConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    map: MapConfig = field(default_factory=MapConfig)
 
     # ------------------------------------------------------------ validation
     def validate(self) -> "OccMAEConfig":
@@ -193,6 +225,7 @@ class OccMAEConfig:
             raise ConfigError(f"train.on_nan {self.train.on_nan!r}; choose stop or skip")
         if self.train.shortcut_lr_scale <= 0:
             raise ConfigError(f"train.shortcut_lr_scale {self.train.shortcut_lr_scale} must be positive")
+        self._check_map()
         d = self.decoder
         if d.kind not in ("dense", "sparse"):
             raise ConfigError(f"decoder.kind {d.kind!r}; choose dense or sparse")
@@ -207,6 +240,23 @@ class OccMAEConfig:
         if d.max_keep < 1:
             raise ConfigError(f"decoder.max_keep {d.max_keep} must be at least 1")
         return self
+
+    def _check_map(self) -> None:
+        mp = self.map
+        if len(mp.size_m) != 3 or min(mp.size_m) <= 0:
+            raise ConfigError(f"map.size_m {list(mp.size_m)} needs 3 positive lengths (x, y, z metres)")
+        if not 0.0 <= mp.z_below_m <= mp.size_m[2]:
+            raise ConfigError(f"map.z_below_m {mp.z_below_m} must lie in [0, map.size_m z = {mp.size_m[2]}]")
+        if mp.hit <= 0 or mp.completion < 0 or mp.miss >= 0:
+            raise ConfigError(f"map.hit {mp.hit} must be positive, map.completion {mp.completion} not negative and "
+                              f"map.miss {mp.miss} negative (log-odds)")
+        if not mp.clamp_min < 0.0 < mp.clamp_max:
+            raise ConfigError(f"map.clamp_min {mp.clamp_min} must be negative and map.clamp_max {mp.clamp_max} "
+                              "positive (log-odds)")
+        if not 0.0 < mp.threshold < 1.0:
+            raise ConfigError(f"map.threshold {mp.threshold} must lie in (0, 1)")
+        if not 0.0 < mp.decay <= 1.0:
+            raise ConfigError(f"map.decay {mp.decay} must lie in (0, 1] (1: no decay)")
 
     def with_decoder(self, kind: str) -> "OccMAEConfig":
         """A copy with decoder ``kind``."""

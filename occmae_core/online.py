@@ -33,8 +33,8 @@ OBSERVED_LOGIT = 40.0
 
 @dataclass
 class OnlineResult:
-    """occupied_xyz: (K, 3) float32 voxel centres (m) with probability >= threshold, probabilities (K,);
-    grid: (ny, nx) int8, 0..100 occupancy of the height band, -1 outside [min_range, max_range];
+    """occupied_xyz: (K, 3) float32 voxel centres (m) with probability >= threshold, probabilities (K,), observed
+    (K,) bool: the voxel holds a return of the cloud (the rest are the decoder's completions); grid: (ny, nx) int8, 0..100 occupancy of the height band, -1 outside [min_range, max_range];
     feature_xyz (M, 3) and features (M, 128): the stride-8 encoder output; bev_features: (256, ny/8, nx/8) or
     None; timings_ms: per stage."""
 
@@ -46,6 +46,7 @@ class OnlineResult:
     bev_features: np.ndarray | None
     input_points: int
     timings_ms: dict[str, float] = field(default_factory=dict)
+    observed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
 class OnlinePredictor:
@@ -148,10 +149,14 @@ class OnlinePredictor:
             pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
                                       encoder=self.fast_encoder, sparse_output=True, decoder=self.fast_decoder)
         t2 = time.perf_counter()
-        if want_occupancy and pred.sparse is not None:
-            xyz, p, grid = self._sparse_occupancy(pred.sparse, pts, self._input_voxels(pred, pts))
-        elif want_occupancy:
-            xyz, p, grid = self._occupancy(self._final_logits(pred.logits[0], pts, self._input_voxels(pred, pts)))
+        observed = np.zeros(0, bool)
+        if want_occupancy:
+            seen = self._input_voxels(pred, pts)
+            if pred.sparse is not None:
+                xyz, p, grid, occ = self._sparse_occupancy(pred.sparse, pts, seen)
+            else:
+                xyz, p, grid, occ = self._occupancy(self._final_logits(pred.logits[0], pts, seen))
+            observed = self._holding_returns(occ, seen).numpy()
         else:
             xyz, p, grid = np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full(self._outside.shape, -1, np.int8)
         t3 = time.perf_counter()
@@ -172,7 +177,7 @@ class OnlinePredictor:
         t4 = time.perf_counter()
         timings = dict(filter=(t1 - t0) * 1e3, model=(t2 - t1) * 1e3, occupancy=(t3 - t2) * 1e3,
                        features=(t4 - t3) * 1e3)
-        return OnlineResult(xyz, p, grid, fxyz, feats, bev, len(pts), timings)
+        return OnlineResult(xyz, p, grid, fxyz, feats, bev, len(pts), timings, observed)
 
     def warm_up(self) -> float:
         """Run the whole path on two synthetic sweeps (ground over the whole grid, then a small patch near the
@@ -277,7 +282,8 @@ class OnlinePredictor:
         return logits
 
     def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Occupied voxel centres, their probabilities, and the BEV grid from [nz, ny, nx] final logits. Sigmoid
+        """Occupied voxel centres, their probabilities, the BEV grid and the voxels ((K, 3) long z, y, x) from
+        [nz, ny, nx] final logits. Sigmoid
         is monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid."""
         nz = logits.shape[0]
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
@@ -290,7 +296,7 @@ class OnlinePredictor:
             band = torch.zeros(logits.shape[1:])
         grid = np.round(band.numpy() * 100.0).astype(np.int8)
         grid[self._outside] = -1
-        return xyz, p, grid
+        return xyz, p, grid, occ
 
     def _sparse_occupancy(self, proposals: SparseLogits, pts: np.ndarray, seen: torch.Tensor | None = None
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -321,7 +327,12 @@ class OnlinePredictor:
         band = torch.zeros(ny * nx).scatter_reduce_(0, cells, torch.sigmoid(logits[in_band]), "amax")
         grid = np.round(band.view(ny, nx).numpy() * 100.0).astype(np.int8)
         grid[self._outside] = -1
-        return xyz, p, grid
+        return xyz, p, grid, occ
+
+    def _holding_returns(self, occ: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
+        """(K,) bool: which of the (K, 3) (z, y, x) published voxels are among ``seen`` (the input's voxels)."""
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        return torch.isin((occ[:, 0] * ny + occ[:, 1]) * nx + occ[:, 2], (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2])
 
     def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
         """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""

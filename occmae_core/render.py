@@ -140,6 +140,51 @@ def online_png(prob: torch.Tensor, published: torch.Tensor, truth, voxel, path: 
     return _save(plt, fig, path)
 
 
+def map_png(local, octo, truth, pose: np.ndarray, voxel, path: str | Path, title: str = "",
+            band: tuple[float, float] = (-1.5, 1.0)) -> Path:
+    """Three bird's-eye panels around the sensor at ``pose`` (its grid, metres): the truth (an
+    :class:`~occmae_core.truth.OccupancyTruth` of that grid), the fused local map read at the grid's voxels, and
+    OctoMap's occupied cells (``octo``: an :class:`~occmae_core.evaluate_map.OctoMapBaseline`, or None), over the
+    height ``band`` (sensor frame, m; the node's grid band by default: what a planner reads). A column is occupied
+    where any of its band's voxels is, else free where any is known, else unknown."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    from occmae_core.voxelize import voxel_centers
+
+    plt = _figure()
+    r = voxel.point_cloud_range
+    extent = (r[0], r[3], r[1], r[4])
+    shape = truth.occupied.shape
+    idx = torch.nonzero(torch.ones(shape, dtype=torch.bool))
+    centres = voxel_centers(idx, voxel).double().numpy() @ pose[:3, :3].T + pose[:3, 3]
+    occ, known = local.sample(centres)
+    panels = [("truth: frames t .. t + 5", truth.occupied, truth.known),
+              ("occmae local map", occ.view(shape), known.view(shape))]
+    if octo is not None:
+        lo, hi = centres.min(axis=0), centres.max(axis=0)
+        octo_occ = torch.isin(octo.keys(centres), octo.occupied_keys(lo, hi)).view(shape)
+        panels.append(("OctoMap (raw clouds, ray casting)", octo_occ, None))
+    zc = r[2] + (np.arange(shape[0]) + 0.5) * voxel.voxel_size[2]
+    layers = torch.from_numpy((zc >= band[0]) & (zc <= band[1]))
+    panels = [(name, occupied[layers], None if seen is None else seen[layers]) for name, occupied, seen in panels]
+    cmap = ListedColormap([UNKNOWN, FREE, TRUE_POSITIVE])
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 6.4), constrained_layout=True)
+    for ax, (name, occupied, seen) in zip(axes, panels):
+        img = np.zeros(shape[1:], np.int8)
+        if seen is not None:
+            img[seen.any(0).numpy()] = 1
+        img[occupied.any(0).numpy()] = 2
+        ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=-0.5, vmax=2.5, interpolation="nearest")
+        ax.set_title(name)
+        _metres(ax, extent)
+    axes[-1].legend(handles=[Patch(color=TRUE_POSITIVE, label="occupied"), Patch(color=FREE, label="known free"),
+                             Patch(color=UNKNOWN, label="unknown (OctoMap: not occupied)")],
+                    loc="upper right", fontsize=7, framealpha=0.9)
+    fig.suptitle(f"{title}\nheight band {band[0]:g} .. {band[1]:g} m (sensor frame)", fontsize=9)
+    return _save(plt, fig, path)
+
+
 def reliability_png(tables: dict[str, list[dict]], path: str | Path, title: str = "") -> Path:
     """Reliability diagram: fraction occupied against mean probability per bin, one line per method, with the
     diagonal of perfect calibration and the voxel count per bin."""

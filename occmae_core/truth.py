@@ -49,9 +49,12 @@ def voxel_hits(points: np.ndarray | torch.Tensor, voxel: VoxelConfig) -> torch.T
     grid[c[:, 0], c[:, 1], c[:, 2]] = True
     return grid
 
-def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_sweeps: int = 2) -> OccupancyTruth:
+def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_sweeps: int = 2,
+                span: tuple[int, int] | None = None) -> OccupancyTruth:
     """The ground truth of ``frames[t]`` from ``frames[t - window .. t + window]`` (those that exist), each with a
-    ``pose`` (4 x 4, the sensor in a common fixed frame) and ``xyz`` (N, 3) in its own sensor frame."""
+    ``pose`` (4 x 4, the sensor in a common fixed frame) and ``xyz`` (N, 3) in its own sensor frame. ``span``
+    (before, after): the sweeps ``t - before .. t + after`` instead (the local map's judge: ``(0, 5)``, what the
+    next half second reveals)."""
     if frames[t].pose is None:
         raise ValueError(f"{frames[t].origin}: no pose; the online ground truth needs the drive's poses")
     inv_t = np.linalg.inv(frames[t].pose)
@@ -60,7 +63,8 @@ def fused_truth(frames: list, t: int, voxel: VoxelConfig, window: int = 5, min_s
     others = torch.zeros(shape, dtype=torch.int16)
     crossed = torch.zeros(shape, dtype=torch.bool)
     used = 0
-    for j in range(max(0, t - window), min(len(frames), t + window + 1)):
+    before, after = (window, window) if span is None else span
+    for j in range(max(0, t - before), min(len(frames), t + after + 1)):
         f = frames[j]
         if f.pose is None:
             raise ValueError(f"{f.origin}: no pose; the online ground truth needs the drive's poses")
