@@ -26,6 +26,7 @@ setup(
             "occmae = occmae_core.cli:main",
             "occupancy_node = occmae_ros.occupancy_node:main",
             "bag_player = occmae_ros.bag_player:main",
+            "local_map_node = occmae_ros.local_map_node:main",
         ],
     },
 )

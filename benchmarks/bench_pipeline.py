@@ -78,9 +78,9 @@ def pipeline(predictor: OnlinePredictor, msg, header, folded: bool = True) -> di
         t["decode"] = _ms(t0)
     t0 = time.perf_counter()
     if model.sparse:
-        xyz, p, grid = predictor._sparse_occupancy(out, pts)
+        xyz, p, grid, _ = predictor._sparse_occupancy(out, pts)
     else:
-        xyz, p, grid = predictor._occupancy(predictor._final_logits(out[0], pts))
+        xyz, p, grid, _ = predictor._occupancy(predictor._final_logits(out[0], pts))
     feats, fxyz = enc.features.numpy(), predictor._stride8_centres(enc.indices)
     t["occupancy"] = _ms(t0)
     t0 = time.perf_counter()

@@ -162,7 +162,7 @@ class MapConfig:
 
     The defaults were chosen on KITTI drives 00, 01 and 03 (drives 02 and 04 held out), judged by what the next
     half second reveals (``occmae eval --map``): with ``completion`` below the threshold's log-odds, a completion
-    is published once two clouds agree on it; ``decay`` 0.6 lets an unconfirmed return fade within about four
+    is published once four clouds in a row agree on it (0.2, 0.32, 0.39, 0.44 against 0.41); ``decay`` 0.6 lets an unconfirmed return fade within about four
     clouds (0.4 s), and ``miss`` at ``clamp_min`` makes a ray through a voxel now win over any history, so a
     moving object's old voxels read free on the first cloud that sees through them. OctoMap's own values (hit 0.85,
     miss -0.41, clamping -2.0 .. 3.5, no decay) keep a cell that a parked car saturated occupied for 9 clouds of

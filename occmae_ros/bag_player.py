@@ -3,7 +3,8 @@
 For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
 the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
 (reliable or sensor_data), ``restamp`` (stamp each cloud with the time it is published). Poses, where the bag has /tf or Odometry, go out as geometry_msgs/PoseStamped on
-``~/pose`` (tf2_msgs is not available from PyPI).
+``~/pose`` and as nav_msgs/Odometry on ``~/odometry`` (the cloud frame in the root of its tree, what
+``local_map_node`` takes; tf2_msgs is not available from PyPI). Each pose is published before its cloud.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import time
 
 import rclpy
 from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
@@ -55,6 +57,7 @@ class BagPlayer(Node):
             QoSProfile(depth=5, reliability=QoSReliabilityPolicy.RELIABLE)
         self.pub = self.create_publisher(PointCloud2, str(self.get_parameter("output_topic").value), qos)
         self.pub_pose = self.create_publisher(PoseStamped, "~/pose", 10)
+        self.pub_odometry = self.create_publisher(Odometry, "~/odometry", 10)
         self.published = 0
 
     def wait_for_subscribers(self, timeout: float = 5.0) -> int:
@@ -86,20 +89,30 @@ class BagPlayer(Node):
                     out = cloud_from_serialized(msg, stamp, str(msg.header.frame_id))
                     if restamp:  # the publish time, for end-to-end latency measured from the header
                         out.header.stamp = self.get_clock().now().to_msg()
+                    if len(poses):
+                        published = out.header.stamp.sec * 1_000_000_000 + out.header.stamp.nanosec
+                        self._publish_pose(poses, str(msg.header.frame_id), stamp, published)
                     self.pub.publish(out)
                     self.published += 1
-                    if len(poses):
-                        try:
-                            pose = poses.lookup(str(msg.header.frame_id), stamp)
-                            self.pub_pose.publish(_pose_msg(pose, stamp, poses.root(str(msg.header.frame_id))))
-                        except PoseLookupError:
-                            pass
                     if not rclpy.ok():
                         break
             self.get_logger().info(f"played {info.count} clouds of {info.topic} from {self.path}")
             if not self.get_parameter("loop").value:
                 break
         return self.published
+
+
+    def _publish_pose(self, poses, frame: str, stamp: int, published_stamp: int) -> None:
+        """The pose of ``frame`` at the bag's ``stamp``, stamped ``published_stamp`` (the cloud's, restamped or
+        not), on ~/pose and ~/odometry."""
+        try:
+            pose = _pose_msg(poses.lookup(frame, stamp), published_stamp, poses.root(frame))
+        except PoseLookupError:
+            return
+        self.pub_pose.publish(pose)
+        odometry = Odometry(header=pose.header, child_frame_id=frame.lstrip("/"))
+        odometry.pose.pose = pose.pose
+        self.pub_odometry.publish(odometry)
 
 
 def main(args=None) -> None:

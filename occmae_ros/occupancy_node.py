@@ -303,7 +303,8 @@ class OccupancyNode(Node):
                                 want_occupancy=active["occupancy"] or active["grid"] or active["markers"])
         header = messages.header_of(msg.header.stamp, msg.header.frame_id)
         if active["occupancy"]:
-            self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities))
+            self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities,
+                                                         observed=res.observed))
         if active["grid"]:
             self.pub_grid.publish(messages.occupancy_grid(res.grid, predictor.grid_resolution, predictor.grid_origin,
                                                           header))

@@ -153,7 +153,7 @@ def test_real_clouds_reach_every_output_with_their_stamp_and_frame(node, realdat
             assert m.header.frame_id == frame
             assert m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec in stamps
     occ = new["occupancy"][-1]
-    assert fields_of(occ) == ["x", "y", "z", "probability"] and occ.width > 100
+    assert fields_of(occ) == ["x", "y", "z", "probability", "observed"] and occ.width > 100
     xyz = xyz_of(occ)
     assert np.all(xyz >= np.array(pcr[:3]) - 1e-3) and np.all(xyz <= np.array(pcr[3:]) + 1e-3)
     feats = new["features"][-1]
@@ -302,7 +302,7 @@ def test_an_empty_cloud_gets_empty_outputs(node):
             grid = next(m for m in lst.got["grid"][g0:] if m.header.stamp.sec == stamp)
             feats = next(m for m in lst.got["features"][f0:] if m.header.stamp.sec == stamp)
         assert occ.width * occ.height == 0 and feats.width * feats.height == 0
-        assert fields_of(occ) == ["x", "y", "z", "probability"]
+        assert fields_of(occ) == ["x", "y", "z", "probability", "observed"]
         assert max(grid.data) < 50 and len(grid.data) == 256 * 256
     time.sleep(1.2)
     assert int(lst.diag_value("rejected") or 0) == rejected0

@@ -100,7 +100,7 @@ def test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publish
     assert not mirrored.any(), "voxels at a mirror image of the wall or the post"
     assert res.grid[int((5.0 + 51.2) / 0.4), int((12.0 + 51.2) / 0.4)] >= 50  # grid[y, x]: the wall at x 12, y 5
     # the node's sparse path and the grid path publish the same voxels and the same grid
-    grid_xyz, grid_p, grid = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
+    grid_xyz, grid_p, grid, _ = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
     order = lambda a: a[np.lexsort(a.T)]
     np.testing.assert_array_equal(order(grid_xyz), order(xyz))
     np.testing.assert_array_equal(grid, res.grid)
@@ -158,7 +158,7 @@ def test_unproposed_voxels_are_empty_in_the_grid_and_the_checkpoint_round_trips(
     kept = OnlinePredictor(model, threshold=0.5, keep_input=True, encoder="float32").process(scene.numpy())
     alone = OnlinePredictor(model, threshold=0.5, keep_input=False, encoder="float32").process(scene.numpy())
     predictor = OnlinePredictor(model, threshold=0.5, keep_input=True, encoder="float32")
-    grid_xyz, _, grid2d = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
+    grid_xyz, _, grid2d, _ = predictor._occupancy(predictor.occupancy_logits(scene.numpy()))
     order = lambda a: a[np.lexsort(a.T)]
     np.testing.assert_array_equal(order(kept.occupied_xyz), order(grid_xyz))
     np.testing.assert_array_equal(kept.grid, grid2d)

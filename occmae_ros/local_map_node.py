@@ -1,0 +1,213 @@
+"""``local_map_node``: the occupancy node's clouds fused over time into a rolling local map for planners.
+
+Inputs: ``/occupancy_node/occupancy`` (sensor_msgs/PointCloud2 with x, y, z, probability and observed: ``occupancy_node``'s
+``~/occupancy``) and ``odometry`` (nav_msgs/Odometry of the robot in ``map_frame``; tf2_msgs is not on PyPI, so
+the node cannot listen to /tf: a cloud frame other than the odometry's child frame is placed by the
+``sensor_in_base`` parameter). Each cloud is fused at its stamp's pose, interpolated as tf2 does
+(:class:`~occmae_core.sources.poses.PoseBuffer`); a cloud whose pose is not known yet waits up to
+``transform_timeout`` seconds for later odometry, then is dropped with a warning and a diagnostic, the map left
+as it was.
+
+Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz started later gets the last map):
+``~/local_map`` (PointCloud2 in ``map_frame``: x, y, z and probability of every occupied voxel) and
+``~/local_map_grid`` (nav_msgs/OccupancyGrid of the height band: 100 occupied, 0 free, -1 unknown, nav2's trinary
+costmap values); ``/diagnostics`` once a second.
+
+It is a node of its own, in its own process, so that fusing (about 40-60 ms per cloud on a 2-core AMD Zen 3) never
+delays the occupancy node's next cloud.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from nav_msgs.msg import OccupancyGrid, Odometry
+from rclpy.node import Node
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from sensor_msgs.msg import PointCloud2
+
+from occmae_core.checkpoint import checkpoint_config, load_checkpoint
+from occmae_core.local_map import LocalMap
+from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_core.sources.poses import PoseBuffer, PoseLookupError, pose_matrix
+from occmae_ros import messages
+from occmae_ros.occupancy_node import _describe, _shut_down_by_signal, default_checkpoint
+
+#: the last map for late subscribers
+MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                     durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=5, reliability=QoSReliabilityPolicy.RELIABLE)
+FIELDS = ("x", "y", "z", "probability", "observed")
+#: every parameter the node declares, in declaration order
+PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion", "miss",
+                   "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min", "bev_z_max", "publish_rate",
+                   "transform_timeout", "sensor_in_base")
+
+
+def euler_pose(xyz_rpy: list[float]) -> np.ndarray:
+    """(4, 4) from x, y, z (m) and roll, pitch, yaw (rad; R = Rz(yaw) Ry(pitch) Rx(roll), as tf2's setRPY)."""
+    x, y, z, roll, pitch, yaw = (float(v) for v in xyz_rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(roll / 2), math.sin(roll / 2), math.cos(pitch / 2), math.sin(pitch / 2), \
+        math.cos(yaw / 2), math.sin(yaw / 2)
+    q = np.array([sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+                  cr * cp * cy + sr * sp * sy])
+    return pose_matrix(np.array([x, y, z]), q)
+
+
+class LocalMapNode(Node):
+    def __init__(self) -> None:
+        super().__init__("local_map_node")
+        p = self.declare_parameter
+        p("checkpoint", default_checkpoint(), _describe("the occupancy node's checkpoint: its voxel size and map "
+                                                        "defaults"))
+        config = checkpoint_config(load_checkpoint(str(self.get_parameter("checkpoint").value)))
+        m = config.map
+        p("map_frame", "odom", _describe("fixed frame of the map: the odometry's header.frame_id"))
+        p("size_xy", float(m.size_m[0]), _describe("window edge around the robot, x and y (m)", 1.0, 1000.0))
+        p("size_z", float(m.size_m[2]), _describe("window height (m)", 0.2, 100.0))
+        p("z_below", float(m.z_below_m), _describe("window reach below the sensor (m)", 0.0, 100.0))
+        p("hit", float(m.hit), _describe("log-odds added where a return lands", 0.01, 10.0))
+        p("completion", float(m.completion), _describe("log-odds added where the decoder completes", 0.0, 10.0))
+        p("miss", float(m.miss), _describe("log-odds added where a ray crossed", -10.0, -0.01))
+        p("clamp_min", float(m.clamp_min), _describe("lowest log-odds", -20.0, -0.01))
+        p("clamp_max", float(m.clamp_max), _describe("highest log-odds", 0.01, 20.0))
+        p("decay", float(m.decay), _describe("factor on every log-odds per cloud (1: none)", 0.01, 1.0))
+        p("threshold", float(m.threshold), _describe("probability published as occupied", 0.01, 0.99))
+        p("bev_z_min", -1.5, _describe("bottom of ~/local_map_grid's height band (m, from the sensor)", -20.0, 20.0))
+        p("bev_z_max", 1.0, _describe("top of ~/local_map_grid's height band (m, from the sensor)", -20.0, 20.0))
+        p("publish_rate", 2.0, _describe("map publications per second", 0.1, 50.0))
+        p("transform_timeout", 0.5, _describe("how long a cloud waits for its pose (s)", 0.0, 10.0))
+        p("sensor_in_base", [0.0] * 6, _describe("x y z roll pitch yaw of the cloud frame in the odometry's child "
+                                                 "frame, when they differ (m, rad)"))
+        g = lambda n: self.get_parameter(n).value
+        size = (float(g("size_xy")), float(g("size_xy")), float(g("size_z")))
+        self.map_config = config.merged({"map": {
+            "size_m": list(size), "z_below_m": float(g("z_below")), "hit": float(g("hit")),
+            "completion": float(g("completion")), "miss": float(g("miss")), "clamp_min": float(g("clamp_min")),
+            "clamp_max": float(g("clamp_max")), "decay": float(g("decay")), "threshold": float(g("threshold"))}}).map
+        self.map = LocalMap(config.voxel.voxel_size, self.map_config)
+        self.map_frame = str(g("map_frame")).lstrip("/")
+        self.band = (float(g("bev_z_min")), float(g("bev_z_max")))
+        self.timeout_ns = int(float(g("transform_timeout")) * 1e9)
+        self.mount = euler_pose(list(g("sensor_in_base")))
+        self.poses = PoseBuffer()
+        self.base_frame = ""
+        self.pending: deque[tuple[int, str, np.ndarray, float]] = deque(maxlen=10)
+        self.fused = self.dropped = self.rejected = 0
+        self.last_problem = ""
+        self.fuse_ms: deque[float] = deque(maxlen=100)
+        self._changed = False
+        self.pub_map = self.create_publisher(PointCloud2, "~/local_map", MAP_QOS)
+        self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
+        self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS)
+        self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(0.1, self._fuse_pending)  # a cloud whose pose never comes is dropped on time
+        self.get_logger().info(f"local_map_node ready: {size[0]:g} x {size[1]:g} x {size[2]:g} m window at "
+                               f"{' x '.join(f'{v:g}' for v in config.voxel.voxel_size)} m voxels in "
+                               f"{self.map_frame!r} ({self.map.nbytes / 1e6:.1f} MB)")
+
+    # ------------------------------------------------------------------ input
+    def _on_odometry(self, msg: Odometry) -> None:
+        parent, child = msg.header.frame_id.lstrip("/"), msg.child_frame_id.lstrip("/")
+        if parent != self.map_frame:
+            self._problem(f"odometry is in frame {parent!r}, the map in {self.map_frame!r}: set map_frame")
+            return
+        self.base_frame = child
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        self.poses.add(parent, child, _stamp(msg.header.stamp), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        self._fuse_pending()
+
+    def _on_occupancy(self, msg: PointCloud2) -> None:
+        try:
+            cloud = decode(msg, list(FIELDS)).points
+        except (PointCloudLayoutError, KeyError, ValueError) as exc:
+            self.rejected += 1
+            self._problem(f"rejected occupancy cloud (frame {msg.header.frame_id!r}): {exc}; it needs fields "
+                          f"{', '.join(FIELDS)} (occupancy_node's ~/occupancy)")
+            return
+        self.pending.append((_stamp(msg.header.stamp), msg.header.frame_id.lstrip("/"), cloud, time.monotonic()))
+        self._fuse_pending()
+
+    def _fuse_pending(self) -> None:
+        """Fuse the waiting clouds in order while their poses are known; drop the oldest once it waited longer
+        than ``transform_timeout``."""
+        while self.pending:
+            stamp, frame, cloud, arrived = self.pending[0]
+            try:
+                pose = self._sensor_pose(frame, stamp)
+            except PoseLookupError as exc:
+                if (time.monotonic() - arrived) * 1e9 < self.timeout_ns:
+                    return
+                self.pending.popleft()
+                self.dropped += 1
+                self._problem(f"no pose of {frame!r} in {self.map_frame!r} at stamp {stamp / 1e9:.3f}: {exc}; the "
+                              "cloud is dropped and the map left as it was")
+                continue
+            self.pending.popleft()
+            t0 = time.perf_counter()
+            self.map.fuse(cloud[:, :3], cloud[:, 3], cloud[:, 4] > 0.5, pose)
+            self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
+            self.fused += 1
+            self._changed = True
+
+    def _sensor_pose(self, frame: str, stamp: int) -> np.ndarray:
+        if not self.base_frame:
+            raise PoseLookupError(f"no odometry received yet on {self.resolve_topic_name('odometry')}")
+        base = self.poses.lookup(self.base_frame, stamp)
+        return base if frame == self.base_frame else base @ self.mount
+
+    def _problem(self, text: str) -> None:
+        self.last_problem = text
+        self.get_logger().warning(text, throttle_duration_sec=2.0)
+
+    # ------------------------------------------------------------------ output
+    def _publish_map(self) -> None:
+        if not self._changed:
+            return
+        self._changed = False
+        now = self.get_clock().now()
+        header = messages.header_of(now.nanoseconds, self.map_frame)
+        xyz, prob = self.map.occupied()
+        self.pub_map.publish(messages.xyz_cloud(xyz, header, probability=prob))
+        cells, origin = self.map.grid(*self.band)
+        self.pub_grid.publish(messages.occupancy_grid(cells, float(self.map.voxel_size[0]), origin, header))
+
+    def _publish_diagnostics(self) -> None:
+        times = sorted(self.fuse_ms)
+        level = DiagnosticStatus.WARN if self.last_problem else DiagnosticStatus.OK
+        values = {"fused": self.fused, "dropped_without_pose": self.dropped, "rejected": self.rejected,
+                  "waiting": len(self.pending), "fuse_time_ms_p50": f"{times[len(times) // 2]:.1f}" if times else "",
+                  "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
+        self.pub_diag.publish(messages.diagnostics("occmae: local_map_node", self.get_fully_qualified_name(), level,
+                                                   self.last_problem or "ok", values, self.get_clock().now().to_msg()))
+
+
+def _stamp(t) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def main(args=None) -> None:
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
+    node = None
+    try:
+        node = LocalMapNode()
+        rclpy.spin(node)
+    except BaseException as exc:
+        if not _shut_down_by_signal(exc):
+            raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""The rolling local map, worked by hand in metres: where a return lands under a rotated pose, what its ray
+clears, how many clouds a vacated voxel takes to read free, the decay, the window that follows the sensor, the
+planner's grid; and ``occmae eval --map`` end to end on a simulated drive."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from occmae_core.config import ConfigError, MapConfig, OccMAEConfig
+from occmae_core.local_map import FREE, OCCUPIED, UNKNOWN, LocalMap
+
+VOXEL = (0.4, 0.4, 0.2)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def pose(x: float, y: float, z: float, yaw_deg: float = 0.0) -> np.ndarray:
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    m = np.eye(4)
+    m[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    m[:3, 3] = (x, y, z)
+    return m
+
+
+def returns(*xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    pts = np.array(xyz, np.float32).reshape(-1, 3)
+    return pts, np.ones(len(pts), np.float32), np.ones(len(pts), bool)
+
+
+def occupied_at(m: LocalMap, *world) -> list[bool]:
+    return m.sample(np.array(world, np.float64).reshape(-1, 3))[0].tolist()
+
+
+def known_at(m: LocalMap, *world) -> list[bool]:
+    return m.sample(np.array(world, np.float64).reshape(-1, 3))[1].tolist()
+
+
+def test_a_return_lands_where_the_rotated_pose_puts_it_and_its_ray_reads_free():
+    m = LocalMap(VOXEL)
+    # the sensor at (100, -20, 1.8) turned 90 degrees left: its +x is the world's +y
+    m.fuse(*returns([6.1, 1.3, -0.5]), pose(100.0, -20.0, 1.8, 90.0))
+    hit = np.array([100.0 - 1.3, -20.0 + 6.1, 1.3])
+    assert occupied_at(m, hit) == [True]
+    assert occupied_at(m, [100.0 + 1.3, -20.0 + 6.1, 1.3], [100.0 + 6.1, -20.0 + 1.3, 1.3]) == [False, False]
+    on_ray = np.array([100.0, -20.0, 1.8]) + 0.5 * (hit - [100.0, -20.0, 1.8])
+    assert known_at(m, on_ray) == [True] and occupied_at(m, on_ray) == [False]
+    beyond = np.array([100.0, -20.0, 1.8]) + 1.5 * (hit - [100.0, -20.0, 1.8])
+    assert known_at(m, beyond) == [False]
+    xyz, p = m.occupied()
+    assert len(xyz) == 1 and np.all(np.abs(xyz[0] - hit) <= np.array(VOXEL) / 2 + 1e-5)
+    assert p[0] == pytest.approx(1 / (1 + math.exp(-0.85)), abs=1e-6)
+
+
+def test_a_vacated_voxel_reads_free_after_the_clouds_the_log_odds_need():
+    # OctoMap-like values without decay: three hits saturate at 2.0; misses of 0.3 need 7 clouds to go below 0
+    config = MapConfig(hit=0.85, miss=-0.3, clamp_max=2.0, decay=1.0, threshold=0.5)
+    m = LocalMap(VOXEL, config)
+    car = [5.1, 0.1, 0.1]
+    for _ in range(3):
+        m.fuse(*returns(car), pose(0.0, 0.0, 0.0))
+    counts = []
+    for k in range(1, 9):
+        m.fuse(*returns([15.1, 0.3, 0.3]), pose(0.0, 0.0, 0.0))  # the car left: a ray to a wall behind it
+        counts.append(occupied_at(m, car)[0])
+    assert counts == [True] * 6 + [False] * 2
+    # the defaults: a miss lands on clamp_min, so the first ray through it clears it
+    m = LocalMap(VOXEL)
+    for _ in range(3):
+        m.fuse(*returns(car), pose(0.0, 0.0, 0.0))
+    m.fuse(*returns([15.1, 0.3, 0.3]), pose(0.0, 0.0, 0.0))
+    assert occupied_at(m, car) == [False]
+
+
+def test_decay_lets_an_unconfirmed_return_fade_and_completions_need_four_clouds():
+    m = LocalMap(VOXEL)  # hit 0.85, completion 0.2, decay 0.6, threshold 0.6 (log-odds 0.405)
+    seen = [3.1, -7.1, 0.1]
+    m.fuse(*returns(seen), pose(0.0, 0.0, 0.0))
+    fade = []
+    for _ in range(3):  # clouds that see elsewhere: 0.85 * 0.6 = 0.51, then 0.31
+        m.fuse(*returns([-9.1, 4.1, 0.1]), pose(0.0, 0.0, 0.0))
+        fade.append(occupied_at(m, seen)[0])
+    assert fade == [True, False, False]
+    m = LocalMap(VOXEL)
+    completed = np.array([[12.1, 12.1, 0.1]], np.float32)
+    agreed = []
+    for _ in range(5):  # 0.2, 0.32, 0.392, 0.435: published from the fourth cloud on
+        m.fuse(completed, np.ones(1, np.float32), np.zeros(1, bool), pose(0.0, 0.0, 0.0))
+        agreed.append(occupied_at(m, [12.1, 12.1, 0.1])[0])
+    assert agreed == [False, False, False, True, True]
+
+
+def test_the_window_follows_the_sensor_and_forgets_what_it_leaves():
+    m = LocalMap(VOXEL)
+    size = m.nbytes
+    m.fuse(*returns([2.1, 3.1, 0.1]), pose(0.0, 0.0, 0.0))
+    for y in (-10.0, -20.3, -35.0):  # driving along -y: the return stays at its place in the world
+        m.fuse(*returns([-7.9, 0.1, 0.1]), pose(0.0, y, 0.0))
+        assert known_at(m, [2.1, 3.1, 0.1]) == [True] and m.nbytes == size
+    assert m.corner[1] == math.floor(-35.0 / 0.4) - 128
+    m.fuse(*returns([0.1, 0.1, 0.1]), pose(0.0, -60.0, 0.0))  # 63 m from the return: beyond the window's half
+    assert known_at(m, [2.1, 3.1, 0.1]) == [False] and m.nbytes == size
+    assert known_at(m, [-7.9, -34.9, 0.1]) == [True]  # the last wall, 25 m behind, still held
+
+
+def test_the_planners_grid_is_trinary_over_the_height_band():
+    m = LocalMap(VOXEL)
+    m.fuse(*returns([6.1, -2.1, -0.9], [6.1, 2.1, -2.5]), pose(30.0, 40.0, 1.0))
+    cells, (x0, y0) = m.grid(-1.5, 1.0)
+    assert (x0, y0) == pytest.approx((m.corner[0] * 0.4, m.corner[1] * 0.4))
+
+    def cell(x, y):
+        return cells[int((y - y0) // 0.4), int((x - x0) // 0.4)]
+
+    assert cell(36.1, 37.9) == OCCUPIED  # in the band: 0.9 m below the sensor
+    assert cell(36.1, 42.1) != OCCUPIED  # 2.5 m below: under the band
+    assert cell(33.0, 38.95) == FREE  # on the first ray, half way
+    assert cell(20.0, 40.0) == UNKNOWN  # behind the sensor: no ray went there
+    assert cells.shape == (256, 256) and set(np.unique(cells)) <= {OCCUPIED, FREE, UNKNOWN}
+
+
+def test_map_values_that_cannot_work_are_named():
+    with pytest.raises(ConfigError, match="map.miss"):
+        OccMAEConfig.from_dict({"map": {"miss": 0.4}})
+    with pytest.raises(ConfigError, match="map.decay"):
+        OccMAEConfig.from_dict({"map": {"decay": 0.0}})
+    with pytest.raises(ConfigError, match="map.z_below_m"):
+        OccMAEConfig.from_dict({"map": {"z_below_m": 9.0}})
+    assert dataclasses.asdict(OccMAEConfig().map) == dataclasses.asdict(MapConfig())
+
+
+def test_eval_map_scores_a_simulated_drive_beside_octomap(tmp_path):
+    from occmae_core.simulate import write_simulated_bag
+
+    bag = write_simulated_bag(tmp_path / "drive_a", "vlp16", 7, seed=5, progress=False)
+    out = tmp_path / "map.json"
+    res = subprocess.run([sys.executable, "-m", "occmae_core.cli", "eval", "--map",
+                          str(ROOT / "occmae_ros" / "checkpoints" / "realtime_sim.pth"), str(bag), "--json", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    data = json.loads(out.read_text())
+    assert data["frames"] == 7 and data["scored_frames"] == 2 and data["voxel_size"] == [0.4, 0.4, 0.2]
+    assert data["sources"] == [str(bag)] and data["checkpoint"].endswith("realtime_sim.pth")
+    for m in ("map", "octomap", "single", "input"):
+        assert set(data[m]) >= {"iou", "per_drive"} and list(data[m]["per_drive"]) == ["drive_a"]
+        assert 0.0 < data[m]["iou"] < 1.0
+    assert data["input"]["precision"] == 1.0  # frame t's own returns are occupied in its truth
+    assert data["map"]["iou"] > data["octomap"]["iou"]
+    assert 0 < data["cost_ms"]["map_per_cloud"] < data["cost_ms"]["octomap_per_cloud"]
+    assert "map " in res.stdout and "octomap " in res.stdout
