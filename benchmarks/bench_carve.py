@@ -1,10 +1,10 @@
-"""The node's occupancy path before and after session 9's two changes, in one run: carving the sweep's own free
+"""The node's occupancy path with and without its two measures, in one run: carving the sweep's own free
 space, and the input voxels taken from the encoder's voxelization instead of computed again.
 
     python benchmarks/bench_carve.py [--checkpoint CKPT] [--carve-beyond 50] [--repeats 5] [--threads 2]
 
 Three ``OnlinePredictor`` paths, alternating frame by frame (median over frames and repeats):
-- previous: the input voxels computed again from the points, nothing carved (the node until this round);
+- recomputed: the input voxels computed again from the points, nothing carved;
 - reuse: the encoder's input voxels reused, nothing carved;
 - reuse + carve: and the voxels beyond ``--carve-beyond`` that the sweep's own rays crossed dropped (the node's
   default with a checkpoint that carves).
@@ -30,8 +30,8 @@ from occmae_core.checkpoint import load_model  # noqa: E402
 from occmae_core.online import OnlinePredictor  # noqa: E402
 
 
-class PreviousPredictor(OnlinePredictor):
-    """The path before this round: the input voxels computed again from the points."""
+class RecomputingPredictor(OnlinePredictor):
+    """The occupancy path without reuse: the input voxels computed again from the points."""
 
     def _input_voxels(self, pred, pts):
         return super()._input_voxels(None, pts)
@@ -50,13 +50,13 @@ def main() -> None:
     model, _ = load_model(args.checkpoint)
     beyond = args.carve_beyond or (model.config.train.online_carve_beyond or 50.0)
     thr = model.config.train.node_threshold
-    previous = PreviousPredictor(model, threshold=thr)
-    paths = {"previous": previous,
-             "reuse": OnlinePredictor(model, threshold=thr, fast_encoder=previous.fast_encoder,
-                                      fast_decoder=previous.fast_decoder),
+    recomputing = RecomputingPredictor(model, threshold=thr)
+    paths = {"recomputed": recomputing,
+             "reuse": OnlinePredictor(model, threshold=thr, fast_encoder=recomputing.fast_encoder,
+                                      fast_decoder=recomputing.fast_decoder),
              "reuse + carve": OnlinePredictor(model, threshold=thr, carve_beyond=beyond,
-                                              fast_encoder=previous.fast_encoder, fast_decoder=previous.fast_decoder)}
-    previous.warm_up()
+                                              fast_encoder=recomputing.fast_encoder, fast_decoder=recomputing.fast_decoder)}
+    recomputing.warm_up()
     rows = []
     for name, clouds in sources(model.config.features).items():
         stage = {k: [] for k in paths}
@@ -82,17 +82,17 @@ def main() -> None:
         def ms(v):
             return 1e3 * float(np.median(v))
 
-        base_stage, base_whole = ms(stage["previous"]), ms(whole["previous"])
+        base_stage, base_whole = ms(stage["recomputed"]), ms(whole["recomputed"])
         rows.append([name, len(clouds),
                      *[f"{ms(stage[k]):.1f} ({ms(stage[k]) / base_stage:.2f})" for k in paths],
                      *[f"{ms(whole[k]):.1f} ({ms(whole[k]) / base_whole:.2f})" for k in paths],
                      f"{ms(step):.1f}",
                      f"{100 * (1 - published['reuse + carve'] / max(published['reuse'], 1)):.1f} %",
-                     "yes" if published["reuse"] == published["previous"] else "NO"])
+                     "yes" if published["reuse"] == published["recomputed"] else "NO"])
     print(f"checkpoint {args.checkpoint}, carving beyond {beyond:g} m, {args.threads} threads, median over "
-          f"{args.repeats} passes; ms (over the previous path)")
-    print(table(["source", "frames", "occupancy stage: previous", "reuse", "reuse + carve",
-                 "process(): previous", "reuse", "reuse + carve", "carving step ms", "published voxels carved",
+          f"{args.repeats} passes; ms (over the recomputed path)")
+    print(table(["source", "frames", "occupancy stage: recomputed", "reuse", "reuse + carve",
+                 "process(): recomputed", "reuse", "reuse + carve", "carving step ms", "published voxels carved",
                  "reuse publishes the same count"], rows))
 
 

@@ -20,9 +20,9 @@ real SemanticKITTI labels, the paper's label-efficiency figure in miniature.
 4. The frozen-backbone probe: decoder and classifier trained on all 30 scans on a frozen backbone, pretrained
    against random: what the node's published features alone hold.
 The table is printed and the curve (mIoU against labelled scans) drawn to ``--out``. Everything stays in a
-temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults; session 10's run
+temporary folder (KITTI licence). About 20 minutes on 2 cores with the defaults; the run
 (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --probe-steps 100 --backbone-lr-scale 0.1 --keep-bn-stats
---recalibrate-passes 8``) about 50; session 11's (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --frames 1 2
+--recalibrate-passes 8``) about 50; the run (``--sim-sweeps 40 --pretrain-epochs 6 --steps 200 --frames 1 2
 5 15 30 --recalibrate-passes 8``) 58. ``--jobs 2`` runs two fine-tunings at once, each on one core: about 1.4x
 sooner on 2 cores.
 """

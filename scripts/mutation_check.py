@@ -352,7 +352,7 @@ MUTATIONS = [
     M("folded BatchNorm: variance without eps", "occmae_core/model/fast_encoder.py",
       "torch.sqrt(norm.running_var + norm.eps)", "torch.sqrt(norm.running_var)",
       ("tests/test_model.py::test_the_online_path_runs_the_folded_decoder_and_publishes_what_the_module_would",)),
-    # carving the sweep's own free space (session 9)
+    # carving the sweep's own free space
     M("ray min_range: measured in 3D, not horizontally", "occmae_core/rays.py",
       "metres = torch.hypot(u[:, 0] * vs[0], u[:, 1] * vs[1])",
       "metres = torch.linalg.norm(u * vs, dim=1)",
