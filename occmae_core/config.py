@@ -383,7 +383,7 @@ PRESETS: dict[str, OccMAEConfig] = {
     "nuscenes": _preset("nuscenes", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.1, 0.1, 0.2), 10, 60000, 60000,
                         ["intensity", "time_lag"]),
     "once": _preset("once", (-75.2, -75.2, -5, 75.2, 75.2, 3), (0.1, 0.1, 0.2), 5, 60000, 60000, ["intensity"]),
-    # 360 degrees for online use: 0.4 m cells over +-51.2 m, 0.2 m high (see README for the measured trade-off)
+    # 360 degrees for online use: 0.4 m cells over +-51.2 m, 0.2 m high (docs/results.md has the measured trade-off)
     "realtime": _preset("realtime", (-51.2, -51.2, -5, 51.2, 51.2, 3), (0.4, 0.4, 0.2), 5, 30000, 30000,
                         ["intensity"]),
     # the same volume at 0.2 m cells: 8x the grid, for the sparse decoder (its cost grows with occupied voxels)

@@ -57,7 +57,7 @@ PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale",
 
 
 def default_checkpoint() -> str:
-    """The bundled checkpoint (realtime preset, trained on simulator bags; see README)."""
+    """The bundled checkpoint (realtime preset, trained on simulator bags; docs/results.md)."""
     return str(resources.files("occmae_ros") / "checkpoints" / "realtime_sim.pth")
 
 

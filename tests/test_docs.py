@@ -1,0 +1,88 @@
+"""The documentation against the code: the reference pages name every parameter, topic and argument that exists,
+the README stays short, its links lead somewhere, and no text in the repository tells the project's history."""
+from __future__ import annotations
+
+import re
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+NODE_SOURCES = ("occmae_ros/occupancy_node.py", "occmae_ros/local_map_node.py")
+# history words, assembled so that this file does not match itself
+HISTORY = re.compile("|".join([r"\bsessions? \d", r"\bsession-\d", "this " + "round", "until " + "now",
+                               "previous " + "rounds?", "this " + "session"]), re.IGNORECASE)
+
+
+def test_the_cli_page_is_the_parser_itself():
+    from occmae_core.cli_reference import reference
+
+    page = (ROOT / "docs" / "cli.md").read_text()
+    assert page == reference(), "docs/cli.md differs from the parser: python -m occmae_core.cli_reference > docs/cli.md"
+
+
+def test_every_argument_of_every_command_is_on_the_cli_page():
+    import argparse
+
+    from occmae_core.cli import build_parser
+
+    page = (ROOT / "docs" / "cli.md").read_text()
+
+    def walk(parser):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for sub in a.choices.values():
+                    yield from walk(sub)
+            elif not isinstance(a, argparse._HelpAction):
+                yield from (a.option_strings or [a.dest])
+
+    missing = [arg for arg in walk(build_parser()) if f"`{arg}`" not in page]
+    assert not missing, f"arguments missing from docs/cli.md: {missing}"
+
+
+def test_every_parameter_and_topic_of_the_nodes_is_on_the_node_page():
+    pytest.importorskip("rclpy")
+    from occmae_ros import local_map_node, occupancy_node
+
+    page = (ROOT / "docs" / "node.md").read_text()
+    names = list(occupancy_node.PARAMETER_NAMES) + list(local_map_node.PARAMETER_NAMES)
+    missing = [n for n in names if f"`{n}`" not in page]
+    assert not missing, f"parameters missing from docs/node.md: {missing}"
+    for source in NODE_SOURCES:
+        text = (ROOT / source).read_text()
+        declared = re.findall(r'\bp\("(\w+)"', text)
+        module = occupancy_node if "occupancy_node" in source else local_map_node
+        assert sorted(declared) == sorted(module.PARAMETER_NAMES), f"{source}: PARAMETER_NAMES is not what it declares"
+        topics = re.findall(r'create_publisher\(\w+, "([^"]+)"', text)
+        assert topics, source
+        missing = [t for t in topics if f"`{t}`" not in page and t not in page]
+        assert not missing, f"{source}: topics missing from docs/node.md: {missing}"
+
+
+def test_the_readme_is_short_and_its_links_lead_somewhere():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 250
+    commands = readme.split("```bash\n", 1)[1].split("```", 1)[0].splitlines()
+    assert [c.split()[0] for c in commands] == ["scripts/run_sample.sh", "scripts/test.sh"]  # the two set-up commands
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)#]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target:
+                continue
+            assert (page.parent / target).exists(), f"{page.name} links to {target}, which does not exist"
+
+
+def test_no_text_in_the_repository_tells_its_history():
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, text=True, check=True).stdout.split()
+    hits = []
+    for name in files:
+        if not name.endswith((".py", ".md", ".sh", ".yaml", ".xml", ".txt", ".cfg", ".cpp")) or name == "CHANGELOG.md":
+            continue
+        path = ROOT / name
+        if not path.is_file():
+            continue
+        for k, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if HISTORY.search(line):
+                hits.append(f"{name}:{k}: {line.strip()[:100]}")
+    assert not hits, "history in the repository's text (it belongs in the git log and CHANGELOG.md):\n" + "\n".join(hits)
