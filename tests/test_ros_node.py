@@ -215,6 +215,31 @@ def test_bad_clouds_are_rejected_and_good_ones_answered(node):
     assert proc.poll() is None  # still alive
 
 
+def test_the_example_turns_the_features_into_openpcdet_tensors(node):
+    """examples/features_for_openpcdet.py against the live node: the sparse stride-8 features with their voxel
+    indices and the BEV map as [C, H, W] are one encoder output (scattered and height-compressed, they agree)."""
+    import json
+
+    _, lst = node
+    example = subprocess.Popen([sys.executable, str(ROOT / "examples" / "features_for_openpcdet.py"), "--once"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        end = time.time() + 90
+        while example.poll() is None and time.time() < end:
+            lst.pub.publish(_good_cloud(seed=77))
+            time.sleep(2.0)
+        out, err = example.communicate(timeout=10)
+    finally:
+        if example.poll() is None:
+            example.kill()
+    assert example.returncode == 0, err[-2000:]
+    got = json.loads(out.strip().splitlines()[-1])
+    m = got["voxel_features"][0]
+    assert m > 10 and got["voxel_features"] == [m, 128] and got["voxel_coords"] == [m, 4]
+    assert got["spatial_shape"] == [2, 32, 32] and got["spatial_features"] == [1, 256, 32, 32]
+    assert got["max_difference"] == 0.0
+
+
 def test_diagnostics_name_the_path_the_processor_runs(node):
     """precision, backend and instruction set in /diagnostics, as this processor's flags say they must be: the
     bundled checkpoint on the native kernels (a compiler is there), bfloat16 only with AVX-512-BF16."""
