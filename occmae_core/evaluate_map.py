@@ -91,18 +91,20 @@ def drive_name(path: str) -> str:
 
 def evaluate_map(checkpoint: str, sources: list[str], topic: str | None = None, min_sweeps: int = 2,
                  poses: str = "given", progress: bool = True, skip_bad: bool = False, png_dir: str | None = None,
-                 octomap: bool = True, max_frames: int | None = None) -> dict[str, Any]:
+                 octomap: bool = True, max_frames: int | None = None, map_overrides: dict | None = None
+                 ) -> dict[str, Any]:
     """``occmae eval --map``. Returns ``{"frames", "scored_frames", "checkpoint", "sources", "voxel_size",
     "map_config", "map" | "octomap" | "single" | "input": {"iou", "precision", "recall", "per_drive": {drive:
     iou}}, "cost_ms": {"map_per_cloud", "octomap_per_cloud"} (medians over every cloud, timed in this run),
-    "map_bytes"}``. ``max_frames``: the first frames of each drive only. ``octomap=False`` leaves OctoMap out (its
+    "map_bytes"}``. ``max_frames``: the first frames of each drive only; ``map_overrides``: keys of
+    :class:`~occmae_core.config.MapConfig` to change (e.g. ``{"decay": 1.0}``). ``octomap=False`` leaves OctoMap out (its
     entries are then None)."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.online import OnlinePredictor
 
     model, _ = load_model(checkpoint)
-    config = model.config
+    config = model.config.merged({"map": map_overrides}) if map_overrides else model.config
     voxel = config.voxel
     predictor = OnlinePredictor(model, threshold=config.train.node_threshold,
                                 carve_beyond=config.train.node_carve_beyond, max_range=200.0)

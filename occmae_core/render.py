@@ -181,7 +181,7 @@ def map_png(local, octo, truth, pose: np.ndarray, voxel, path: str | Path, title
     axes[-1].legend(handles=[Patch(color=TRUE_POSITIVE, label="occupied"), Patch(color=FREE, label="known free"),
                              Patch(color=UNKNOWN, label="unknown (OctoMap: not occupied)")],
                     loc="upper right", fontsize=7, framealpha=0.9)
-    fig.suptitle(f"{title}\nheight band {band[0]:g} .. {band[1]:g} m (sensor frame)", fontsize=9)
+    fig.suptitle(f"{title}; height band {band[0]:g} .. {band[1]:g} m (sensor frame)", fontsize=9)
     return _save(plt, fig, path)
 
 

@@ -53,6 +53,8 @@ SHORTCUT = ("tests/test_model.py::test_shortcut_is_a_per_band_3x3x3_filter_on_th
 FAST = ("tests/test_fast_encoder.py",)
 SPARSE = ("tests/test_sparse_decoder.py",)
 NATIVE = ("tests/test_native_builds.py", "tests/test_fast_encoder.py")
+LOCAL_MAP = ("tests/test_local_map.py",)
+DOCS = ("tests/test_docs.py",)
 MUTATIONS = [
     # --- poses and multi-frame targets
     M("fused target: rotation not transposed", "occmae_core/train/dataset.py",
@@ -434,6 +436,58 @@ MUTATIONS = [
     M("node: an rclpy error after a signal's shutdown not taken for the shutdown", "occmae_ros/occupancy_node.py",
       "    return isinstance(exc, Exception) and not rclpy.ok()", "    return False",
       ("tests/test_ros_node.py::test_sigterm_ends_the_node_as_cleanly_as_sigint",)),
+    # --- the local map: fusion, clearing, the window, the planner's grid, the node, eval --map
+    M("local map: the pose's rotation applied transposed", "occmae_core/local_map.py",
+      "pts = np.asarray(xyz, dtype=np.float64) @ pose[:3, :3].T + origin",
+      "pts = np.asarray(xyz, dtype=np.float64) @ pose[:3, :3] + origin", LOCAL_MAP),
+    M("local map: rays cast to every published voxel, completions too", "occmae_core/local_map.py",
+      "(pts[observed] - lower).astype(np.float32)", "(pts - lower).astype(np.float32)", LOCAL_MAP),
+    M("local map: a miss where the cloud publishes a completion", "occmae_core/local_map.py",
+      "        delta[completions] = c.completion\n", "        delta[completions] += c.completion\n", LOCAL_MAP),
+    M("local map: no decay", "occmae_core/local_map.py", "            log_odds *= c.decay\n",
+      "            pass\n", LOCAL_MAP),
+    M("local map: a return does not forget free space", "occmae_core/local_map.py",
+      "        log_odds[hits] = log_odds[hits].clamp(min=0.0)", "        pass", LOCAL_MAP),
+    M("local map: clamped before the update", "occmae_core/local_map.py",
+      "        log_odds += delta\n        log_odds.clamp_(c.clamp_min, c.clamp_max)\n",
+      "        log_odds.clamp_(c.clamp_min, c.clamp_max)\n        log_odds += delta\n", LOCAL_MAP),
+    M("local map: the window shifted the wrong way", "occmae_core/local_map.py",
+      "        src.append(slice(max(0, s), n + min(0, s)))", "        src.append(slice(max(0, -s), n - max(0, s)))",
+      LOCAL_MAP),
+    M("local map: the window centred on the wrong axis order", "occmae_core/local_map.py",
+      "want -= np.array([nx // 2, ny // 2, below])", "want -= np.array([ny // 2, nx // 2, below])", LOCAL_MAP),
+    M("local map: the grid's band not relative to the sensor", "occmae_core/local_map.py",
+      "* self.voxel_size[2] - self.sensor_xyz[2]", "* self.voxel_size[2]", LOCAL_MAP),
+    M("local map: a column with a known voxel left unknown", "occmae_core/local_map.py",
+      "        out[self.known[band].any(dim=0).numpy()] = FREE\n", "", LOCAL_MAP),
+    M("local map: the threshold's log-odds inverted", "occmae_core/local_map.py",
+      "math.log(c.threshold / (1.0 - c.threshold))", "math.log((1.0 - c.threshold) / c.threshold)", LOCAL_MAP),
+    M("map config: a positive miss accepted", "occmae_core/config.py", "or mp.miss >= 0:", "or mp.miss > 1e9:",
+      LOCAL_MAP),
+    M("local map node: the mount applied on the wrong side", "occmae_ros/local_map_node.py",
+      "return base if frame == self.base_frame else base @ self.mount",
+      "return base if frame == self.base_frame else self.mount @ base", ("tests/test_local_map_node.py",)),
+    M("local map node: a cloud without a pose waits for ever", "occmae_ros/local_map_node.py",
+      "if (time.monotonic() - arrived) * 1e9 < self.timeout_ns:", "if True:", ("tests/test_local_map_node.py",)),
+    M("local map node: the map volatile for late subscribers", "occmae_ros/local_map_node.py",
+      "durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)", "durability=QoSDurabilityPolicy.VOLATILE)",
+      ("tests/test_local_map_node.py",)),
+    M("online: observed marks every published voxel", "occmae_core/online.py",
+      "            observed = self._holding_returns(occ, seen).numpy()",
+      "            observed = np.ones(len(occ), bool)",
+      ("tests/test_sparse_decoder.py::test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publishes_it",)),
+    M("truth: the map's judge fuses sweeps before t too", "occmae_core/truth.py",
+      "    before, after = (window, window) if span is None else span",
+      "    before, after = (window, window) if span is None else (span[1], span[1])",
+      ("tests/test_local_map.py::test_the_maps_judge_holds_only_the_sweeps_from_t_on", "tests/test_truth.py")),
+    # --- the documentation's drift checks
+    M("docs: the cli page's drift never found", "tests/test_docs.py",
+      "    return [line for line in diff if", "    return [] and [line for line in diff if", DOCS),
+    M("cli reference: an argument's option strings left out", "occmae_core/cli_reference.py",
+      'name = ", ".join(f"`{s}`" for s in a.option_strings) or f"`{a.dest}`"', 'name = f"`{a.dest}`"', DOCS),
+    M("docs: history words no longer searched", "tests/test_docs.py",
+      'HISTORY = re.compile("|".join([r"\\bsessions? \\d",', 'HISTORY = re.compile("|".join([r"\\bsessionz? \\d",',
+      DOCS),
 ]
 
 

@@ -2,6 +2,7 @@
 the README stays short, its links lead somewhere, and no text in the repository tells the project's history."""
 from __future__ import annotations
 
+import difflib
 import re
 import subprocess
 from pathlib import Path
@@ -10,16 +11,31 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE_SOURCES = ("occmae_ros/occupancy_node.py", "occmae_ros/local_map_node.py")
-# history words, assembled so that this file does not match itself
+# history words (this file, whose examples hold them, is left out of the search)
 HISTORY = re.compile("|".join([r"\bsessions? \d", r"\bsession-\d", "this " + "round", "until " + "now",
                                "previous " + "rounds?", "this " + "session"]), re.IGNORECASE)
 
 
-def test_the_cli_page_is_the_parser_itself():
+def page_drift(page: str) -> list[str]:
+    """The lines in which ``page`` and the parser's reference (what docs/cli.md must be) differ."""
     from occmae_core.cli_reference import reference
 
+    diff = difflib.unified_diff(page.splitlines(), reference().splitlines(), lineterm="", n=0)
+    return [line for line in diff if line[:1] in "+-" and not line.startswith(("+++", "---"))]
+
+
+def test_the_cli_page_is_the_parser_itself():
     page = (ROOT / "docs" / "cli.md").read_text()
-    assert page == reference(), "docs/cli.md differs from the parser: python -m occmae_core.cli_reference > docs/cli.md"
+    assert page_drift(page) == [], "docs/cli.md differs from the parser: python -m occmae_core.cli_reference > docs/cli.md"
+    assert page_drift(page.replace("`--no-octomap`", "`--no-octo`"))  # a renamed argument is drift
+
+
+def test_the_history_pattern_knows_the_words():
+    for text in ("measured in session 9", "Sessions 5-11", "the session-8 checkpoint", "as this round showed",
+                 "until now the node", "the previous rounds' pair", "this session's run"):
+        assert HISTORY.search(text), text
+    for text in ("a ROS session", "the sessions of pretraining", "around the sensor"):
+        assert not HISTORY.search(text), text
 
 
 def test_every_argument_of_every_command_is_on_the_cli_page():
@@ -73,11 +89,16 @@ def test_the_readme_is_short_and_its_links_lead_somewhere():
 
 
 def test_no_text_in_the_repository_tells_its_history():
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                           capture_output=True, text=True, check=True).stdout.split()
+    if (ROOT / ".git").exists():
+        files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.split()
+    else:  # a copy without git (the mutation check's scratch copy): every file outside the build folders
+        skip = {".venv", "out", "build", "install", "log", ".pytest_cache", ".hypothesis", "__pycache__"}
+        files = [str(p.relative_to(ROOT)) for p in ROOT.rglob("*")
+                 if p.is_file() and not skip & set(p.relative_to(ROOT).parts) and ".egg-info" not in str(p)]
     hits = []
     for name in files:
-        if not name.endswith((".py", ".md", ".sh", ".yaml", ".xml", ".txt", ".cfg", ".cpp")) or name == "CHANGELOG.md":
+        if not name.endswith((".py", ".md", ".sh", ".yaml", ".xml", ".txt", ".cfg", ".cpp")) or name in ("CHANGELOG.md", "tests/test_docs.py"):
             continue
         path = ROOT / name
         if not path.is_file():

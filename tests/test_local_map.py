@@ -93,6 +93,23 @@ def test_decay_lets_an_unconfirmed_return_fade_and_completions_need_four_clouds(
         m.fuse(completed, np.ones(1, np.float32), np.zeros(1, bool), pose(0.0, 0.0, 0.0))
         agreed.append(occupied_at(m, [12.1, 12.1, 0.1])[0])
     assert agreed == [False, False, False, True, True]
+    assert known_at(m, [6.05, 6.05, 0.05]) == [False]  # no ray goes to a completion: what lies before it is unknown
+
+
+def test_within_one_cloud_a_return_beats_a_completion_and_a_completion_beats_a_ray():
+    m = LocalMap(VOXEL)
+    wall, completed = [20.1, 0.1, 0.1], [10.1, 0.1, 0.1]  # the completion lies on the ray to the wall
+    xyz = np.array([wall, completed], np.float32)
+    for _ in range(4):  # completion 0.2 per cloud, decay 0.6: 0.435 after four, above 0.405
+        m.fuse(xyz, np.ones(2, np.float32), np.array([True, False]), pose(0.0, 0.0, 0.0))
+    assert occupied_at(m, wall, completed) == [True, True]
+    # a voxel the rays have made free reads occupied as soon as a return lands in it: the surface is there now
+    m = LocalMap(VOXEL)
+    for _ in range(3):
+        m.fuse(*returns(wall), pose(0.0, 0.0, 0.0))
+    assert known_at(m, completed) == [True] and occupied_at(m, completed) == [False]
+    m.fuse(*returns(completed), pose(0.0, 0.0, 0.0))
+    assert occupied_at(m, completed) == [True]
 
 
 def test_the_window_follows_the_sensor_and_forgets_what_it_leaves():
@@ -106,6 +123,17 @@ def test_the_window_follows_the_sensor_and_forgets_what_it_leaves():
     m.fuse(*returns([0.1, 0.1, 0.1]), pose(0.0, -60.0, 0.0))  # 63 m from the return: beyond the window's half
     assert known_at(m, [2.1, 3.1, 0.1]) == [False] and m.nbytes == size
     assert known_at(m, [-7.9, -34.9, 0.1]) == [True]  # the last wall, 25 m behind, still held
+
+
+def test_a_window_longer_than_wide_is_centred_on_the_sensor_and_log_odds_stay_clamped():
+    m = LocalMap(VOXEL, MapConfig(size_m=(102.4, 51.2, 8.0)))  # 256 x 128 columns
+    m.fuse(*returns([40.1, 0.1, 0.1], [0.1, 20.1, 0.1], [0.1, 30.1, 0.1]), pose(10.0, 4.0, 1.0))
+    assert m.corner.tolist() == [25 - 128, 10 - 64, 5 - 25]  # floor(sensor / voxel) - (nx / 2, ny / 2, 5 m)
+    assert known_at(m, [50.1, 4.1, 1.1], [10.1, 24.1, 1.1], [10.1, 34.1, 1.1]) == [True, True, False]
+    for _ in range(3):  # the same rays again: misses on misses, hits on hits
+        m.fuse(*returns([40.1, 0.1, 0.1]), pose(10.0, 4.0, 1.0))
+    c = m.config
+    assert float(m.log_odds.min()) == pytest.approx(c.clamp_min) and float(m.log_odds.max()) <= c.clamp_max
 
 
 def test_the_planners_grid_is_trinary_over_the_height_band():
@@ -122,6 +150,25 @@ def test_the_planners_grid_is_trinary_over_the_height_band():
     assert cell(33.0, 38.95) == FREE  # on the first ray, half way
     assert cell(20.0, 40.0) == UNKNOWN  # behind the sensor: no ray went there
     assert cells.shape == (256, 256) and set(np.unique(cells)) <= {OCCUPIED, FREE, UNKNOWN}
+
+
+def test_the_maps_judge_holds_only_the_sweeps_from_t_on():
+    from types import SimpleNamespace
+
+    from occmae_core.config import VoxelConfig
+    from occmae_core.truth import fused_truth
+
+    voxel = VoxelConfig((-20.0, -20.0, -2.0, 20.0, 20.0, 2.0), VOXEL)
+    wall = np.array([[10.1, y, 0.1] for y in np.arange(-3.0, 3.0, 0.2)], np.float32)
+    ground = np.array([[x, 2.1, -1.5] for x in np.arange(2.0, 8.0, 0.2)], np.float32)
+    # frames 0-2 see a wall at x = 10 m; frames 3-6 see only ground (the wall went); all from the same pose
+    frames = [SimpleNamespace(pose=np.eye(4), xyz=wall if i < 3 else ground, origin=f"f{i}") for i in range(7)]
+    judge = fused_truth(frames, 3, voxel, min_sweeps=1, span=(0, 2))
+    assert judge.sweeps == 3  # frames 3, 4, 5
+    x = int((10.1 + 20.0) / 0.4)
+    assert not bool(judge.occupied[:, :, x].any())  # the wall of frames 0-2 is not what t .. t + 2 see
+    both = fused_truth(frames, 3, voxel, min_sweeps=1, window=2)
+    assert both.sweeps == 5 and bool(both.occupied[:, :, x].any())
 
 
 def test_map_values_that_cannot_work_are_named():

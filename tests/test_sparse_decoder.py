@@ -114,6 +114,13 @@ def test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publish
     low = OnlinePredictor(model, threshold=0.05, keep_input=True, encoder="float32")
     carving = OnlinePredictor(model, threshold=0.05, keep_input=True, encoder="float32", carve_beyond=5.0)
     uncarved, carved = low.process(scene.numpy()), carving.process(scene.numpy())
+    # observed: exactly the published voxels that hold an input point (where the local map casts its rays)
+    voxel = model.config.voxel
+    flat = lambda c: set(((c[:, 0] * 1000 + c[:, 1]) * 1000 + c[:, 2]).tolist())
+    inputs = flat(occupied_coords(scene[:, :3], voxel).long())
+    published = occupied_coords(torch.from_numpy(uncarved.occupied_xyz), voxel).long()
+    holds = [k in inputs for k in ((published[:, 0] * 1000 + published[:, 1]) * 1000 + published[:, 2]).tolist()]
+    assert uncarved.observed.tolist() == holds and any(holds) and not all(holds)
     dense_carved = carving._occupancy(carving.occupancy_logits(scene.numpy()))
     np.testing.assert_array_equal(order(dense_carved[0]), order(carved.occupied_xyz))
     np.testing.assert_array_equal(dense_carved[2], carved.grid)

@@ -64,14 +64,16 @@ class Simulation:
     Args:
         sensor: a key of :data:`~occmae_core.simulate.lidar.SENSORS` (vlp16, hdl32, hdl64, os1-128).
         seed: the scene, the drive and the noise all follow from it.
+        street_length_m: the street's length from x = -150 m (the ego drives at 6-10 m/s: 600 m last about a
+            minute; a long drive needs a longer street).
     """
 
-    def __init__(self, sensor: str, seed: int = 0):
+    def __init__(self, sensor: str, seed: int = 0, street_length_m: float = 600.0):
         if sensor not in SENSORS:
             raise ValueError(f"unknown sensor {sensor!r}; choose one of {sorted(SENSORS)}")
         self.sensor = SENSORS[sensor]
         self.seed = seed
-        self.scene = StreetScene(seed)
+        self.scene = StreetScene(seed, street_length_m)
         self._dirs = self.sensor.ray_directions()
 
     def time_s(self, index: int) -> float:
