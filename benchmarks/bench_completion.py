@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.evaluate import evaluate_checkpoint  # noqa: E402
+from occmae_core.evaluation.masked import evaluate_checkpoint  # noqa: E402
 from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
 
 PAPER = {"decoder": {"shortcut": False, "zero_init": False}, "loss": {"supervise": "all"}}

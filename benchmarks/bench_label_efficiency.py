@@ -48,7 +48,7 @@ from _common import REALDATA, table  # noqa: E402
 
 from occmae_core.checkpoint import load_checkpoint  # noqa: E402
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.evaluate_segment import evaluate_segmentation  # noqa: E402
+from occmae_core.evaluation.segment import evaluate_segmentation  # noqa: E402
 from occmae_core.simulate import write_simulated_bag  # noqa: E402
 from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
 from occmae_core.train.segment import train_segmentation  # noqa: E402

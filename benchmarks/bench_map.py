@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import ROOT, odometry_sequences, processor, table  # noqa: E402
 
 from occmae_core.checkpoint import load_model  # noqa: E402
-from occmae_core.evaluate_map import OctoMapBaseline, evaluate_map  # noqa: E402
+from occmae_core.evaluation.local_map import OctoMapBaseline, evaluate_map  # noqa: E402
 from occmae_core.features import point_features  # noqa: E402
 from occmae_core.local_map import LocalMap  # noqa: E402
 from occmae_core.online import OnlinePredictor  # noqa: E402

@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, odometry_sequences, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.evaluate_online import evaluate_online  # noqa: E402
+from occmae_core.evaluation.online import evaluate_online  # noqa: E402
 from occmae_core.train.loop import PretrainOptions, pretrain  # noqa: E402
 from occmae_core.train.online import train_online  # noqa: E402
 

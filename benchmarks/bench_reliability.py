@@ -304,7 +304,7 @@ def damaged_bags() -> list[list[object]]:
     file: what `occmae info` and --skip-bad recover of each."""
     import shutil
 
-    from occmae_core.sources.salvage import check_bag
+    from occmae_core.sources.health import check_bag
 
     sources = [REALDATA / "bags_ros2/kitti_sequence_velodyne_mcap/kitti_sequence_velodyne_mcap.mcap",
                REALDATA / "bags_ros2/kitti_object_pclxyzi_sqlite3/kitti_object_pclxyzi_sqlite3.db3"]

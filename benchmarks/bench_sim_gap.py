@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import odometry_sequences, table  # noqa: E402
 
 from occmae_core.config import preset  # noqa: E402
-from occmae_core.evaluate import BANDS, band_grid, dilate  # noqa: E402
+from occmae_core.evaluation.masked import BANDS, band_grid, dilate  # noqa: E402
 from occmae_core.features import point_features  # noqa: E402
 from occmae_core.segmentation import CLASSES, training_labels  # noqa: E402
 from occmae_core.simulate import Label, simulation_of, write_simulated_bag  # noqa: E402

@@ -62,7 +62,7 @@ def _pretrain(args: argparse.Namespace) -> int:
 
 
 def _eval_online(args: argparse.Namespace) -> int:
-    from occmae_core.evaluate_online import METHODS, evaluate_online
+    from occmae_core.evaluation.online import METHODS, evaluate_online
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
                           args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond,
@@ -94,7 +94,7 @@ def _eval_online(args: argparse.Namespace) -> int:
 
 
 def _eval_map(args: argparse.Namespace) -> int:
-    from occmae_core.evaluate_map import AFTER, METHODS, evaluate_map
+    from occmae_core.evaluation.local_map import AFTER, METHODS, evaluate_map
 
     res = evaluate_map(args.checkpoint, args.sources, args.topic, args.min_sweeps, args.poses, skip_bad=args.skip_bad,
                        png_dir=args.png, octomap=not args.no_octomap)
@@ -116,7 +116,7 @@ def _eval_map(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from occmae_core.evaluate import evaluate_checkpoint
+    from occmae_core.evaluation.masked import evaluate_checkpoint
 
     if args.online and args.map:
         raise SystemExit("occmae eval: give --online or --map, not both")
@@ -181,7 +181,7 @@ def _segment_train(args: argparse.Namespace) -> int:
 
 
 def _segment_eval(args: argparse.Namespace) -> int:
-    from occmae_core.evaluate_segment import evaluate_segmentation
+    from occmae_core.evaluation.segment import evaluate_segmentation
 
     res = evaluate_segmentation(args.checkpoint, args.sources, args.png)
     print(f"{res['frames']} frames, {res['points_scored']} labelled points scored "

@@ -15,7 +15,7 @@ from occmae_core.pointcloud2 import DATATYPE_NAMES, PointField, decode
 from occmae_core.sources import expand_sources
 from occmae_core.sources.bags import Bag, is_bag, stamp_ns
 from occmae_core.sources.files import read_point_file
-from occmae_core.sources.salvage import check_bag
+from occmae_core.sources.health import check_bag
 
 
 @dataclass

@@ -144,7 +144,7 @@ def map_png(local, octo, truth, pose: np.ndarray, voxel, path: str | Path, title
             band: tuple[float, float] = (-1.5, 1.0)) -> Path:
     """Three bird's-eye panels around the sensor at ``pose`` (its grid, metres): the truth (an
     :class:`~occmae_core.truth.OccupancyTruth` of that grid), the fused local map read at the grid's voxels, and
-    OctoMap's occupied cells (``octo``: an :class:`~occmae_core.evaluate_map.OctoMapBaseline`, or None), over the
+    OctoMap's occupied cells (``octo``: an :class:`~occmae_core.evaluation.local_map.OctoMapBaseline`, or None), over the
     height ``band`` (sensor frame, m; the node's grid band by default: what a planner reads). A column is occupied
     where any of its band's voxels is, else free where any is known, else unknown."""
     from matplotlib.colors import ListedColormap

@@ -14,7 +14,7 @@ import yaml
 
 from occmae_core.pointcloud2 import encode
 from occmae_core.sources import Bag, BagReadError, SourceError, expand_sources, iter_frames
-from occmae_core.sources.salvage import check_bag, usable_sources
+from occmae_core.sources.health import check_bag, usable_sources
 from occmae_core.sources.writer import BagWriter
 
 TOPIC = "/points"

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from occmae_core.config import VoxelConfig
-from occmae_core.evaluate import CompletionCase, completion_metrics
+from occmae_core.evaluation.masked import CompletionCase, completion_metrics
 
 #: 12 x 12 cells of 10 m, one layer: cell centres at -55, -45, ..., 55 m in x and y.
 GRID = VoxelConfig((-60.0, -60.0, 0.0, 60.0, 60.0, 1.0), (10.0, 10.0, 1.0))
@@ -48,8 +48,8 @@ def test_completion_metrics_by_hand_per_band():
 
 
 def test_online_metrics_by_hand_over_known_voxels_per_band():
-    from occmae_core.evaluate import band_grid
-    from occmae_core.evaluate_online import Scores
+    from occmae_core.evaluation.masked import band_grid
+    from occmae_core.evaluation.online import Scores
     from occmae_core.truth import OccupancyTruth
 
     occupied = torch.zeros(1, 12, 12, dtype=torch.bool)
@@ -100,7 +100,7 @@ def test_online_metrics_by_hand_over_known_voxels_per_band():
 
 
 def test_best_iou_threshold_picks_the_iou_optimal_cut():
-    from occmae_core.evaluate_online import best_iou_threshold
+    from occmae_core.evaluation.online import best_iou_threshold
     from occmae_core.truth import OccupancyTruth
 
     occ = torch.tensor([[[True, True, False, False, False]]])
@@ -115,7 +115,7 @@ def test_calibration_is_taken_near_the_input_not_over_all_known_voxels():
     """Hand-worked: 40 known voxels, 4 of them near the input (the support) at p = 0.95 with 2 occupied; the 36
     far ones free at p = 0.02. Near the input the model is badly calibrated: ECE = |0.95 - 0.5| = 0.45. Over all
     known voxels the far, free, near-zero ones would hide it: 0.1 x 0.45 + 0.9 x 0.02 = 0.063."""
-    from occmae_core.evaluate_online import Scores
+    from occmae_core.evaluation.online import Scores
     from occmae_core.truth import OccupancyTruth
 
     shape = (1, 4, 10)

@@ -228,7 +228,7 @@ def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
     the same model untrained (both with BatchNorm statistics re-estimated the same way)."""
     import copy
 
-    from occmae_core.evaluate import average_precision, recall_at_precision
+    from occmae_core.evaluation.masked import average_precision, recall_at_precision
     from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
 
     scans = [torch.from_numpy(s) for s in kitti_scans(realdata)]
@@ -380,7 +380,7 @@ def test_the_predictor_keeps_every_input_voxel_from_the_encoders_voxels_or_when_
 
 
 def test_average_precision_is_the_step_curve_over_distinct_scores_whatever_the_order_of_ties():
-    from occmae_core.evaluate import average_precision
+    from occmae_core.evaluation.masked import average_precision
 
     g = torch.Generator().manual_seed(0)
     for _ in range(20):
@@ -570,7 +570,7 @@ def test_masking_bands_use_horizontal_not_3d_distance():
     # the bands are [0, 30), [30, 50), [50, inf) m, in masking as in evaluation's band names
     edges = torch.tensor([0.0, 29.999, 30.0, 49.999, 50.0, 1e4])
     assert band_index(edges, (30.0, 50.0)).tolist() == [0, 0, 1, 1, 2, 2]
-    from occmae_core.evaluate import BANDS
+    from occmae_core.evaluation.masked import BANDS
 
     assert [(lo, hi) for _, lo, hi in BANDS] == [(0.0, 30.0), (30.0, 50.0), (50.0, float("inf"))]
     for ratios, want in (((1.0, 0.0, 0.0), [True, True, False, False, False]),

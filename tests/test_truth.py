@@ -195,7 +195,7 @@ def test_scene_target_needs_a_simulated_drive(sim_bag, tmp_path):
 
 def test_online_samples_take_the_scene_target_from_the_drives_own_simulation(sim_bag):
     from occmae_core.config import preset
-    from occmae_core.evaluate_online import scene_truth
+    from occmae_core.evaluation.online import scene_truth
     from occmae_core.simulate import simulation_of
     from occmae_core.sources import frames_by_drive
     from occmae_core.train.online import online_samples

@@ -60,7 +60,7 @@ def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields
         with_poses: attach each cloud's pose from the bag's /tf, /tf_static or Odometry messages (KITTI
             sequence folders always carry their poses).
         salvage: bags (as ``str`` of their paths) to read through the salvaging readers: the readable part of
-            damaged bags (:func:`~occmae_core.sources.salvage.usable_sources` says which).
+            damaged bags (:func:`~occmae_core.sources.health.usable_sources` says which).
     """
     files: list[Path] = []
     for p in expand_sources(paths):

@@ -1,4 +1,4 @@
-"""What is left of a damaged bag, and which sources of a run are damaged.
+"""What is left of a damaged bag: readers that take what is still whole.
 
 Recorders die, disks fill, copies stop half-way. Like ``mcap recover`` and SQLite's own recovery, occmae reads
 what is still whole instead of refusing the file:
@@ -12,12 +12,10 @@ what is still whole instead of refusing the file:
   their data goes, then read as above. Per-message zstd payloads are recognised by their magic number wherever
   metadata.yaml, which would say so, is missing (:mod:`occmae_core.sources.bags`).
 
-:func:`check_bag` compares what is readable with what the bag declares; :func:`usable_sources` does so for every
-bag of a run and decides, with ``skip_bad``, whether the run may go on.
+Which sources of a run are damaged, and what the run does with them, is :mod:`occmae_core.sources.health`'s.
 """
 from __future__ import annotations
 
-import logging
 import mmap
 import sqlite3
 import struct
@@ -26,13 +24,12 @@ from collections import Counter
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterator
 
-log = logging.getLogger(__name__)
+from occmae_core.sources.decoding import ZSTD_MAGIC, MessageDecoder, TopicInfo, ros2_type_name
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 SQLITE_MAGIC = b"SQLite format 3\x00"
-ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_DATA_END = 0x01, 0x02, 0x03, 0x04, 0x05, \
     0x06, 0x0F
 _RECORD_NAMES = {0x01: "header", 0x02: "footer", 0x03: "schema", 0x04: "channel", 0x05: "message", 0x06: "chunk",
@@ -277,18 +274,14 @@ class SalvagedFile:
         self.problems = list(self._found.problems)
 
     def topics(self) -> list:
-        from occmae_core.sources.bags import TopicInfo, _ros2_type_name
-
         merged: dict[str, Any] = {}
         for cid, (topic, msgtype, _, _) in self._found.channels.items():
             old = merged.get(topic)
-            merged[topic] = TopicInfo(topic, _ros2_type_name(msgtype),
+            merged[topic] = TopicInfo(topic, ros2_type_name(msgtype),
                                       self._found.counts[cid] + (old.count if old else 0))
         return list(merged.values())
 
     def messages(self, topics: list[str], raw: bool = False) -> Iterator[tuple[str, int, Any]]:
-        from occmae_core.sources.bags import MessageDecoder
-
         if self._sqlite is not None:
             decoder = MessageDecoder(self.path, "ros2")
             source: Iterator[tuple[int, int, bytes]] = self._sqlite.messages()
@@ -304,130 +297,3 @@ class SalvagedFile:
     def close(self) -> None:
         if self._sqlite is not None:
             self._sqlite.close()
-
-
-@dataclass
-class BagHealth:
-    """What one bag declares against what can be read of it.
-
-    ``declared``: cloud messages the bag says it holds (None where it cannot say: no summary, no readable
-    metadata); ``readable``: cloud messages that can be read; ``problems``: empty when the bag is whole.
-    """
-
-    path: str
-    topic: str | None
-    declared: int | None
-    readable: int
-    problems: list[str]
-    notes: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        return not self.problems
-
-    def describe(self) -> str:
-        of = f" of {self.declared} declared" if self.declared is not None else ""
-        return (f"{self.path}: {'; '.join(self.problems + self.notes)}; {self.readable}{of} "
-                f"{self.topic or 'PointCloud2'} messages are readable")
-
-
-def _cloud_topics(bag, topic: str | None, every_cloud_topic: bool) -> list:
-    """The topics to check: ``topic`` (or the bag's only PointCloud2 topic), or with ``every_cloud_topic`` and no
-    ``topic``, every PointCloud2 topic of the bag (``bag.pointcloud_topic`` raises where none is there)."""
-    if every_cloud_topic and topic is None:
-        clouds = [t for t in bag.topics() if t.is_pointcloud2]
-        if clouds:
-            return clouds
-    return [bag.pointcloud_topic(topic)]
-
-
-def check_bag(path: str | Path, topic: str | None = None, every_cloud_topic: bool = False) -> BagHealth:
-    """Read all of a bag once, through the salvaging readers, and compare with what it declares.
-
-    ``every_cloud_topic`` (with no ``topic``): the counts of all its PointCloud2 topics together, for ``occmae
-    info``, which reports every one; without, a bag with several PointCloud2 topics needs ``topic``. Raises
-    :class:`~occmae_core.sources.bags.BagReadError` for a question the bag cannot answer that is not damage (a
-    topic it lacks, several PointCloud2 topics and no choice).
-    """
-    from occmae_core.sources.bags import Bag, BagReadError
-
-    path = Path(path)
-    problems: list[str] = []
-    declared = None
-    names = topic
-    try:
-        with Bag(path) as bag:
-            infos = _cloud_topics(bag, topic, every_cloud_topic)
-            declared, names = sum(i.count for i in infos), ", ".join(i.topic for i in infos)
-            topic = infos[0].topic if len(infos) == 1 else topic
-    except BagReadError as exc:
-        if "choose one with --topic" in str(exc) or "no topic " in str(exc) or ", not sensor_msgs" in str(exc):
-            raise
-        problems.append(str(exc).removeprefix(f"{path}: "))
-    with Bag(path, salvage=True) as bag:
-        if bag.problems:  # the salvaging readers say it better than the error of the ordinary one
-            problems = list(bag.problems)
-        notes = list(bag.notes)
-        try:
-            infos = _cloud_topics(bag, topic, every_cloud_topic)
-        except BagReadError:
-            return BagHealth(str(path), topic, declared, 0, problems or ["no readable PointCloud2 message"], notes)
-        readable = sum(i.count for i in infos)
-        names = ", ".join(i.topic for i in infos)
-        topic = infos[0].topic if len(infos) == 1 else topic
-    if declared is not None and readable != declared and not problems:
-        problems.append(f"it declares {declared} {names} messages and holds {readable}")
-    return BagHealth(str(path), topic, declared, readable, problems, notes)
-
-
-@dataclass(frozen=True)
-class UsableSources:
-    """The sources a run reads: ``paths`` in order, the damaged ones among them to read through the salvaging
-    readers (``salvage``), and the reports of every damaged bag (``damaged``, including ``skipped`` ones that have
-    nothing readable)."""
-
-    paths: list[Path]
-    salvage: frozenset[str]
-    damaged: list[BagHealth]
-    skipped: list[str]
-
-    def report(self) -> list[str]:
-        """One line per damaged bag: what is wrong and what the run does with it."""
-        return [f"--skip-bad: {h.describe()}; "
-                + ("skipped: nothing readable" if h.path in self.skipped else f"using its {h.readable} readable frames")
-                for h in self.damaged]
-
-    def announce(self) -> None:
-        """Print and log :meth:`report`."""
-        for line in self.report():
-            log.warning(line)
-            print(line)
-
-
-def usable_sources(paths: Iterable[Path], topic: str | None, skip_bad: bool, announce: bool = False
-                   ) -> UsableSources:
-    """Check every bag among ``paths`` before a run reads any of it; ``announce``: print and log the report.
-
-    Whole bags pass. Without ``skip_bad`` a damaged bag stops the run here with a
-    :class:`~occmae_core.sources.SourceError` that names each damaged file, what is wrong and how many frames are
-    still readable. With ``skip_bad`` the readable frames of damaged bags are used, bags with none are skipped,
-    and the report is logged.
-    """
-    from occmae_core.sources import SourceError
-    from occmae_core.sources.bags import is_bag
-
-    paths = list(paths)
-    damaged = [h for h in (check_bag(p, topic) for p in paths if is_bag(p)) if not h.ok]
-    if damaged and not skip_bad:
-        raise SourceError(f"{len(damaged)} damaged source(s), nothing was trained or scored: "
-                          + " | ".join(h.describe() for h in damaged)
-                          + ". Give --skip-bad to use the readable frames and skip what is left")
-    skipped = [h.path for h in damaged if h.readable == 0]
-    kept = [p for p in paths if str(p) not in skipped]
-    if not kept:
-        raise SourceError("--skip-bad: no source has a readable frame: "
-                          + " | ".join(h.describe() for h in damaged))
-    usable = UsableSources(kept, frozenset(h.path for h in damaged if h.readable > 0), damaged, skipped)
-    if announce:
-        usable.announce()
-    return usable

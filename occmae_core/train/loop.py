@@ -24,10 +24,10 @@ from tqdm import tqdm
 
 from occmae_core.checkpoint import load_checkpoint, model_checkpoint, remove_stale_temporaries, save_atomic
 from occmae_core.config import OccMAEConfig
-from occmae_core.evaluate import calibrate_threshold
+from occmae_core.evaluation.masked import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
 from occmae_core.sources import expand_sources
-from occmae_core.sources.salvage import usable_sources
+from occmae_core.sources.health import usable_sources
 from occmae_core.train.dataset import FrameStream, collate, count_frames, frames_left_out, steps_per_epoch
 
 log = logging.getLogger(__name__)

@@ -34,13 +34,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from occmae_core.checkpoint import load_model, model_checkpoint, save_atomic
-from occmae_core.evaluate import BANDS, band_grid
-from occmae_core.evaluate_online import Counts, best_iou_threshold
+from occmae_core.evaluation.masked import BANDS, band_grid
+from occmae_core.evaluation.online import Counts, best_iou_threshold
 from occmae_core.features import point_features
 from occmae_core.model.occmae import cumulative_batchnorm
 from occmae_core.simulate import simulation_of
 from occmae_core.sources import expand_sources, frames_by_drive
-from occmae_core.sources.salvage import usable_sources
+from occmae_core.sources.health import usable_sources
 from occmae_core.truth import OccupancyTruth, fused_truth, scene_target, scene_truth, voxel_hits
 
 log = logging.getLogger(__name__)

@@ -22,9 +22,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from occmae_core.evaluate import BANDS, band_grid, dilate, threshold_counts
+from occmae_core.evaluation.masked import BANDS, band_grid, dilate, threshold_counts
 from occmae_core.sources import expand_sources, frames_by_drive
-from occmae_core.sources.salvage import usable_sources
+from occmae_core.sources.health import usable_sources
 from occmae_core.truth import OccupancyTruth, fused_truth, scene_truth, voxel_hits
 
 log = logging.getLogger(__name__)

@@ -156,7 +156,7 @@ def evaluate_checkpoint(checkpoint: str, sources: list[str], topic: str | None =
     from occmae_core.features import point_features
     from occmae_core.model.occmae import OccupancyMAE
     from occmae_core.sources import expand_sources, iter_frames
-    from occmae_core.sources.salvage import usable_sources
+    from occmae_core.sources.health import usable_sources
 
     model, _ = load_model(checkpoint)
     config = model.config

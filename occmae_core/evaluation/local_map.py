@@ -26,10 +26,10 @@ import torch
 from tqdm import tqdm
 
 from occmae_core.config import VoxelConfig
-from occmae_core.evaluate_online import Counts
+from occmae_core.evaluation.online import Counts
 from occmae_core.local_map import LocalMap
 from occmae_core.sources import expand_sources, frames_by_drive
-from occmae_core.sources.salvage import usable_sources
+from occmae_core.sources.health import usable_sources
 from occmae_core.truth import fused_truth, voxel_hits
 from occmae_core.voxelize import voxel_centers
 
