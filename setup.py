@@ -18,8 +18,10 @@ setup(
         (f"share/{PACKAGE}/config", ["config/occupancy_node.yaml"]),
         (f"share/{PACKAGE}/launch", ["launch/occupancy.launch.py"]),
     ],
-    install_requires=["numpy", "rosbags>=0.11", "mcap>=1.2", "mcap-ros1-support", "pyyaml", "tqdm", "pillow"],
-    extras_require={"test": ["pytest", "hypothesis"]},
+    # torch and spconv come first, by hand (a CPU or CUDA build of one's choice); requirements.txt pins the rest
+    install_requires=["numpy", "rosbags>=0.11", "mcap>=1.2", "mcap-ros1-support", "mcap-ros2-support", "zstandard",
+                      "pyyaml", "tqdm", "pillow", "matplotlib", "kiss-icp", "pypcd4"],
+    extras_require={"test": ["pytest", "hypothesis", "scipy", "pyoctomap"]},
     zip_safe=True,
     entry_points={
         "console_scripts": [

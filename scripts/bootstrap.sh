@@ -6,13 +6,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 stamp=.venv/.occmae-bootstrap
-want=$(cat requirements.txt setup.py package.xml | sha256sum | cut -d' ' -f1)
+want=$(cat requirements.txt requirements-dev.txt setup.py package.xml | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/python ]; then
   exit 0
 fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install --quiet torch==2.13.0
-.venv/bin/python -m pip install --quiet -r requirements.txt
+.venv/bin/python -m pip install --quiet -r requirements.txt -r requirements-dev.txt
 .venv/bin/python -m pip install --quiet --no-deps -e .
 .venv/bin/python -c "import torch, spconv.pytorch, rosbags, mcap, rclpy, occmae_core" \
   || { echo "bootstrap: the environment does not import; see the pip output above" >&2; exit 1; }

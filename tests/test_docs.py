@@ -107,3 +107,58 @@ def test_no_text_in_the_repository_tells_its_history():
             if HISTORY.search(line):
                 hits.append(f"{name}:{k}: {line.strip()[:100]}")
     assert not hits, "history in the repository's text (it belongs in the git log and CHANGELOG.md):\n" + "\n".join(hits)
+
+
+def _commands() -> list[tuple[str, str]]:
+    """(page, command line) of every line of a ```bash block in the README and docs/, comments stripped."""
+    out = []
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for block in re.findall(r"```bash\n(.*?)```", page.read_text(), re.S):
+            for line in block.splitlines():
+                line = re.sub(r"\s+#.*$", "", line).strip().rstrip("&").strip()
+                if line and not line.startswith("#"):
+                    out.append((page.name, line))
+    return out
+
+
+def test_every_command_in_the_docs_is_one_the_code_takes():
+    """occmae commands parse with the real parser; node commands name an installed executable, a launch file that
+    exists and parameters the node declares; scripts and examples exist. The long jobs themselves are run by the
+    tests of each command on small data, and the main job by scripts/run_sample.sh."""
+    import shlex
+
+    pytest.importorskip("rclpy")
+    from occmae_core.cli import build_parser
+    from occmae_ros import local_map_node, occupancy_node
+
+    declared = {"occupancy_node": set(occupancy_node.PARAMETER_NAMES), "local_map_node": set(local_map_node.PARAMETER_NAMES),
+                "bag_player": set(re.findall(r'declare_parameter\("(\w+)"', (ROOT / "occmae_ros/bag_player.py").read_text()))}
+    scripts = set(re.findall(r'"(\w+) = occmae', (ROOT / "setup.py").read_text()))
+    checked = 0
+    for page, line in _commands():
+        argv = shlex.split(line.split("&&")[-1].strip())
+        exe = argv[0].removeprefix(".venv/bin/")
+        if exe == "ros2" and argv[1] == "run":
+            assert argv[2] == "occmae_ros" and argv[3] in scripts, (page, line)
+            exe, argv = argv[3], argv[3:]
+        elif exe == "ros2" and argv[1] == "launch":
+            assert (ROOT / "launch" / argv[3]).is_file(), (page, line)
+            checked += 1
+            continue
+        if exe == "occmae":
+            try:
+                build_parser().parse_args(argv[1:])
+            except SystemExit:
+                pytest.fail(f"{page}: `{line}` does not parse")
+        elif exe in declared:
+            assert exe in scripts, (page, line)
+            params = [argv[i + 1].split(":=")[0] for i, a in enumerate(argv) if a == "-p"]
+            assert set(params) <= declared[exe], (page, line, set(params) - declared[exe])
+        elif exe == "python":
+            assert (ROOT / argv[1]).is_file(), (page, line)
+        elif exe.startswith(("scripts/", "benchmarks/")):
+            assert (ROOT / exe).is_file(), (page, line)
+        else:
+            continue
+        checked += 1
+    assert checked >= 15

@@ -46,7 +46,11 @@ class OctoMapBaseline:
     """
 
     def __init__(self, resolution: float, max_range: float = -1.0):
-        import pyoctomap
+        try:
+            import pyoctomap
+        except ImportError:
+            raise RuntimeError("OctoMap's comparison needs pyoctomap (pip install -r requirements-dev.txt); give "
+                               "--no-octomap to score the map without it") from None
 
         self.tree = pyoctomap.OcTree(resolution)
         self.resolution = resolution
