@@ -1,7 +1,7 @@
 """End-to-end latency of occupancy_node at 10 Hz on real 64-beam KITTI scans, per preset (separate processes).
 
     python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60] [--layout velodyne|ouster]
-        [--checkpoint CKPT ...]
+        [--checkpoint CKPT ...] [--with-map]
 
 A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
 plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets; or ``--layout ouster``: 48-byte
@@ -40,9 +40,12 @@ DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "elongat
 
 
 def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndarray]:
+    """The bag, with the sensor's pose on /tf (odom -> velodyne, standing still) for the local map."""
     scans = [np.fromfile(f, dtype=np.float32).reshape(-1, 4) for f in sorted((REALDATA / "kitti_sequence").glob("*.bin"))]
     with BagWriter(path) as w:
         for i in range(frames):
+            w.write_transforms("/tf", 1_700_000_000_000_000_000 + i * 100_000_000,
+                               [("odom", "velodyne", np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))])
             s = scans[i % len(scans)]
             if layout == "ouster":
                 arr = ouster_like(s)
@@ -80,6 +83,8 @@ def main() -> None:
                     "on its own preset)")
     ap.add_argument("--node-param", action="append", default=[], metavar="NAME:=VALUE", help="a parameter of the "
                     "node for the default row (again for more), e.g. max_range:=40; the stage times use max_range too")
+    ap.add_argument("--with-map", action="store_true", help="also the default realtime row with local_map_node "
+                    "fusing the node's output beside it (its own process)")
     ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in the node and the "
                     "bag player (default: occmae's large-data profile, occmae_ros.dds_profile)")
     args = ap.parse_args()
@@ -98,6 +103,8 @@ def main() -> None:
                 # the reference first: the same node with spconv's encoder, then the default (fast encoder)
                 runs.append((f"{name} (encoder spconv)", default_checkpoint(), ["encoder:=spconv"]))
                 runs.append((name + "".join(f", {p}" for p in args.node_param), default_checkpoint(), args.node_param))
+                if args.with_map:
+                    runs.append((name + " + local_map_node", default_checkpoint(), args.node_param + ["local_map"]))
             else:
                 torch.manual_seed(0)
                 runs.append((name, str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))),
@@ -108,10 +115,16 @@ def main() -> None:
             cfg = load_checkpoint(c)["config"]
             runs.append((f"{cfg['name']} ({cfg['decoder']['kind']}, {Path(c).name})", c, []))
         for name, ckpt, extra in runs:
+            with_map = "local_map" in extra
+            extra = [e for e in extra if e != "local_map"]
             params = dict(p.split(":=", 1) for p in extra)
             st, path = stage_times(name, ckpt, scans, params.get("encoder", "auto"),
                                    float(params.get("max_range", 200.0)))
-            s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra])
+            s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra],
+                    local_map=with_map)
+            if with_map:
+                m = s.get("local_map", {})
+                name += f" (fused {m.get('fused', '?')}, fusion p50 {m.get('fuse_time_ms_p50', '?')} ms)"
             goal = name.startswith("realtime")
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
                             and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"

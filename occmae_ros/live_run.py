@@ -43,7 +43,8 @@ def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = Fa
 
 
 def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | None = None,
-        topic: str | None = None, timeout: float = 600.0, node_params: list[str] | None = None) -> dict:
+        topic: str | None = None, timeout: float = 600.0, node_params: list[str] | None = None,
+        local_map: bool = False) -> dict:
     import rclpy
     from nav_msgs.msg import OccupancyGrid
     from rclpy.executors import SingleThreadedExecutor
@@ -63,6 +64,12 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         params += ["-p", f"checkpoint:={checkpoint}"]
     node_proc = subprocess.Popen([str(bindir / "occupancy_node"), "--ros-args", "-r", "points:=/points", *params],
                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    map_proc = None
+    if local_map:  # the rolling map beside the node, fed the player's odometry
+        map_args = [str(bindir / "local_map_node"), "--ros-args", "-r", "odometry:=/bag_player/odometry"]
+        if checkpoint:
+            map_args += ["-p", f"checkpoint:={checkpoint}"]
+        map_proc = subprocess.Popen(map_args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     rclpy.init()
     node = rclpy.create_node(f"occmae_live_run_{os.getpid()}")
     qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
@@ -85,6 +92,15 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     node.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occ, qos, raw=True)
     node.create_subscription(OccupancyGrid, "/occupancy_node/occupancy_grid", on_grid, qos)
     node.create_subscription(Float32, "/occupancy_node/processing_time_ms", lambda m: proc_ms.append(m.data), 10)
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name == "occmae: local_map_node":
+                with lock:
+                    last["map"] = {kv.key: kv.value for kv in st.values}
+
+    node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
@@ -106,11 +122,13 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         player = subprocess.run(player_args, env=env, capture_output=True, text=True, timeout=timeout)
         if player.returncode != 0:
             raise RuntimeError(f"bag_player failed:\n{player.stderr[-3000:]}")
-        time.sleep(2.0)  # let the last frame through
+        time.sleep(2.0)  # let the last frame through (and the map node's diagnostics of it)
         node.destroy_publisher(warm)
     finally:
         ex.shutdown()
         stop_process(node_proc)
+        if map_proc is not None:
+            stop_process(map_proc)
     from occmae_core.sources import Bag
 
     with Bag(bag) as b:
@@ -133,6 +151,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                "latency_ms_max": max(lat) if lat else float("nan"),
                "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"),
                "processing_ms_p99": float(np.percentile(proc_ms, 99)) if proc_ms else float("nan"), "rate": rate}
+    if local_map:
+        summary["local_map"] = last.get("map", {})  # its last diagnostics: fused, dropped_without_pose, ...
     if png and grid is not None:
         summary["png"] = str(render_grid_png(grid, points, png, checkpoint))
     return summary

@@ -13,17 +13,20 @@ Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz
 ``~/local_map_grid`` (nav_msgs/OccupancyGrid of the height band: 100 occupied, 0 free, -1 unknown, nav2's trinary
 costmap values); ``/diagnostics`` once a second.
 
-It is a node of its own, in its own process, so that fusing (about 40-60 ms per cloud on a 2-core AMD Zen 3) never
-delays the occupancy node's next cloud.
+It is a node of its own, in its own process, one thread and a lower priority (``nice``), so that fusing (about
+40-60 ms per cloud on a 2-core AMD Zen 3) gives way to the occupancy node when the cores are busy; it fuses the
+newest cloud and skips the ones it had no time for.
 """
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections import deque
 
 import numpy as np
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.node import Node
@@ -40,12 +43,13 @@ from occmae_ros.occupancy_node import _describe, _shut_down_by_signal, default_c
 #: the last map for late subscribers
 MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
-INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=5, reliability=QoSReliabilityPolicy.RELIABLE)
+#: the newest cloud only: a map that fell behind fuses the latest cloud, not a queue of old ones
+INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE)
 FIELDS = ("x", "y", "z", "probability", "observed")
 #: every parameter the node declares, in declaration order
 PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion", "miss",
                    "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min", "bev_z_max", "publish_rate",
-                   "transform_timeout", "sensor_in_base")
+                   "transform_timeout", "sensor_in_base", "num_threads", "nice")
 
 
 def euler_pose(xyz_rpy: list[float]) -> np.ndarray:
@@ -83,7 +87,13 @@ class LocalMapNode(Node):
         p("transform_timeout", 0.5, _describe("how long a cloud waits for its pose (s)", 0.0, 10.0))
         p("sensor_in_base", [0.0] * 6, _describe("x y z roll pitch yaw of the cloud frame in the odometry's child "
                                                  "frame, when they differ (m, rad)"))
+        p("num_threads", 1, _describe("torch CPU threads", 1, 256, integer=True))
+        p("nice", 10, _describe("added to the process's niceness at start: the occupancy node comes first when "
+                                "the cores are busy", 0, 19, integer=True))
         g = lambda n: self.get_parameter(n).value
+        torch.set_num_threads(int(g("num_threads")))
+        if int(g("nice")):
+            os.nice(int(g("nice")))
         size = (float(g("size_xy")), float(g("size_xy")), float(g("size_z")))
         self.map_config = config.merged({"map": {
             "size_m": list(size), "z_below_m": float(g("z_below")), "hit": float(g("hit")),
