@@ -36,6 +36,7 @@ from sensor_msgs.msg import PointCloud2
 from occmae_core.checkpoint import checkpoint_config, load_checkpoint
 from occmae_core.local_map import LocalMap
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_core.sources.bags import stamp_ns
 from occmae_core.sources.poses import PoseBuffer, PoseLookupError, pose_matrix
 from occmae_ros import messages
 from occmae_ros.occupancy_node import _describe, _shut_down_by_signal, default_checkpoint
@@ -131,7 +132,7 @@ class LocalMapNode(Node):
             return
         self.base_frame = child
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        self.poses.add(parent, child, _stamp(msg.header.stamp), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        self.poses.add(parent, child, stamp_ns(msg.header), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
         self._fuse_pending()
 
     def _on_occupancy(self, msg: PointCloud2) -> None:
@@ -142,7 +143,7 @@ class LocalMapNode(Node):
             self._problem(f"rejected occupancy cloud (frame {msg.header.frame_id!r}): {exc}; it needs fields "
                           f"{', '.join(FIELDS)} (occupancy_node's ~/occupancy)")
             return
-        self.pending.append((_stamp(msg.header.stamp), msg.header.frame_id.lstrip("/"), cloud, time.monotonic()))
+        self.pending.append((stamp_ns(msg.header), msg.header.frame_id.lstrip("/"), cloud, time.monotonic()))
         self._fuse_pending()
 
     def _fuse_pending(self) -> None:
@@ -197,10 +198,6 @@ class LocalMapNode(Node):
                   "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
         self.pub_diag.publish(messages.diagnostics("occmae: local_map_node", self.get_fully_qualified_name(), level,
                                                    self.last_problem or "ok", values, self.get_clock().now().to_msg()))
-
-
-def _stamp(t) -> int:
-    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
 
 
 def main(args=None) -> None:
