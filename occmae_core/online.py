@@ -232,27 +232,49 @@ class OnlinePredictor:
             return v.coords[:, 1:].long()
         return occupied_coords(torch.from_numpy(np.ascontiguousarray(pts[:, :3])), self.model.config.voxel).long()
 
-    def carved_indices(self, pts: np.ndarray, seen: torch.Tensor | None = None) -> torch.Tensor | None:
-        """The voxels not to publish, as flat indices into [nz, ny, nx] (the range's layers; unique): beyond
-        ``carve_beyond`` horizontally (the voxel's centre), crossed by a ray of ``pts`` (N, >= 3, sensor frame,
-        m), holding no return (``seen``: (K, 3) (z, y, x) of the voxels holding ``pts``, if known). None when
-        nothing is carved. Only the rays that reach beyond the range are traversed, and no grid of the volume is
-        built."""
+    def _keys(self, zyx: torch.Tensor) -> torch.Tensor:
+        """(K,) long flat indices into [nz, ny, nx] (z-major) of (K, 3) (z, y, x) voxels."""
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        zyx = zyx.long()
+        return (zyx[:, 0] * ny + zyx[:, 1]) * nx + zyx[:, 2]
+
+    def _mask(self, keys: torch.Tensor) -> torch.Tensor:
+        """Flat bool grid of the range's layers [nz * ny * nx], True at ``keys``: a lookup table that answers "is
+        this voxel among them" for any number of voxels in one gather (``torch.isin`` sorts: 6 ms for 40k voxels
+        against 30k on a 64-beam sweep, the table under 1 ms)."""
+        nz = self.model.config.voxel.grid_size[2]
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        mask = torch.zeros(nz * ny * nx, dtype=torch.bool)
+        mask[keys] = True
+        return mask
+
+    def _crossed(self, pts: np.ndarray) -> torch.Tensor | None:
+        """Flat indices (z-major, range's layers; repeats possible, the returns' own voxels among them) of the
+        voxels beyond ``carve_beyond`` horizontally (the voxel's centre) that a ray of ``pts`` (N, >= 3, sensor
+        frame, m) crossed; None when nothing is carved. Only the rays that reach beyond the range are traversed."""
         if not math.isfinite(self.carve_beyond) or len(pts) == 0:
             return None
-        voxel = self.model.config.voxel
         _, ny, nx = self.model.config.voxel.sparse_shape
-        flat = ray_crossings(np.zeros(3), pts[:, :3], voxel, min_range=self.carve_beyond)
-        flat = flat[self._column_range.view(-1)[flat % (ny * nx)] >= self.carve_beyond]
-        if len(flat) == 0:
+        flat = ray_crossings(np.zeros(3), pts[:, :3], self.model.config.voxel, min_range=self.carve_beyond)
+        return flat[self._column_range.view(-1)[flat % (ny * nx)] >= self.carve_beyond]
+
+    def carved_indices(self, pts: np.ndarray, seen: torch.Tensor | None = None) -> torch.Tensor | None:
+        """The voxels not to publish, as flat indices into [nz, ny, nx] (the range's layers; unique, ascending):
+        beyond ``carve_beyond`` horizontally (the voxel's centre), crossed by a ray of ``pts`` (N, >= 3, sensor
+        frame, m), holding no return (``seen``: (K, 3) (z, y, x) of the voxels holding ``pts``, if known). None
+        when nothing is carved. No grid of the volume's values is built."""
+        flat = self._crossed(pts)
+        if flat is None or len(flat) == 0:
             return flat
+        voxel = self.model.config.voxel
         if seen is None:
             # returns in those voxels: a point lies at most half a voxel diagonal nearer than its voxel's centre
             r = np.hypot(pts[:, 0], pts[:, 1])
             near = pts[r >= self.carve_beyond - 0.5 * float(np.hypot(*voxel.voxel_size[:2])), :3]
             seen = occupied_coords(torch.from_numpy(np.ascontiguousarray(near)), voxel).long()
-        flat = torch.unique(flat)
-        return flat[~torch.isin(flat, (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2])]
+        carved = self._mask(flat)
+        carved[self._keys(seen)] = False
+        return torch.from_numpy(np.flatnonzero(carved.numpy()))
 
     def carved(self, pts: np.ndarray) -> torch.Tensor | None:
         """:meth:`carved_indices` as a bool grid [nz, ny, nx]."""
@@ -261,9 +283,7 @@ class OnlinePredictor:
             return None
         nz = self.model.config.voxel.grid_size[2]
         _, ny, nx = self.model.config.voxel.sparse_shape
-        grid = torch.zeros(nz * ny * nx, dtype=torch.bool)
-        grid[flat] = True
-        return grid.view(nz, ny, nx)
+        return self._mask(flat).view(nz, ny, nx)
 
     def _final_logits(self, logits: torch.Tensor, pts: np.ndarray, seen: torch.Tensor | None = None
                       ) -> torch.Tensor:
@@ -274,48 +294,63 @@ class OnlinePredictor:
         there, and what the decoder says of it is an artefact."""
         logits = logits[:self.model.config.voxel.grid_size[2]]
         seen = self._input_voxels(None, pts) if seen is None else seen
-        carved = self.carved_indices(pts, seen)
-        if carved is not None:
-            logits.view(-1)[carved] = -OBSERVED_LOGIT
-        if self.keep_input and len(seen):
-            logits[seen[:, 0], seen[:, 1], seen[:, 2]] = OBSERVED_LOGIT
+        flat = logits.view(-1)
+        if self.keep_input:
+            # every voxel a ray crossed, the returns' own among them, which are set certain occupied next: no need
+            # to take them out first
+            crossed = self._crossed(pts)
+            if crossed is not None:
+                flat[crossed] = -OBSERVED_LOGIT
+            if len(seen):
+                flat[self._keys(seen)] = OBSERVED_LOGIT
+        else:
+            carved = self.carved_indices(pts, seen)  # a return's voxel keeps the decoder's word
+            if carved is not None:
+                flat[carved] = -OBSERVED_LOGIT
         return logits
 
-    def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _occupancy(self, logits: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
         """Occupied voxel centres, their probabilities, the BEV grid and the voxels ((K, 3) long z, y, x) from
-        [nz, ny, nx] final logits. Sigmoid
-        is monotonic: the logits are thresholded and max-projected, and only the results go through the sigmoid."""
-        nz = logits.shape[0]
+        [nz, ny, nx] final logits. Sigmoid is monotonic: the logits are thresholded and max-projected, and only
+        the results go through the sigmoid."""
+        logits = logits.detach().cpu()
+        nz, ny, nx = logits.shape
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
-        occ = torch.nonzero(logits >= t)
-        xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)
-        p = torch.sigmoid(logits[occ[:, 0], occ[:, 1], occ[:, 2]]).numpy().astype(np.float32)
-        if bool(self._band.any()):
-            band = torch.sigmoid(logits[self._band[:nz].to(logits.device)].amax(dim=0))
+        values = logits.contiguous().view(-1)
+        flat = torch.from_numpy(np.flatnonzero(values.numpy() >= t))  # numpy's: half of torch.nonzero's time
+        occ = torch.stack([flat // (ny * nx), flat // nx % ny, flat % nx], dim=1)
+        xyz = voxel_centers(occ, self.model.config.voxel).numpy()
+        p = torch.sigmoid(values[flat]).numpy().astype(np.float32)
+        band = self._band[:nz]
+        if bool(band.any()):
+            layers = torch.nonzero(band).view(-1)
+            z0, z1 = int(layers[0]), int(layers[-1]) + 1  # the band is one run of layers: a slice, no copy
+            grid = np.round(torch.sigmoid(logits[z0:z1].amax(dim=0)).numpy() * 100.0).astype(np.int8)
         else:
-            band = torch.zeros(logits.shape[1:])
-        grid = np.round(band.numpy() * 100.0).astype(np.int8)
+            grid = np.zeros((ny, nx), np.int8)
         grid[self._outside] = -1
         return xyz, p, grid, occ
 
     def _sparse_occupancy(self, proposals: SparseLogits, pts: np.ndarray, seen: torch.Tensor | None = None
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume: the input's
-        voxels (``seen``, as in :meth:`_final_logits`) join them at ``OBSERVED_LOGIT`` (when ``keep_input``),
-        every other voxel is empty."""
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, torch.Tensor]:
+        """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume's values: the
+        input's voxels (``seen``, as in :meth:`_final_logits`) join them at ``OBSERVED_LOGIT`` (when
+        ``keep_input``), every other voxel is empty."""
         nz, ny, nx = self.model.config.voxel.sparse_shape
         seen = self._input_voxels(None, pts) if seen is None else seen
         coords, logits = proposals.coords[:, 1:].long(), proposals.logits.float()
         if self.keep_input and len(seen):
-            keys = torch.cat([(coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2],
-                              (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2]])
+            keys = torch.cat([self._keys(coords), self._keys(seen)])
             values = torch.cat([logits, torch.full((len(seen),), OBSERVED_LOGIT)])
             keys, inverse = torch.unique(keys, return_inverse=True)
             logits = torch.full((len(keys),), -float("inf")).scatter_reduce_(0, inverse, values, "amax")
             coords = torch.stack([keys // (ny * nx), keys // nx % ny, keys % nx], dim=1)
         carved = self.carved_indices(pts, seen)
         if carved is not None and len(carved):
-            hit = torch.isin((coords[:, 0] * ny + coords[:, 1]) * nx + coords[:, 2], carved)  # z-major, as carved
+            keys = self._keys(coords)
+            inside = keys < (nz - 1) * ny * nx  # the table covers the range's layers, not the extra top one
+            hit = torch.zeros(len(keys), dtype=torch.bool)
+            hit[inside] = self._mask(carved)[keys[inside]]
             logits = logits.masked_fill(hit, -float("inf"))
         t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         sel = logits >= t
@@ -331,8 +366,11 @@ class OnlinePredictor:
 
     def _holding_returns(self, occ: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
         """(K,) bool: which of the (K, 3) (z, y, x) published voxels are among ``seen`` (the input's voxels)."""
-        _, ny, nx = self.model.config.voxel.sparse_shape
-        return torch.isin((occ[:, 0] * ny + occ[:, 1]) * nx + occ[:, 2], (seen[:, 0] * ny + seen[:, 1]) * nx + seen[:, 2])
+        keys, mask = self._keys(occ), self._mask(self._keys(seen))
+        inside = keys < len(mask)  # the sparse decoder's extra top layer holds no return
+        held = torch.zeros(len(keys), dtype=torch.bool)
+        held[inside] = mask[keys[inside]]
+        return held
 
     def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
         """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""
