@@ -57,7 +57,8 @@ class FoldedDenseDecoder:
     transposed convolution's weight and a bias, ReLU in place. The same convolutions, without the two BatchNorm
     passes over the large intermediate grids: 30 -> 20 ms on the realtime preset's grid on 2 threads
     (``benchmarks/bench_pipeline.py``), logits within 1e-5 of the module's (``tests/test_model.py``); the
-    few-channel layers (``NATIVE_MAX_CHANNELS``) on the native kernel
+    first layer on the active cells alone (one matrix product), the few-channel layers (``NATIVE_MAX_CHANNELS``)
+    on the native kernel
     (:func:`occmae_core.model.native.conv_transpose3d`) where it builds. Build it again after the weights change.
 
     Where the encoder's output leaves part of the bird's-eye view empty (a sparse sensor, an open scene), only the
@@ -78,16 +79,25 @@ class FoldedDenseDecoder:
             scale, bias = fold_batchnorm(norm, conv.bias, w.shape[1], w.device)
             self.layers.append(((w * scale[None, :, None, None, None]).contiguous(), bias.contiguous(), conv.stride,
                                 conv.padding, conv.output_padding, relu))
+        w = self.layers[0][0]
+        # the first layer's 27 taps side by side, [C_in, 27 * C_out] (tap-major), for one matrix product of the
+        # active cells' features
+        self._first_taps = w.permute(0, 2, 3, 4, 1).reshape(w.shape[0], -1).contiguous()
+        k = w.shape[2:]
+        self._first_offsets = torch.cartesian_prod(*(torch.arange(n) for n in k)).view(-1, 3)  # (27, 3) kz, ky, kx
         self._background: dict[tuple[int, ...], torch.Tensor] = {}
 
     #: layers with at most this many output channels run on the native kernel where it is available: PyTorch's
     #: CPU path for these is slow (AVX-512, the output layer onto the full realtime grid: 11-15 ms against 3 ms; the
-    #: 32 -> 8 layer 6 against 4.6 ms). The 128 -> 32 layer is faster in PyTorch (oneDNN): 3.7 against 16 ms with
-    #: AVX-512, 6.5 against 13 ms with AVX2 (AMD Zen 3)
+    #: 32 -> 8 layer 6 against 4.6 ms). The 128 -> 32 layer is not among them: the native kernel took 16 ms with
+    #: AVX-512 and 13 with AVX2 (AMD Zen 3) against oneDNN's 3.7 and 6.5 ms; it runs on the active cells alone
+    #: (``_first_layer``), except for the empty grid's output, which oneDNN computes once
     NATIVE_MAX_CHANNELS = 8
 
-    def _decode(self, x: torch.Tensor) -> torch.Tensor:
-        for w, bias, stride, padding, output_padding, relu in self.layers:
+    def _decode(self, x: torch.Tensor, first_done: bool = False) -> torch.Tensor:
+        """[B, 41, ...] logits from the dense input [B, C, 2, ...] (``first_done``: ``x`` is the first layer's
+        output already)."""
+        for w, bias, stride, padding, output_padding, relu in self.layers[1 if first_done else 0:]:
             if w.shape[1] <= self.NATIVE_MAX_CHANNELS and x.dtype == torch.float32 and native.serves(x):
                 x = native.conv_transpose3d(x.contiguous(), w, bias, stride, padding, output_padding, relu)
                 continue
@@ -104,24 +114,48 @@ class FoldedDenseDecoder:
         return (max(int(c[:, 2].min()) - 1, 0), int(c[:, 2].max()) + 1,
                 max(int(c[:, 3].min()) - 1, 0), int(c[:, 3].max()) + 1)
 
+    def _first_layer(self, encoded: spconv.SparseConvTensor, y0: int, y1: int, x0: int, x1: int) -> torch.Tensor:
+        """The first layer's output [B, C_out, ...] (BatchNorm folded, ReLU) for the input cropped to stride-8 cells
+        ``y0:y1``, ``x0:x1`` (every active cell must lie inside), from the active cells alone: one matrix product
+        of their features with the 27 taps, added where each tap lands. The dense convolution also multiplies
+        the empty cells' zeros: on a real 64-beam scan (1,009 of the realtime grid's 2,048 cells active) this takes
+        6-7 ms against oneDNN's dense 11 ms (AMD Zen 3, 2 threads)."""
+        w, bias, stride, padding, output_padding, _ = self.layers[0]
+        c_out = w.shape[1]
+        size_in = (int(encoded.spatial_shape[0]), y1 - y0, x1 - x0)
+        k = w.shape[2:]
+        # output size per axis, and a padded one that holds every tap's landing place (o + padding >= 0)
+        size = [(n - 1) * s - 2 * p + kk + op for n, s, p, kk, op in zip(size_in, stride, padding, k, output_padding)]
+        padded = [max((n - 1) * s + kk, p + d) for n, s, kk, p, d in zip(size_in, stride, k, padding, size)]
+        c = encoded.indices.long() - torch.tensor([0, 0, y0, x0])
+        # landing place of tap k of input cell i, per axis, in the padded output: i * stride + k (o = that - pad)
+        at = c[:, None, 1:] * torch.tensor(stride) + self._first_offsets[None]  # (M, 27, 3)
+        flat = ((c[:, 0, None] * padded[0] + at[..., 0]) * padded[1] + at[..., 1]) * padded[2] + at[..., 2]
+        taps = encoded.features.to(w.dtype) @ self._first_taps  # (M, 27 * C_out)
+        out = torch.zeros(encoded.batch_size * padded[0] * padded[1] * padded[2], c_out, dtype=w.dtype)
+        out.index_add_(0, flat.view(-1), taps.view(-1, c_out))
+        out = out.view(encoded.batch_size, *padded, c_out)
+        (pz, py, px), (dz, dy, dx) = padding, size
+        out = out[:, pz:pz + dz, py:py + dy, px:px + dx].permute(0, 4, 1, 2, 3).contiguous()
+        return out.add_(bias.view(1, -1, 1, 1, 1)).relu_()
+
     @torch.no_grad()
     def __call__(self, encoded: spconv.SparseConvTensor) -> torch.Tensor:
         """[B, 41, ny, nx] occupancy logits, as :meth:`DenseDecoder.forward`."""
-        x = encoded.dense()  # [B, C, 2, ny/8, nx/8]
+        _, ny8, nx8 = (int(n) for n in encoded.spatial_shape)
         y0, y1, x0, x1 = self.active_columns(encoded)
-        ny8, nx8 = x.shape[-2:]
         if (y1 - y0) * (x1 - x0) >= self.FULL_SHARE * ny8 * nx8:
-            return self._decode(x)
-        key = tuple(x.shape[1:])
+            return self._decode(self._first_layer(encoded, 0, ny8, 0, nx8), first_done=True)
+        key = (self.layers[0][0].shape[0], int(encoded.spatial_shape[0]), ny8, nx8)
         if key not in self._background:
-            self._background[key] = self._decode(x.new_zeros((1, *key)))
-        out = self._background[key].expand(x.shape[0], -1, -1, -1).clone()
+            self._background[key] = self._decode(torch.zeros((1, *key)))
+        out = self._background[key].expand(encoded.batch_size, -1, -1, -1).clone()
         if y1 > y0:
             # one more cell on each side: the crop reads the background beyond its edges as zeros (it is not, after
             # the first layer's bias), and that error reaches less than one cell inwards
             cy0, cy1, cx0, cx1 = max(y0 - 1, 0), min(y1 + 1, ny8), max(x0 - 1, 0), min(x1 + 1, nx8)
             s = 8  # full-resolution voxels per stride-8 cell in y and x
-            crop = self._decode(x[..., cy0:cy1, cx0:cx1])
+            crop = self._decode(self._first_layer(encoded, cy0, cy1, cx0, cx1), first_done=True)
             out[:, :, y0 * s:y1 * s, x0 * s:x1 * s] = crop[:, :, (y0 - cy0) * s:(y1 - cy0) * s,
                                                            (x0 - cx0) * s:(x1 - cx0) * s]
         return out
