@@ -1,7 +1,7 @@
 """End-to-end latency of occupancy_node at 10 Hz on real 64-beam KITTI scans, per preset (separate processes).
 
     python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60] [--layout velodyne|ouster]
-        [--checkpoint CKPT ...] [--with-map]
+        [--checkpoint CKPT ...] [--with-map] [--row model_range:=30 ...]
 
 A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
 plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets; or ``--layout ouster``: 48-byte
@@ -57,14 +57,19 @@ def write_bag(path: Path, frames: int, layout: str = "velodyne") -> list[np.ndar
     return scans
 
 
-def stage_times(name: str, ckpt: str, scans: list[np.ndarray], encoder: str = "auto", max_range: float = 200.0
+def stage_times(name: str, ckpt: str, scans: list[np.ndarray], params: dict[str, str]
                 ) -> tuple[dict[str, float], str]:
-    """The predictor's stages (ms, median over repeated scans) in this process, and the path it ran (precision,
-    backend, instruction set): the node runs the same one, which its diagnostics report."""
+    """The predictor's stages (ms, median over repeated scans) in this process, with the node's defaults and
+    ``params`` (encoder, max_range, model_range, carve_beyond, threshold), and the path it ran (precision, backend,
+    instruction set): the node runs the same one, which its diagnostics report."""
     from occmae_core.checkpoint import load_model
 
     model, _ = load_model(ckpt)
-    pred = OnlinePredictor(model, encoder=encoder, max_range=max_range)
+    train = model.config.train
+    pred = OnlinePredictor(model, threshold=float(params.get("threshold", train.node_threshold)),
+                           max_range=float(params.get("max_range", 200.0)), encoder=params.get("encoder", "auto"),
+                           carve_beyond=float(params.get("carve_beyond", train.node_carve_beyond)),
+                           model_range=float(params.get("model_range", "inf")))
     rows = []
     for s in scans[:3] * 2:
         pts = np.concatenate([s, np.zeros((len(s), model.config.features.num_features - 4), np.float32)], axis=1)
@@ -82,11 +87,14 @@ def main() -> None:
     ap.add_argument("--checkpoint", nargs="*", default=[], help="checkpoints to run as well (each in its own row, "
                     "on its own preset)")
     ap.add_argument("--node-param", action="append", default=[], metavar="NAME:=VALUE", help="a parameter of the "
-                    "node for the default row (again for more), e.g. max_range:=40; the stage times use max_range too")
+                    "node for the default row (again for more), e.g. model_range:=30; the stage times use them too")
     ap.add_argument("--with-map", action="store_true", help="also the default realtime row with local_map_node "
                     "fusing the node's output beside it (its own process)")
     ap.add_argument("--dds-defaults", action="store_true", help="Fast DDS's default transports in the node and the "
                     "bag player (default: occmae's large-data profile, occmae_ros.dds_profile)")
+    ap.add_argument("--row", action="append", default=[], metavar="NAME:=VALUE[,NAME:=VALUE]", help="one more "
+                    "realtime row in the same run with these node parameters (again for more), e.g. "
+                    "--row model_range:=30")
     args = ap.parse_args()
     if args.dds_defaults:
         os.environ["OCCMAE_DDS_PROFILE"] = "default"  # inherited by the node and the player
@@ -103,6 +111,9 @@ def main() -> None:
                 # the reference first: the same node with spconv's encoder, then the default (fast encoder)
                 runs.append((f"{name} (encoder spconv)", default_checkpoint(), ["encoder:=spconv"]))
                 runs.append((name + "".join(f", {p}" for p in args.node_param), default_checkpoint(), args.node_param))
+                for row in args.row:
+                    params = [q for q in row.split(",") if q]
+                    runs.append((name + "".join(f", {q}" for q in params), default_checkpoint(), params))
                 if args.with_map:
                     runs.append((name + " + local_map_node", default_checkpoint(), args.node_param + ["local_map"]))
             else:
@@ -118,8 +129,7 @@ def main() -> None:
             with_map = "local_map" in extra
             extra = [e for e in extra if e != "local_map"]
             params = dict(p.split(":=", 1) for p in extra)
-            st, path = stage_times(name, ckpt, scans, params.get("encoder", "auto"),
-                                   float(params.get("max_range", 200.0)))
+            st, path = stage_times(name, ckpt, scans, params)
             s = run(str(bag), ckpt, rate=1.0, png=None, node_params=["publish_features:=true", *extra],
                     local_map=with_map)
             if with_map:

@@ -66,10 +66,11 @@ def _eval_online(args: argparse.Namespace) -> int:
 
     res = evaluate_online(args.checkpoint, args.sources, args.topic, args.window, args.min_sweeps, args.threshold,
                           args.png, args.poses, skip_bad=args.skip_bad, carve_beyond=args.carve_beyond,
-                          max_range=args.max_range)
+                          max_range=args.max_range, model_range=args.model_range)
     carves = math.isfinite(res["carve_beyond"])
     carve = f"own free space carved beyond {res['carve_beyond']:g} m" if carves else "nothing carved"
-    print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}, ground truth from "
+    modelled = f", the model sees points within {args.model_range:g} m" if math.isfinite(args.model_range) else ""
+    print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}{modelled}, ground truth from "
           f"+-{args.window} sweeps (other sweeps need {args.min_sweeps} to agree); known voxels only")
     for name in METHODS:
         for band, m in [("overall", res[name]["overall"])] + list(res[name]["bands"].items()):
@@ -87,7 +88,9 @@ def _eval_online(args: argparse.Namespace) -> int:
         if "true_scene" in res:
             out["true_scene"] = res["true_scene"]
         out.update(window=res["window"], min_sweeps=res["min_sweeps"], ece=res["ece"], damaged=res["damaged"],
-                   carve_beyond=res["carve_beyond"] if carves else None)  # JSON has no infinity
+                   carve_beyond=res["carve_beyond"] if carves else None,  # JSON has no infinity
+                   max_range=res["max_range"],
+                   model_range=res["model_range"] if math.isfinite(res["model_range"]) else None)
         write_json(args.json, out, run_metadata(args.checkpoint, args.sources, res["frames"], res["threshold"],
                                                 res["preset"]))
     return 0
@@ -351,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the checkpoint's train.online_carve_beyond)")
     q.add_argument("--max-range", type=float, default=200.0, help="with --online: points farther than this "
                    "(horizontal, m) are left out of the input, as the node's max_range (default 200, the node's)")
+    q.add_argument("--model-range", type=float, default=math.inf, help="with --online: only points within this "
+                   "(horizontal, m) go through the model, farther ones are scored as observed voxels, as the node's "
+                   "model_range (default inf: every point, the node's)")
     q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
                    "t - window .. t + window")
     q.add_argument("--min-sweeps", type=int, default=2, help="with --online or --map: sweeps other than frame t that must "

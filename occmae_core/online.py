@@ -69,12 +69,17 @@ class OnlinePredictor:
             measured on real drives, its far completions land on such voxels often enough to fall below the
             input beyond 50 m, while nearer, grazing rays cross ground the other sweeps hold occupied, so the
             online stage picks the range per band on its training drives (``train.online_carve_beyond``).
+        model_range: horizontal range (m) of the voxel centres that go through the model; the voxels beyond it
+            (up to ``max_range``) are published as observed only, without completion, and their rays still carve.
+            The encoder's cost falls with the voxels left out: the setting for a processor that cannot keep the
+            sensor's pace at full range (``docs/results.md`` measures both sides). Infinity: every voxel.
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
                  max_range: float = 1e9, bev_z_min: float = -1.5, bev_z_max: float = 1.0, keep_input: bool = True,
                  encoder: str = "auto", fast_encoder: FastEncoder | None = None,
-                 fast_decoder: FoldedDenseDecoder | None = None, carve_beyond: float = math.inf):
+                 fast_decoder: FoldedDenseDecoder | None = None, carve_beyond: float = math.inf,
+                 model_range: float = math.inf):
         self.model = model.eval()
         self.encoder_kind = self.resolve_encoder(encoder, model.device)
         dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16}.get(self.encoder_kind)
@@ -87,7 +92,7 @@ class OnlinePredictor:
         self.fast_decoder = None if model.sparse else (fast_decoder or FoldedDenseDecoder(model.decoder))
         self.keep_input = keep_input
         self.threshold, self.min_range, self.max_range = threshold, min_range, max_range
-        self.carve_beyond = carve_beyond
+        self.carve_beyond, self.model_range = carve_beyond, model_range
         self.bev_z_min, self.bev_z_max = bev_z_min, bev_z_max
         v = model.config.voxel
         nz, ny, nx = v.sparse_shape
@@ -147,7 +152,8 @@ class OnlinePredictor:
         t1 = time.perf_counter()
         with self._precision():
             pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], decode=want_occupancy,
-                                      encoder=self.fast_encoder, sparse_output=True, decoder=self.fast_decoder)
+                                      encoder=self.fast_encoder, sparse_output=True, decoder=self.fast_decoder,
+                                      encode_within=self.model_range)
         t2 = time.perf_counter()
         observed = np.zeros(0, bool)
         if want_occupancy:
@@ -213,7 +219,7 @@ class OnlinePredictor:
         pts = self.in_range(points)
         with self._precision():
             pred = self.model.predict([torch.from_numpy(np.ascontiguousarray(pts))], encoder=self.fast_encoder,
-                                      decoder=self.fast_decoder)
+                                      decoder=self.fast_decoder, encode_within=self.model_range)
         return self._final_logits(pred.logits[0].float(), pts, self._input_voxels(pred, pts))
 
     def _precision(self):
@@ -224,9 +230,9 @@ class OnlinePredictor:
         return contextlib.nullcontext()
 
     def _input_voxels(self, pred: Prediction | None, pts: np.ndarray) -> torch.Tensor:
-        """(K, 3) long (z, y, x) of the voxels holding ``pts``: the encoder's own input voxels when the
-        voxelizer's cap left none out (the same float32 indices; computing them again costs 5 ms on a 64-beam
-        sweep), else every one of them again."""
+        """(K, 3) long (z, y, x) of the voxels holding ``pts``: the voxelizer's own (``pred.voxels``, those beyond
+        ``model_range`` included) when its cap left none out (the same float32 indices; computing them again costs
+        5 ms on a 64-beam sweep), else every one of them again."""
         v = None if pred is None else pred.voxels
         if v is not None and len(v.coords) < self.model.config.voxel.max_voxels_test:
             return v.coords[:, 1:].long()

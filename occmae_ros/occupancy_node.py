@@ -11,6 +11,7 @@ rejected with one warning that names the problem; the node goes on with the next
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -50,7 +51,8 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 
 
 #: Every parameter the node declares, in declaration order.
-PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "bev_z_min",
+PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "model_range",
+                   "bev_z_min",
                    "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
                    "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "encoder",
                    "threshold", "carve_beyond")
@@ -82,6 +84,8 @@ class OccupancyNode(Node):
         p("intensity_scale", 0.0, _describe("factor to 0..1 intensity; 0 = auto (1 or 1/255)", 0.0, 1.0))
         p("min_range", 0.0, _describe("points nearer than this (horizontal, m) are ignored", 0.0, 1000.0))
         p("max_range", 200.0, _describe("points farther than this (horizontal, m) are ignored", 0.0, 1000.0))
+        p("model_range", math.inf, _describe("voxels farther than this (horizontal, m, the voxel's centre) skip the "
+                                             "model: published as observed, not completed; inf: none skip it"))
         p("bev_z_min", -1.5, _describe("bottom of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
         p("bev_z_max", 1.0, _describe("top of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
         p("keep_input", True, _describe("publish the input's own voxels as occupied (probability 1)"))
@@ -162,7 +166,7 @@ class OccupancyNode(Node):
         self.predictor = OnlinePredictor(m, float(get("threshold")), float(get("min_range")), float(get("max_range")),
                                          float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")),
                                          old.encoder_kind, old.fast_encoder, old.fast_decoder,
-                                         float(get("carve_beyond")))
+                                         float(get("carve_beyond")), float(get("model_range")))
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale

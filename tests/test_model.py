@@ -358,6 +358,43 @@ def test_the_predictor_carves_what_its_own_rays_crossed_beyond_the_range_only_in
     assert OnlinePredictor(model, carve_beyond=math.inf).carved(pts) is None
 
 
+def test_model_range_gives_the_model_only_the_near_voxels_and_publishes_the_far_ones_as_observed_in_metres():
+    from occmae_core.model.occmae import OccupancyMAE
+    from occmae_core.online import OBSERVED_LOGIT, OnlinePredictor
+
+    model = OccupancyMAE(preset("realtime")).eval()
+    _trained_like(model.decoder)
+    v = model.config.voxel
+    # a near wall at x = +12 m and a far one at x = -32 m, y 14..20 m (35.0-37.7 m away horizontally)
+    yy, zz = np.meshgrid(np.arange(2.0, 6.0, 0.1), np.arange(-1.5, 0.5, 0.1))
+    near = np.c_[np.full(yy.size, 12.0), yy.ravel(), zz.ravel()]
+    yy, zz = np.meshgrid(np.arange(14.0, 20.0, 0.1), np.arange(-1.5, 0.5, 0.1))
+    far = np.c_[np.full(yy.size, -32.0), yy.ravel(), zz.ravel()]
+    pts = np.c_[np.r_[near, far], np.zeros(len(near) + len(far))].astype(np.float32)
+    ranged = OnlinePredictor(model, threshold=0.5, encoder="float32", model_range=30.0)
+    full = OnlinePredictor(model, threshold=0.5, encoder="float32", fast_encoder=ranged.fast_encoder,
+                           fast_decoder=ranged.fast_decoder)
+    with torch.no_grad():
+        got = ranged.occupancy_logits(pts)
+        alone = full.occupancy_logits(pts[:len(near)])  # the model on the near wall alone
+        both = full.occupancy_logits(pts)
+        pred = model.predict([torch.from_numpy(pts)], encoder=ranged.fast_encoder, encode_within=30.0)
+    far_voxels = occupied_coords(torch.from_numpy(far), v).long()
+    # the encoder saw the near wall only (its voxel centres within 30 m); the prediction keeps every input voxel
+    assert float(horizontal_range(pred.multi_scale["x_conv1"].indices, v).max()) <= 30.0
+    assert len(pred.voxels.coords) == len(occupied_coords(torch.from_numpy(pts[:, :3]), v))
+    # what is published: the near wall's own prediction, and the far wall's voxels as observed, not completed
+    want = alone.clone()
+    want[far_voxels[:, 0], far_voxels[:, 1], far_voxels[:, 2]] = OBSERVED_LOGIT
+    assert torch.allclose(got, want, atol=1e-4 * float(want.abs().max()), rtol=0)
+    assert bool((got[far_voxels[:, 0], far_voxels[:, 1], far_voxels[:, 2]] == OBSERVED_LOGIT).all())
+    # at full range the far wall is completed: the comparison above has something to tell apart
+    x = v.point_cloud_range[0] + (torch.arange(got.shape[2]) + 0.5) * v.voxel_size[0]
+    beyond = x < -30.0  # columns on the far wall's side, x < -30 m
+    assert not torch.allclose(got[:, :, beyond], both[:, :, beyond], atol=1e-3, rtol=0)
+    assert torch.allclose(got[:, :, x > 0], both[:, :, x > 0], atol=1e-4 * float(want.abs().max()), rtol=0)
+
+
 def test_the_predictor_keeps_every_input_voxel_from_the_encoders_voxels_or_when_the_cap_cut_them_its_own():
     from occmae_core.model.occmae import OccupancyMAE
     from occmae_core.online import OBSERVED_LOGIT, OnlinePredictor

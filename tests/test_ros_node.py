@@ -428,29 +428,38 @@ def test_sigterm_ends_the_node_as_cleanly_as_sigint(ros, moment):
         assert "RCLError" not in out and "Error" not in out.replace("ErrorCode", ""), out[-3000:]
 
 
-def test_raising_the_threshold_or_carving_nearer_publishes_fewer_voxels(node):
+def test_raising_the_threshold_carving_nearer_or_a_shorter_model_range_publishes_fewer_voxels(node):
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
 
     proc, lst = node
     client = lst.node.create_client(SetParameters, "/occupancy_node/set_parameters")
     assert client.wait_for_service(timeout_sec=20)
-    counts = []
-    # (threshold, carve_beyond in m): the bundled checkpoint carves beyond 50 m; from 1 m on, the completions in
-    # front of the returns go too
-    for thr, carve in ((0.2, math.inf), (0.6, math.inf), (0.2, 1.0)):
-        req = SetParameters.Request(parameters=[
-            Parameter(name="threshold", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=thr)),
-            Parameter(name="carve_beyond", value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
-                                                                double_value=carve))])
+    counts, far_completed = [], []
+    # (threshold, carve_beyond in m, model_range in m): the bundled checkpoint carves beyond 50 m; from 1 m on, the
+    # completions in front of the returns go too; with the model seeing 10 m around the sensor, the ground beyond
+    # is published as its returns only
+    double = lambda name, value: Parameter(name=name, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE,
+                                                                           double_value=value))
+    for thr, carve, modelled in ((0.2, math.inf, math.inf), (0.6, math.inf, math.inf), (0.2, 1.0, math.inf),
+                                 (0.2, math.inf, 10.0)):
+        req = SetParameters.Request(parameters=[double("threshold", thr), double("carve_beyond", carve),
+                                                double("model_range", modelled)])
         fut = client.call_async(req)
         assert lst.wait(lambda: fut.done(), timeout=20) and all(r.successful for r in fut.result().results)
         n0 = lst.count("occupancy")
         lst.pub.publish(_good_cloud(seed=42))
         assert lst.wait(lambda: lst.count("occupancy") > n0, timeout=30)
         with lst.lock:
-            counts.append(lst.got["occupancy"][-1].width)
-    assert counts[0] > counts[1] and counts[0] > counts[2], counts
+            msg = lst.got["occupancy"][-1]
+        counts.append(msg.width)
+        from occmae_core.pointcloud2 import decode
+
+        xyz_observed = decode(msg, ["x", "y", "z", "observed"]).points
+        beyond = np.hypot(xyz_observed[:, 0], xyz_observed[:, 1]) > 15.0  # 10 m and the decoder's reach
+        far_completed.append(int((xyz_observed[beyond, 3] == 0).sum()))
+    assert counts[0] > counts[1] and counts[0] > counts[2] and counts[0] > counts[3], counts
+    assert far_completed[0] > 100 and far_completed[3] == 0, far_completed
     req = SetParameters.Request(parameters=[Parameter(name="device", value=ParameterValue(
         type=ParameterType.PARAMETER_STRING, string_value="cuda"))])
     fut = client.call_async(req)

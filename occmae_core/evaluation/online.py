@@ -14,6 +14,7 @@ model look calibrated.
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -115,13 +116,15 @@ class Scores:
 def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = None, window: int = 5,
                     min_sweeps: int = 2, threshold: float | None = None, png_dir: str | None = None,
                     poses: str = "given", progress: bool = True, skip_bad: bool = False,
-                    carve_beyond: float | None = None, max_range: float = 200.0) -> dict[str, Any]:
+                    carve_beyond: float | None = None, max_range: float = 200.0,
+                    model_range: float = math.inf) -> dict[str, Any]:
     """``occmae eval --online``. Returns ``{"model" | "input" | "dilation": {"overall", "bands", "ece",
     "reliability"}, "per_source": {source: {method: ...}}, "frames", "threshold", "carve_beyond", "window",
     "min_sweeps", "damaged"}``, and for simulated drives ``"true_scene"``: the same methods against the scene's
     true occupancy. ``threshold`` and ``carve_beyond`` (m; infinity: nothing carved) default to the checkpoint's,
     as in the node; ``max_range`` (m, horizontal) leaves farther points out of the input, as the node's parameter
-    (the ground truth keeps them). A damaged bag stops it before any scoring unless ``skip_bad`` (then its readable frames are
+    (the ground truth keeps them); ``model_range`` (m) gives the model only the points within it, as the node's
+    parameter (the others are published as observed voxels). A damaged bag stops it before any scoring unless ``skip_bad`` (then its readable frames are
     scored)."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
@@ -132,7 +135,8 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     config = model.config
     thr = config.train.node_threshold if threshold is None else threshold
     carve = config.train.node_carve_beyond if carve_beyond is None else carve_beyond
-    predictor = OnlinePredictor(model, threshold=thr, carve_beyond=carve, max_range=max_range)
+    predictor = OnlinePredictor(model, threshold=thr, carve_beyond=carve, max_range=max_range,
+                                model_range=model_range)
     voxel = config.voxel
     usable = usable_sources(expand_sources(sources), topic, skip_bad, announce=True)
     groups = frames_by_drive(usable.paths, topic, list(config.features.extra), poses, usable.salvage)
@@ -177,7 +181,7 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     if any(e.overall.tp + e.overall.fn for e in exact.values()):
         results["true_scene"] = {m: exact[m].result() for m in METHODS}
     results.update(ece=results["model"]["ece"], frames=frames_done, threshold=thr, carve_beyond=carve,
-                   max_range=max_range, window=window,
+                   max_range=max_range, model_range=model_range, window=window,
                    min_sweeps=min_sweeps, preset=config.name, damaged=usable.report())
     if png_dir is not None:
         from occmae_core.render import reliability_png

@@ -52,7 +52,8 @@ class TrainOutput:
 @dataclass
 class Prediction:
     """logits: [B, 41, ny, nx] occupancy logits; encoded: the stride-8 sparse tensor (128 channels);
-    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the encoder's input; sparse: the sparse decoder's
+    multi_scale: x_conv1..x_conv4 sparse tensors; voxels: the input voxels (the encoder's, unless
+    ``encode_within`` left some out); sparse: the sparse decoder's
     proposals when asked for instead of the grid (``logits`` is then None). A batch without any voxel in range has
     ``encoded`` None, no multi-scale features, and every logit at ``EMPTY_LOGIT`` (no proposal)."""
 
@@ -304,25 +305,30 @@ class OccupancyMAE(nn.Module):
     @torch.no_grad()
     def predict(self, points: list[torch.Tensor], mask_ratios: tuple[float, ...] | None = None,
                 generator: torch.Generator | None = None, decode: bool = True, encoder=None,
-                sparse_output: bool = False, decoder=None) -> Prediction:
+                sparse_output: bool = False, decoder=None, encode_within: float = math.inf) -> Prediction:
         """Inference: occupancy logits and backbone features.
 
         ``mask_ratios`` None or all zeros encodes every voxel (online use); the paper's ratios reproduce the
         pretraining task for evaluation. ``decode=False`` skips the decoder (backbone features only; ``logits``
         is then None). ``encoder``: as in :meth:`encode`; ``decoder``: as in :meth:`decode`. ``sparse_output`` with
-        the sparse decoder: its proposals in ``Prediction.sparse`` and no grid.
+        the sparse decoder: its proposals in ``Prediction.sparse`` and no grid. ``encode_within`` (m): only the
+        voxels whose centre lies this near the sensor horizontally go through the encoder (``Prediction.voxels``
+        keeps them all).
         """
         points = [torch.as_tensor(p, dtype=torch.float32) for p in points]
         self._check_features(points)
         voxels = self.visible_voxels(points, False, generator, (0.0,) if mask_ratios is None else mask_ratios)
         sparse = decode and sparse_output and self.sparse
-        if len(voxels.coords) == 0:  # nothing in range (a covered or blinded sensor): nothing occupied, no features
+        near = voxels
+        if math.isfinite(encode_within):
+            near = voxels.select(horizontal_range(voxels.coords, self.config.voxel) <= encode_within)
+        if len(near.coords) == 0:  # nothing in range (a covered or blinded sensor): nothing occupied, no features
             if sparse:
                 none = SparseLogits(torch.zeros((0, 4), dtype=torch.long), torch.zeros(0), self.grid_shape(len(points)))
                 return Prediction(None, None, {}, voxels, none)
             logits = torch.full(self.grid_shape(len(points)), EMPTY_LOGIT, device=self.device) if decode else None
             return Prediction(logits, None, {}, voxels)
-        encoded, multi = self.encode(voxels, encoder)
+        encoded, multi = self.encode(near, encoder)
         if sparse:
             return Prediction(None, encoded, multi, voxels, self.decode_sparse(encoded, multi))
         return Prediction(self.decode(encoded, multi, decoder) if decode else None, encoded, multi, voxels)
