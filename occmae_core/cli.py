@@ -354,9 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the checkpoint's train.online_carve_beyond)")
     q.add_argument("--max-range", type=float, default=200.0, help="with --online: points farther than this "
                    "(horizontal, m) are left out of the input, as the node's max_range (default 200, the node's)")
-    q.add_argument("--model-range", type=float, default=math.inf, help="with --online: only points within this "
-                   "(horizontal, m) go through the model, farther ones are scored as observed voxels, as the node's "
-                   "model_range (default inf: every point, the node's)")
+    q.add_argument("--model-range", type=float, default=math.inf, help="with --online: only the voxels whose "
+                   "centre lies within this (horizontal, m) go through the model, farther ones are scored as observed "
+                   "voxels, as the node's model_range (default inf: every voxel, the node's)")
     q.add_argument("--window", type=int, default=5, help="with --online: the ground truth of frame t fuses sweeps "
                    "t - window .. t + window")
     q.add_argument("--min-sweeps", type=int, default=2, help="with --online or --map: sweeps other than frame t that must "

@@ -123,8 +123,9 @@ def _commands() -> list[tuple[str, str]]:
 
 def test_every_command_in_the_docs_is_one_the_code_takes():
     """occmae commands parse with the real parser; node commands name an installed executable, a launch file that
-    exists and parameters the node declares; scripts and examples exist. The long jobs themselves are run by the
-    tests of each command on small data, and the main job by scripts/run_sample.sh."""
+    exists and parameters the node declares; scripts and examples exist. The README's evaluation and export quick
+    starts run as written in tests/test_quick_starts.py; the long jobs by the tests of each command on small data,
+    and the main job by scripts/run_sample.sh."""
     import shlex
 
     pytest.importorskip("rclpy")

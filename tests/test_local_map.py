@@ -1,14 +1,10 @@
 """The rolling local map, worked by hand in metres: where a return lands under a rotated pose, what its ray
 clears, how many clouds a vacated voxel takes to read free, the decay, the window that follows the sensor, the
-planner's grid; and ``occmae eval --map`` end to end on a simulated drive."""
+planner's grid. ``occmae eval --map`` end to end: tests/test_quick_starts.py, on the README's own commands."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +13,6 @@ from occmae_core.config import ConfigError, MapConfig, OccMAEConfig
 from occmae_core.local_map import FREE, OCCUPIED, UNKNOWN, LocalMap
 
 VOXEL = (0.4, 0.4, 0.2)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def pose(x: float, y: float, z: float, yaw_deg: float = 0.0) -> np.ndarray:
@@ -179,24 +174,3 @@ def test_map_values_that_cannot_work_are_named():
     with pytest.raises(ConfigError, match="map.z_below_m"):
         OccMAEConfig.from_dict({"map": {"z_below_m": 9.0}})
     assert dataclasses.asdict(OccMAEConfig().map) == dataclasses.asdict(MapConfig())
-
-
-def test_eval_map_scores_a_simulated_drive_beside_octomap(tmp_path):
-    from occmae_core.simulate import write_simulated_bag
-
-    bag = write_simulated_bag(tmp_path / "drive_a", "vlp16", 7, seed=5, progress=False)
-    out = tmp_path / "map.json"
-    res = subprocess.run([sys.executable, "-m", "occmae_core.cli", "eval", "--map",
-                          str(ROOT / "occmae_ros" / "checkpoints" / "realtime_sim.pth"), str(bag), "--json", str(out)],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
-    data = json.loads(out.read_text())
-    assert data["frames"] == 7 and data["scored_frames"] == 2 and data["voxel_size"] == [0.4, 0.4, 0.2]
-    assert data["sources"] == [str(bag)] and data["checkpoint"].endswith("realtime_sim.pth")
-    for m in ("map", "octomap", "single", "input"):
-        assert set(data[m]) >= {"iou", "per_drive"} and list(data[m]["per_drive"]) == ["drive_a"]
-        assert 0.0 < data[m]["iou"] < 1.0
-    assert data["input"]["precision"] == 1.0  # frame t's own returns are occupied in its truth
-    assert data["map"]["iou"] > data["octomap"]["iou"]
-    assert 0 < data["cost_ms"]["map_per_cloud"] < data["cost_ms"]["octomap_per_cloud"]
-    assert "map " in res.stdout and "octomap " in res.stdout
