@@ -70,7 +70,7 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         if checkpoint:
             map_args += ["-p", f"checkpoint:={checkpoint}"]
         map_proc = subprocess.Popen(map_args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    rclpy.init()
+    rclpy.init(args=[sys.argv[0]])  # the caller's own arguments (a benchmark's NAME:=VALUE) are not ROS's
     node = rclpy.create_node(f"occmae_live_run_{os.getpid()}")
     qos = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
     answers: dict[int, float] = {}  # header stamp -> latency ms

@@ -33,6 +33,7 @@ from visualization_msgs.msg import MarkerArray
 
 from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
+from occmae_core.pace import PaceKeeper
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
 from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
@@ -52,7 +53,7 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 
 #: Every parameter the node declares, in declaration order.
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "model_range",
-                   "bev_z_min",
+                   "keep_pace", "bev_z_min",
                    "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
                    "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "encoder",
                    "threshold", "carve_beyond")
@@ -86,6 +87,8 @@ class OccupancyNode(Node):
         p("max_range", 200.0, _describe("points farther than this (horizontal, m) are ignored", 0.0, 1000.0))
         p("model_range", math.inf, _describe("voxels farther than this (horizontal, m, the voxel's centre) skip the "
                                              "model: published as observed, not completed; inf: none skip it"))
+        p("keep_pace", False, _describe("choose the model range (15 m up to model_range) at which the second "
+                                        "slowest of ten clouds takes at most 80 % of the input period"))
         p("bev_z_min", -1.5, _describe("bottom of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
         p("bev_z_max", 1.0, _describe("top of the height band of ~/occupancy_grid (sensor frame, m)", -20.0, 20.0))
         p("keep_input", True, _describe("publish the input's own voxels as occupied (probability 1)"))
@@ -167,6 +170,9 @@ class OccupancyNode(Node):
                                          float(get("bev_z_min")), float(get("bev_z_max")), bool(get("keep_input")),
                                          old.encoder_kind, old.fast_encoder, old.fast_decoder,
                                          float(get("carve_beyond")), float(get("model_range")))
+        self.pace = PaceKeeper(float(get("model_range"))) if bool(get("keep_pace")) else None
+        if self.pace is not None:
+            self.predictor.model_range = self.pace.model_range
         self.intensity_field = str(get("intensity_field"))
         scale = float(get("intensity_scale"))
         self.intensity_scale = None if scale == 0.0 else scale
@@ -324,6 +330,18 @@ class OccupancyNode(Node):
         self._times.append(ms)
         self.processed += 1
         self._out_stamps.append(time.monotonic())
+        self._keep_pace(predictor, ms)
+
+    def _keep_pace(self, predictor: OnlinePredictor, ms: float) -> None:
+        """With ``keep_pace``, the model range for the next cloud from this one's processing time."""
+        with self._lock:
+            pace, rate = self.pace, self._rate(self._in_stamps)
+            if pace is None or self.predictor is not predictor:  # off, or the parameters changed meanwhile
+                return
+            before = predictor.model_range
+            predictor.model_range = pace.update(ms, 1e3 / rate if rate > 0 else 0.0)
+        if predictor.model_range != before:
+            self.get_logger().info(f"keeping pace with the {rate:.1f} Hz input: {pace.describe(before)}")
 
     def _subscribed(self, output: str) -> bool:
         pub = {"occupancy": self.pub_occupancy, "grid": self.pub_grid, "features": self.pub_features,
@@ -347,6 +365,7 @@ class OccupancyNode(Node):
                   "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
                   "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
                   "lost_in_transport": self.lost_in_transport,
+                  "model_range_m": f"{self.predictor.model_range:g}",
                   "device": str(self.device), "checkpoint": self.checkpoint, **self.predictor.compute_path()}
         self.pub_diag.publish(messages.diagnostics("occmae: occupancy_node", self.get_fully_qualified_name(), level,
                                                    message, values, self.get_clock().now().to_msg()))

@@ -256,6 +256,43 @@ def test_diagnostics_name_the_path_the_processor_runs(node):
     assert lst.diag_value("precision") == ("bfloat16" if isa == "avx512-bf16" else "float32")
 
 
+def test_keep_pace_widens_the_model_range_while_clouds_fit_and_narrows_it_when_they_come_too_fast(node):
+    """With keep_pace the node starts at the nearest model range, widens it while small clouds at 10 Hz fit 80 % of
+    the period, and narrows it when large clouds come at 50 Hz (a 16 ms budget); /diagnostics says which range
+    runs, and off again it is every voxel."""
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+
+    _, lst = node
+    client = lst.node.create_client(SetParameters, "/occupancy_node/set_parameters")
+    assert client.wait_for_service(timeout_sec=20)
+
+    def keep_pace(on: bool) -> None:
+        fut = client.call_async(SetParameters.Request(parameters=[Parameter(name="keep_pace", value=ParameterValue(
+            type=ParameterType.PARAMETER_BOOL, bool_value=on))]))
+        assert lst.wait(lambda: fut.done(), timeout=20) and fut.result().results[0].successful
+
+    def feed(cloud: PointCloud2, period_s: float, until, timeout: float = 40.0) -> bool:
+        end = time.time() + timeout
+        while time.time() < end:
+            value = lst.diag_value("model_range_m")
+            if value is not None and until(float(value)):
+                return True
+            lst.pub.publish(cloud)
+            time.sleep(period_s)
+        return False
+
+    assert lst.wait(lambda: lst.diag_value("model_range_m") == "inf", timeout=10)
+    keep_pace(True)
+    try:
+        assert lst.wait(lambda: lst.diag_value("model_range_m") == "15", timeout=10)
+        assert feed(_good_cloud(n=2000, seed=4), 0.1, lambda r: r >= 25.0), lst.diag_value("model_range_m")
+        assert feed(_good_cloud(seed=3), 0.02, lambda r: r <= 20.0), lst.diag_value("model_range_m")
+    finally:
+        keep_pace(False)
+    assert lst.wait(lambda: lst.diag_value("model_range_m") == "inf", timeout=10)
+
+
 def _walls_cloud(stamp_ns: int) -> tuple[PointCloud2, np.ndarray]:
     """Two walls, not symmetric in x and y: A at x = 10.1 m for y in [2, 6] m, B at y = -15.3 m for x in
     [3, 5] m, both from z = -1.0 to 0.5 m, points every 5 cm. Returns the cloud and its (N, 3) points."""
