@@ -135,6 +135,8 @@ def main() -> None:
             if with_map:
                 m = s.get("local_map", {})
                 name += f" (fused {m.get('fused', '?')}, fusion p50 {m.get('fuse_time_ms_p50', '?')} ms)"
+            if "keep_pace:=true" in extra:
+                name += f" (at {s['node'].get('model_range_m', '?')} m in the end)"
             goal = name.startswith("realtime")
             met = "yes" if (s["latency_ms_p50"] <= 100 and s["latency_ms_p99"] <= 150
                             and s["frames_answered"] >= 0.95 * s["frames_in"]) else "NO"

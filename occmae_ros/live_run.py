@@ -96,9 +96,10 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
 
     def on_diag(msg):
         for st in msg.status:
-            if st.name == "occmae: local_map_node":
+            key = {"occmae: local_map_node": "map", "occmae: occupancy_node": "node"}.get(st.name)
+            if key is not None:
                 with lock:
-                    last["map"] = {kv.key: kv.value for kv in st.values}
+                    last[key] = {kv.key: kv.value for kv in st.values}
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     ex = SingleThreadedExecutor()
@@ -151,6 +152,7 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                "latency_ms_max": max(lat) if lat else float("nan"),
                "processing_ms_p50": float(np.median(proc_ms)) if proc_ms else float("nan"),
                "processing_ms_p99": float(np.percentile(proc_ms, 99)) if proc_ms else float("nan"), "rate": rate}
+    summary["node"] = last.get("node", {})  # the occupancy node's last diagnostics: model_range_m, the path, ...
     if local_map:
         summary["local_map"] = last.get("map", {})  # its last diagnostics: fused, dropped_without_pose, ...
     if png and grid is not None:
