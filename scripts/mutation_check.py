@@ -533,6 +533,11 @@ MUTATIONS = [
     M("docs: history words no longer searched", "tests/test_docs.py",
       'HISTORY = re.compile("|".join([r"\\bsessions? \\d",', 'HISTORY = re.compile("|".join([r"\\bsessionz? \\d",',
       DOCS),
+    M("node.md: a ROS workspace's pip line pins another spconv than the bootstrap", "docs/node.md",
+      "pip install spconv==2.3.8 rosbags", "pip install spconv==2.3.6 rosbags", DOCS),
+    M("README: the evaluation quick start writes outside its folder", "README.md",
+      "--json /tmp/occmae/online.json", "--json /tmp/online.json",
+      ("tests/test_quick_starts.py::test_the_evaluation_quick_start_scores_the_node_and_the_local_map_as_the_readme_says",)),
 ]
 
 

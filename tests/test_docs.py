@@ -159,6 +159,19 @@ def test_every_command_in_the_docs_is_one_the_code_takes():
             assert (ROOT / argv[1]).is_file(), (page, line)
         elif exe.startswith(("scripts/", "benchmarks/")):
             assert (ROOT / exe).is_file(), (page, line)
+        elif exe == "pip" and argv[1] == "install":
+            # what a ROS workspace's pip adds: the packages and pins the bootstrap installs, nothing else
+            wanted = dict(re.match(r"([\w.-]+)(?:==(\S+))?", a).groups() for a in argv[2:] if not a.startswith("-")
+                          and "://" not in a)
+            pins = {"torch": "2.13.0"}  # scripts/bootstrap.sh installs it first and alone
+            for row in (ROOT / "requirements.txt").read_text().splitlines():
+                m = re.match(r"([\w.-]+)\s*(?:==\s*(\S+)|[<>=!~].*)?$", row.strip())
+                if m and not row.startswith("#"):
+                    pins[m.group(1)] = m.group(2)
+            assert "torch==2.13.0" in (ROOT / "scripts/bootstrap.sh").read_text()
+            for name, version in wanted.items():
+                assert name in pins, (page, line, name)
+                assert version is None or version == pins[name], (page, line, name, version, pins[name])
         else:
             continue
         checked += 1
