@@ -72,7 +72,8 @@ class OnlinePredictor:
         model_range: horizontal range (m) of the voxel centres that go through the model; the voxels beyond it
             (up to ``max_range``) are published as observed only, without completion, and their rays still carve.
             The encoder's cost falls with the voxels left out: the setting for a processor that cannot keep the
-            sensor's pace at full range (``docs/results.md`` measures both sides). Infinity: every voxel.
+            sensor's pace at full range (``docs/results.md`` measures both sides). The stride-8 features then
+            cover the range only. Infinity: every voxel.
     """
 
     def __init__(self, model: OccupancyMAE, threshold: float = 0.3, min_range: float = 0.0,
