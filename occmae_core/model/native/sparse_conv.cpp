@@ -159,6 +159,8 @@ constexpr int ISA_F32_ROWS = 6, ISA_F32_COLS = 16;
 // Portable 8-lane vectors (one AVX2 register; two NEON registers), loaded and stored unaligned.
 constexpr int W = 8;
 typedef float vf __attribute__((vector_size(4 * W)));
+typedef int32_t vi __attribute__((vector_size(4 * W)));  // lane indices for __builtin_shuffle
+static_assert(W == 8, "the shuffles of conv_transpose3d_packed name 8 lanes");
 inline vf vload(const float* p) {
     vf v;
     std::memcpy(&v, p, sizeof v);
@@ -723,7 +725,7 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
         float* cache = storage.data();
         while (reinterpret_cast<uintptr_t>(cache) % (W * sizeof(float))) ++cache;  // 32-byte aligned rows
         std::vector<int> tag(size_t(z_in) * per_y, -1);
-        std::vector<float> acc(size_t(sx) * span), interleaved(size_t(sx) * span + px + 1);
+        std::vector<float> acc(size_t(sx) * span);
         std::vector<const float*> src(size_t(max_rows) * kx), rows(max_rows);
         std::vector<int64_t> wo(size_t(max_rows) * kx), row_w(max_rows);
         for (int64_t g = begin; g < end; ++g) {
@@ -766,24 +768,29 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
                                      phase + v0 * W);
                     }
                 }
-                // output xo = a * sx + r - px: the phases interleaved (index xo + px), then bias and ReLU
-                float* il = interleaved.data();
-                if (sx == 1) {
-                    il = acc.data();
-                } else if (sx == 2) {
-                    const float *p0 = acc.data(), *p1 = acc.data() + span;
-                    for (int i = 0; i < span; ++i) il[2 * i] = p0[i], il[2 * i + 1] = p1[i];
-                } else {
-                    for (int r = 0; r < sx; ++r)
-                        for (int i = 0; i < span; ++i) il[i * sx + r] = acc[r * span + i];
-                }
+                // output xo = a * sx + r - px reads phase r = (xo + px) % sx at a = (xo + px) / sx; then bias, ReLU
                 const float b = bias ? bias[co] : 0.f;
                 float* dst = out + ((int64_t(co) * z_out + zo) * y_out + yo) * x_out;
-                const float* from = il + px;
-                if (relu)
-                    for (int xo = 0; xo < x_out; ++xo) dst[xo] = std::max(from[xo] + b, 0.f);
-                else
-                    for (int xo = 0; xo < x_out; ++xo) dst[xo] = from[xo] + b;
+                int xo = 0;
+                if (sx == 2 && px == 1) {
+                    // the decoder's layers: xo = 2 i from phase 1 at i, xo = 2 i + 1 from phase 0 at i + 1, two
+                    // vectors at a time, interleaved in registers
+                    const float *p0 = acc.data() + 1, *p1 = acc.data() + span;
+                    const vf bv = vf{} + b, zero = vf{};
+                    for (; xo + 2 * W <= x_out; xo += 2 * W) {
+                        const vf e = vload(p1 + xo / 2), o = vload(p0 + xo / 2);
+                        vf lo = __builtin_shuffle(e, o, vi{0, 8, 1, 9, 2, 10, 3, 11}) + bv;
+                        vf hi = __builtin_shuffle(e, o, vi{4, 12, 5, 13, 6, 14, 7, 15}) + bv;
+                        if (relu) lo = lo > zero ? lo : zero, hi = hi > zero ? hi : zero;
+                        vstore(dst + xo, lo);
+                        vstore(dst + xo + W, hi);
+                    }
+                }
+                for (; xo < x_out; ++xo) {
+                    const int k = xo + px;
+                    const float v = acc[size_t(k % sx) * span + k / sx] + b;
+                    dst[xo] = relu ? std::max(v, 0.f) : v;
+                }
             }
         }
     });
