@@ -538,6 +538,8 @@ MUTATIONS = [
       DOCS),
     M("node.md: a ROS workspace's pip line pins another spconv than the bootstrap", "docs/node.md",
       "pip install spconv==2.3.8 rosbags", "pip install spconv==2.3.6 rosbags", DOCS),
+    M("README: a benchmark named with an option its script lacks", "README.md",
+      "--row keep_pace:=true` |", "--rows keep_pace:=true` |", DOCS),
     M("README: the evaluation quick start writes outside its folder", "README.md",
       "--json /tmp/occmae/online.json", "--json /tmp/online.json",
       ("tests/test_quick_starts.py::test_the_evaluation_quick_start_scores_the_node_and_the_local_map_as_the_readme_says",)),

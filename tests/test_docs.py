@@ -176,3 +176,40 @@ def test_every_command_in_the_docs_is_one_the_code_takes():
             continue
         checked += 1
     assert checked >= 15
+
+
+def test_every_command_named_in_the_text_takes_the_options_it_shows():
+    """Commands quoted inline (`occmae eval --online --max-range`, `benchmarks/bench_node.py --row ...`), outside
+    the bash blocks: an occmae option must be one its subcommand takes, a benchmark's one its script declares."""
+    import argparse
+
+    from occmae_core.cli import build_parser
+
+    def options(words: list[str]) -> set[str]:
+        parser = build_parser()
+        for word in words:
+            subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+            if not subs or word not in subs[0].choices:
+                break
+            parser = subs[0].choices[word]
+        return {s for a in parser._actions for s in a.option_strings}
+
+    bad, checked = [], 0
+    for page in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+        for span in re.findall(r"`([^`]+)`", text):
+            words = " ".join(span.split()).removeprefix(".venv/bin/python ").removeprefix(".venv/bin/").split()
+            flags = [w.split("=")[0] for w in words[1:] if w.startswith("--")]
+            if words[0].startswith("benchmarks/") and words[0].endswith(".py"):
+                script = ROOT / words[0]
+                source = script.read_text() if script.is_file() else ""
+                bad += [(page.name, span, "no such script")] if not source else []
+                bad += [(page.name, span, f) for f in flags if f'"{f}"' not in source]
+            elif words[0] == "occmae":
+                known = options([w for w in words[1:] if not w.startswith("-")][:2])
+                bad += [(page.name, span, f) for f in flags if f not in known]
+            else:
+                continue
+            checked += 1
+    assert not bad, bad
+    assert checked >= 30
