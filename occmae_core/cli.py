@@ -69,7 +69,7 @@ def _eval_online(args: argparse.Namespace) -> int:
                           max_range=args.max_range, model_range=args.model_range)
     carves = math.isfinite(res["carve_beyond"])
     carve = f"own free space carved beyond {res['carve_beyond']:g} m" if carves else "nothing carved"
-    modelled = f", the model sees points within {args.model_range:g} m" if math.isfinite(args.model_range) else ""
+    modelled = f", the model sees the voxels within {args.model_range:g} m" if math.isfinite(args.model_range) else ""
     print(f"{res['frames']} frames, threshold {res['threshold']:.3f}, {carve}{modelled}, ground truth from "
           f"+-{args.window} sweeps (other sweeps need {args.min_sweeps} to agree); known voxels only")
     for name in METHODS:

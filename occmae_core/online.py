@@ -245,6 +245,25 @@ class OnlinePredictor:
         zyx = zyx.long()
         return (zyx[:, 0] * ny + zyx[:, 1]) * nx + zyx[:, 2]
 
+    def _zyx(self, keys: torch.Tensor) -> torch.Tensor:
+        """(K, 3) long (z, y, x) of (K,) flat indices (the inverse of :meth:`_keys`)."""
+        _, ny, nx = self.model.config.voxel.sparse_shape
+        return torch.stack([keys // (ny * nx), keys // nx % ny, keys % nx], dim=1)
+
+    @staticmethod
+    def _among(keys: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(K,) bool: ``mask`` (a :meth:`_mask` table) at ``keys``; False beyond the table (the sparse decoder's
+        extra top layer, which holds no return and is never carved)."""
+        inside = keys < len(mask)
+        out = torch.zeros(len(keys), dtype=torch.bool)
+        out[inside] = mask[keys[inside]]
+        return out
+
+    @property
+    def _threshold_logit(self) -> float:
+        """logit(threshold): a voxel is published where its logit is at least this."""
+        return float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
+
     def _mask(self, keys: torch.Tensor) -> torch.Tensor:
         """Flat bool grid of the range's layers [nz * ny * nx], True at ``keys``: a lookup table that answers "is
         this voxel among them" for any number of voxels in one gather (``torch.isin`` sorts: 6 ms for 40k voxels
@@ -322,10 +341,9 @@ class OnlinePredictor:
         the results go through the sigmoid."""
         logits = logits.detach().cpu()
         nz, ny, nx = logits.shape
-        t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
         values = logits.contiguous().view(-1)
-        flat = torch.from_numpy(np.flatnonzero(values.numpy() >= t))  # numpy's: half of torch.nonzero's time
-        occ = torch.stack([flat // (ny * nx), flat // nx % ny, flat % nx], dim=1)
+        flat = torch.from_numpy(np.flatnonzero(values.numpy() >= self._threshold_logit))  # half torch.nonzero's time
+        occ = self._zyx(flat)
         xyz = voxel_centers(occ, self.model.config.voxel).numpy()
         p = torch.sigmoid(values[flat]).numpy().astype(np.float32)
         band = self._band[:nz]
@@ -343,7 +361,7 @@ class OnlinePredictor:
         """As :meth:`_occupancy` from the sparse decoder's proposals, without a grid of the volume's values: the
         input's voxels (``seen``, as in :meth:`_final_logits`) join them at ``OBSERVED_LOGIT`` (when
         ``keep_input``), every other voxel is empty."""
-        nz, ny, nx = self.model.config.voxel.sparse_shape
+        _, ny, nx = self.model.config.voxel.sparse_shape
         seen = self._input_voxels(None, pts) if seen is None else seen
         coords, logits = proposals.coords[:, 1:].long(), proposals.logits.float()
         if self.keep_input and len(seen):
@@ -351,16 +369,11 @@ class OnlinePredictor:
             values = torch.cat([logits, torch.full((len(seen),), OBSERVED_LOGIT)])
             keys, inverse = torch.unique(keys, return_inverse=True)
             logits = torch.full((len(keys),), -float("inf")).scatter_reduce_(0, inverse, values, "amax")
-            coords = torch.stack([keys // (ny * nx), keys // nx % ny, keys % nx], dim=1)
+            coords = self._zyx(keys)
         carved = self.carved_indices(pts, seen)
         if carved is not None and len(carved):
-            keys = self._keys(coords)
-            inside = keys < (nz - 1) * ny * nx  # the table covers the range's layers, not the extra top one
-            hit = torch.zeros(len(keys), dtype=torch.bool)
-            hit[inside] = self._mask(carved)[keys[inside]]
-            logits = logits.masked_fill(hit, -float("inf"))
-        t = float(torch.logit(torch.tensor(min(max(self.threshold, 1e-6), 1 - 1e-6))))
-        sel = logits >= t
+            logits = logits.masked_fill(self._among(self._keys(coords), self._mask(carved)), -float("inf"))
+        sel = logits >= self._threshold_logit
         occ = coords[sel]
         xyz = voxel_centers(occ, self.model.config.voxel).numpy().astype(np.float32)
         p = torch.sigmoid(logits[sel]).numpy().astype(np.float32)
@@ -373,11 +386,7 @@ class OnlinePredictor:
 
     def _holding_returns(self, occ: torch.Tensor, seen: torch.Tensor) -> torch.Tensor:
         """(K,) bool: which of the (K, 3) (z, y, x) published voxels are among ``seen`` (the input's voxels)."""
-        keys, mask = self._keys(occ), self._mask(self._keys(seen))
-        inside = keys < len(mask)  # the sparse decoder's extra top layer holds no return
-        held = torch.zeros(len(keys), dtype=torch.bool)
-        held[inside] = mask[keys[inside]]
-        return held
+        return self._among(self._keys(occ), self._mask(self._keys(seen)))
 
     def _stride8_centres(self, indices: torch.Tensor) -> np.ndarray:
         """(M, 3) metres of stride-8 voxels (b, z, y, x): x, y at 8 voxels per cell; z over the 2 output layers."""

@@ -54,6 +54,7 @@ FAST = ("tests/test_fast_encoder.py",)
 SPARSE = ("tests/test_sparse_decoder.py",)
 NATIVE = ("tests/test_native_builds.py", "tests/test_fast_encoder.py")
 LOCAL_MAP = ("tests/test_local_map.py",)
+PACE = ("tests/test_pace.py",)
 DOCS = ("tests/test_docs.py",)
 MUTATIONS = [
     # --- poses and multi-frame targets
@@ -395,7 +396,8 @@ MUTATIONS = [
       "        carved[self._keys(seen)] = False", "        pass",
       ("tests/test_model.py::test_the_predictor_carves_what_its_own_rays_crossed_beyond_the_range_only_in_metres",)),
     M("carve: the sparse path ignores it", "occmae_core/online.py",
-      "            logits = logits.masked_fill(hit, -float(\"inf\"))", "            pass",
+      "            logits = logits.masked_fill(self._among(self._keys(coords), self._mask(carved)), -float(\"inf\"))",
+      "            pass",
       ("tests/test_sparse_decoder.py::test_the_sparse_decoder_learns_the_scene_in_metres_and_the_node_path_publishes_it",)),
     M("model_range: the far voxels encoded too", "occmae_core/model/occmae.py",
       "        encoded, multi = self.encode(near, encoder)", "        encoded, multi = self.encode(voxels, encoder)",
@@ -408,22 +410,22 @@ MUTATIONS = [
       "float(get(\"carve_beyond\")), float(get(\"model_range\")))", "float(get(\"carve_beyond\")))",
       ("tests/test_ros_node.py::test_raising_the_threshold_carving_nearer_or_a_shorter_model_range_publishes_fewer_voxels",)),
     M("pace: the slowest cloud decides, not the second slowest (one outlier steps it back)", "occmae_core/pace.py",
-      "sorted(self._times)[-2] if len(self._times) > 1 else -math.inf", "max(self._times)", ("tests/test_pace.py",)),
+      "sorted(self._times)[-2] if len(self._times) > 1 else -math.inf", "max(self._times)", PACE),
     M("pace: a range that missed tried again at once", "occmae_core/pace.py",
       "            if missed is None or budget > missed[0] or self._clouds - missed[1] >= self.retry:",
-      "            if True:", ("tests/test_pace.py",)),
+      "            if True:", PACE),
     M("pace: widening before a whole window fits", "occmae_core/pace.py",
       "        elif len(self._times) == self.window and self.level > 0:", "        elif self.level > 0:",
-      ("tests/test_pace.py",)),
+      PACE),
     M("pace: the window kept across a step", "occmae_core/pace.py", "        self._times.clear()", "        pass",
-      ("tests/test_pace.py",)),
+      PACE),
     M("node: the keep_pace parameter ignored", "occmae_ros/occupancy_node.py",
       "        self.pace = PaceKeeper(float(get(\"model_range\"))) if bool(get(\"keep_pace\")) else None",
       "        self.pace = None",
       ("tests/test_ros_node.py::test_keep_pace_widens_the_model_range_while_clouds_fit_and_narrows_it_when_they_come_too_fast",)),
     M("node: the carve_beyond parameter ignored", "occmae_ros/occupancy_node.py",
-      "                                         float(get(\"carve_beyond\")))",
-      "                                         float(\"inf\"))",
+      "                                         float(get(\"carve_beyond\")), float(get(\"model_range\")))",
+      "                                         float(\"inf\"), float(get(\"model_range\")))",
       ("tests/test_ros_node.py::test_raising_the_threshold_carving_nearer_or_a_shorter_model_range_publishes_fewer_voxels",)),
     M("input voxels: the encoder's taken even when its cap cut some", "occmae_core/online.py",
       "        if v is not None and len(v.coords) < self.model.config.voxel.max_voxels_test:",
