@@ -237,18 +237,22 @@ def test_native_build_is_cached_by_source_and_processor(fresh_native):
     assert built[0].stat().st_mtime_ns == stamp, "a second process loads the cached build, it does not rebuild"
 
 
-@pytest.mark.parametrize("c_in, c_out, shape, stride, padding, output_padding", [
-    (8, 1, (5, 6, 9), (3, 2, 2), (1, 1, 1), (1, 1, 1)),  # the dense decoder's output layer, on a small grid
-    (6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0)),  # a z stride beyond the kernel: rows that get no tap
-    (2, 2, (4, 3, 5), (1, 3, 2), (0, 2, 1), (0, 2, 1)),  # stride 1, and a padding beyond what x reaches
-    (3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1)),  # rows of 340: a phase row in two register segments
+@pytest.mark.parametrize("c_in, c_out, shape, stride, padding, output_padding, kernel", [
+    (8, 1, (5, 6, 9), (3, 2, 2), (1, 1, 1), (1, 1, 1), (3, 3, 3)),  # the dense decoder's output layer, small grid
+    (6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0), (3, 3, 3)),  # a z stride beyond the kernel: rows, no tap
+    (2, 2, (4, 3, 5), (1, 3, 2), (0, 2, 1), (0, 2, 1), (3, 3, 3)),  # stride 1, a padding beyond what x reaches
+    (3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1), (3, 3, 3)),  # rows of 340: several register segments
+    (4, 2, (3, 4, 29), (2, 1, 3), (1, 2, 2), (1, 0, 2), (2, 4, 5)),  # 5 x taps: a segment of 3, then one of 2
+    (5, 3, (2, 5, 41), (1, 2, 1), (0, 1, 0), (0, 1, 0), (1, 3, 1)),  # 1 x tap, 12 accumulators of it
 ])
-def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, stride, padding, output_padding):
-    """Two samples, asymmetric grids and strides, with and without bias and ReLU, against F.conv_transpose3d."""
+def test_native_transposed_convolution_equals_pytorchs(c_in, c_out, shape, stride, padding, output_padding,
+                                                       kernel):
+    """Two samples, asymmetric grids, strides and kernels, with and without bias and ReLU, against
+    F.conv_transpose3d."""
     _need("native")
     g = torch.Generator().manual_seed(sum(shape))
     x = torch.randn(2, c_in, *shape, generator=g)
-    w = torch.randn(c_in, c_out, 3, 3, 3, generator=g)
+    w = torch.randn(c_in, c_out, *kernel, generator=g)
     for bias in (torch.randn(c_out, generator=g), None):
         for relu in (False, True):
             want = torch.nn.functional.conv_transpose3d(x, w, bias, stride, padding, output_padding)
@@ -269,8 +273,9 @@ def test_the_build_for_a_processor_without_avx512_gives_the_same_results(fresh_n
     test_native_kernel_maps_equal_the_pytorch_maps(True, None)
     for c_in, c_out in ((3, 32), (64, 64)):
         test_native_convolution_matches_a_float64_reference(torch.float32, c_in, c_out)
-    test_native_transposed_convolution_equals_pytorchs(3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1))
-    test_native_transposed_convolution_equals_pytorchs(6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0))
+    test_native_transposed_convolution_equals_pytorchs(3, 1, (2, 3, 170), (1, 1, 2), (1, 1, 1), (0, 0, 1), (3, 3, 3))
+    test_native_transposed_convolution_equals_pytorchs(6, 3, (3, 7, 4), (4, 2, 1), (1, 0, 1), (1, 1, 0), (3, 3, 3))
+    test_native_transposed_convolution_equals_pytorchs(4, 2, (3, 4, 29), (2, 1, 3), (1, 2, 2), (1, 0, 2), (2, 4, 5))
 
 
 @pytest.mark.parametrize("dense_table", [True, False])

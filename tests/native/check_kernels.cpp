@@ -135,13 +135,13 @@ void check_maps_and_convolution(bool dense) {
     }
 }
 
-void check_transposed(int c_in, int c_out, int zi, int yi, int xi, const int32_t* stride, const int32_t* padding,
-                      const int32_t* output_padding) {
-    const int32_t kernel[3] = {3, 3, 3};
-    const int zo = (zi - 1) * stride[0] - 2 * padding[0] + 3 + output_padding[0];
-    const int yo = (yi - 1) * stride[1] - 2 * padding[1] + 3 + output_padding[1];
-    const int xo = (xi - 1) * stride[2] - 2 * padding[2] + 3 + output_padding[2];
-    std::vector<float> x(int64_t(c_in) * zi * yi * xi), w(c_in * c_out * 27), bias(c_out);
+void check_transposed(int c_in, int c_out, int zi, int yi, int xi, const int32_t* kernel, const int32_t* stride,
+                      const int32_t* padding, const int32_t* output_padding) {
+    const int kz = kernel[0], ky = kernel[1], kx = kernel[2], taps = kz * ky * kx;
+    const int zo = (zi - 1) * stride[0] - 2 * padding[0] + kz + output_padding[0];
+    const int yo = (yi - 1) * stride[1] - 2 * padding[1] + ky + output_padding[1];
+    const int xo = (xi - 1) * stride[2] - 2 * padding[2] + kx + output_padding[2];
+    std::vector<float> x(int64_t(c_in) * zi * yi * xi), w(c_in * c_out * taps), bias(c_out);
     for (float& v : x) v = uniform();
     for (float& v : w) v = uniform();
     for (float& v : bias) v = uniform();
@@ -153,13 +153,14 @@ void check_transposed(int c_in, int c_out, int zi, int yi, int xi, const int32_t
         for (int z = 0; z < zi; ++z)
             for (int y = 0; y < yi; ++y)
                 for (int xx = 0; xx < xi; ++xx)
-                    for (int t = 0; t < 27; ++t) {
-                        const int oz = z * stride[0] - padding[0] + t / 9, oy = y * stride[1] - padding[1] + t / 3 % 3;
-                        const int ox = xx * stride[2] - padding[2] + t % 3;
+                    for (int t = 0; t < taps; ++t) {
+                        const int oz = z * stride[0] - padding[0] + t / (ky * kx);
+                        const int oy = y * stride[1] - padding[1] + t / kx % ky;
+                        const int ox = xx * stride[2] - padding[2] + t % kx;
                         if (oz < 0 || oz >= zo || oy < 0 || oy >= yo || ox < 0 || ox >= xo) continue;
                         const double v = x[((int64_t(ci) * zi + z) * yi + y) * xi + xx];
                         for (int co = 0; co < c_out; ++co)
-                            want[((int64_t(co) * zo + oz) * yo + oy) * xo + ox] += v * w[(ci * c_out + co) * 27 + t];
+                            want[((int64_t(co) * zo + oz) * yo + oy) * xo + ox] += v * w[(ci * c_out + co) * taps + t];
                     }
     for (int relu = 0; relu < 2; ++relu) {
         std::vector<float> got(want.size());
@@ -202,12 +203,15 @@ int main() {
     const int64_t was = occ_set_dense_cells(0);  // the hash lookups of grids beyond the dense table's limit
     check_maps_and_convolution(false);
     occ_set_dense_cells(was);
-    const int32_t s1[3] = {4, 2, 2}, s2[3] = {3, 2, 2}, s3[3] = {1, 3, 2}, s4[3] = {1, 1, 2};
-    const int32_t p1[3] = {1, 1, 1}, p3[3] = {0, 2, 1}, op1[3] = {1, 1, 1}, op3[3] = {0, 2, 1}, op4[3] = {0, 0, 1};
-    check_transposed(32, 8, 3, 5, 19, s1, p1, op1);  // the dense decoder's 32 -> 8 layer, on a small grid
-    check_transposed(8, 1, 4, 6, 37, s2, p1, op1);   // its output layer
-    check_transposed(2, 2, 4, 3, 5, s3, p3, op3);    // stride 1 in z, a padding beyond what x reaches
-    check_transposed(3, 1, 2, 3, 170, s4, p1, op4);  // rows of 340: a phase row in several segments
+    const int32_t s1[3] = {4, 2, 2}, s2[3] = {3, 2, 2}, s3[3] = {1, 3, 2}, s4[3] = {1, 1, 2}, s5[3] = {2, 1, 3};
+    const int32_t p1[3] = {1, 1, 1}, p3[3] = {0, 2, 1}, p5[3] = {1, 2, 2};
+    const int32_t op1[3] = {1, 1, 1}, op3[3] = {0, 2, 1}, op4[3] = {0, 0, 1}, op5[3] = {1, 0, 2};
+    const int32_t k3[3] = {3, 3, 3}, k5[3] = {2, 4, 5};
+    check_transposed(32, 8, 3, 5, 19, k3, s1, p1, op1);  // the dense decoder's 32 -> 8 layer, on a small grid
+    check_transposed(8, 1, 4, 6, 37, k3, s2, p1, op1);   // its output layer
+    check_transposed(2, 2, 4, 3, 5, k3, s3, p3, op3);    // stride 1 in z, a padding beyond what x reaches
+    check_transposed(3, 1, 2, 3, 170, k3, s4, p1, op4);  // rows of 340: several register segments
+    check_transposed(4, 2, 3, 4, 29, k5, s5, p5, op5);   // 5 x taps: a segment of 3 taps, then one of 2
     check_shortcut();
     std::printf("%d passed, %d failed\n", passed, failed);
     return failed ? 1 : 0;

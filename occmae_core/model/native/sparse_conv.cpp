@@ -15,6 +15,7 @@
 // portable code on GCC's vector extensions for every other target, which the compiler lowers to AVX2 + FMA on
 // x86-64-v3 and to NEON on aarch64. occ_isa() names the one a build has.
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -22,7 +23,7 @@
 #include <vector>
 
 #include <omp.h>
-#ifdef __AVX512F__
+#if defined(__AVX512F__) || defined(__AVX__)
 #include <immintrin.h>
 #endif
 
@@ -167,6 +168,15 @@ inline vf vload(const float* p) {
     return v;
 }
 inline void vstore(float* p, vf v) { std::memcpy(p, &v, sizeof v); }
+// a store past the caches where the processor has one (x86's streaming store), for output that the next caches
+// would only be evicted for; p 32-byte aligned
+inline void vstream(float* p, vf v) {
+#ifdef __AVX__
+    _mm256_stream_ps(p, (__m256)v);
+#else
+    vstore(p, v);
+#endif
+}
 
 // One tap's contribution for R present pairs: acc[o_r] += x[j_r] @ w_t over a tile of the output channels (all
 // C_OUT of them with AVX-512, 16 in the portable code), w_t and acc[r] pointing at the tile's first column.
@@ -655,43 +665,49 @@ PhaseRow pick_phase_row(int v, std::integer_sequence<int, Vs...>) {
 #endif
 
 #ifndef __AVX512F__
-constexpr int MAX_V = 12;  // a segment: up to 12 vectors of 8, 12 accumulators and a broadcast in 16 registers
+constexpr int MAX_ACC = 12;  // accumulator vectors of a segment: 12 of 8, with the broadcasts and a load in 16 registers
+constexpr int MAX_T = 3;     // x taps of one segment
 
-// acc_out[a - a0] for a in a0 .. a0 + W V - 1 of one phase row: for each tap and channel, a broadcast weight times
-// whole vectors of a packed input row (zero beyond the row's ends, so no lane needs a mask).
-template <int V>
-void phase_segment(const float* const* src, const int64_t* wo, int n_taps, int c_in, int64_t pitch, const float* w,
-                   int64_t w_ci, int a0, float* acc_out) {
-    vf acc[V];
-    for (int v = 0; v < V; ++v) acc[v] = vf{};
-    for (int t = 0; t < n_taps; ++t) {
-        const float* s = src[t] + a0;
-        const float* wp = w + wo[t];
-        for (int ci = 0; ci < c_in; ++ci, s += pitch, wp += w_ci) {
-            const float wv = *wp;
-            for (int v = 0; v < V; ++v) acc[v] += wv * vload(s + W * v);
+// y[t][a - a0] for t in 0 .. T - 1 and a in a0 .. a0 + W V - 1: the contribution of x tap tx0 + t at input x
+// position a, summed over the output row's input rows and channels, y[t][a] = sum x[row, ci, a] w[row, ci, tx0 + t].
+// Each input vector is loaded once for all T taps (its T weights broadcast), from a packed row that is zero beyond
+// its end, so no lane needs a mask and every load is aligned.
+template <int T, int V>
+void tap_segment(const float* const* rows, const float* const* w_rows, int n_rows, int c_in, int64_t pitch, int kx,
+                 int a0, float* const* y) {
+    vf acc[T][V];
+    for (int t = 0; t < T; ++t)
+        for (int v = 0; v < V; ++v) acc[t][v] = vf{};
+    for (int i = 0; i < n_rows; ++i) {
+        const float* s = rows[i] + a0;
+        const float* wp = w_rows[i];  // [c_in][kx], from the segment's first tap
+        for (int ci = 0; ci < c_in; ++ci, s += pitch, wp += kx) {
+            float wv[T];
+            for (int t = 0; t < T; ++t) wv[t] = wp[t];
+            for (int v = 0; v < V; ++v) {
+                const vf sv = vload(s + W * v);
+                for (int t = 0; t < T; ++t) acc[t][v] += wv[t] * sv;
+            }
         }
     }
-    for (int v = 0; v < V; ++v) vstore(acc_out + W * v, acc[v]);
+    for (int t = 0; t < T; ++t)
+        for (int v = 0; v < V; ++v) vstore(y[t] + a0 + W * v, acc[t][v]);
 }
 
-using PhaseSegment = void (*)(const float* const*, const int64_t*, int, int, int64_t, const float*, int64_t, int,
-                              float*);
-template <int... Vs>
-PhaseSegment pick_phase_segment(int v, std::integer_sequence<int, Vs...>) {
-    PhaseSegment table[] = {phase_segment<Vs + 1>...};
-    return v >= 1 && v <= int(sizeof...(Vs)) ? table[v - 1] : nullptr;
+using TapSegment = void (*)(const float* const*, const float* const*, int, int, int64_t, int, int, float* const*);
+template <int T, int... Vs>
+void fill_segments(TapSegment* table, std::integer_sequence<int, Vs...>) {
+    ((table[Vs + 1] = Vs + 1 <= MAX_ACC / T ? tap_segment<T, (Vs + 1 <= MAX_ACC / T ? Vs + 1 : 1)> : nullptr), ...);
 }
 
-// occ_conv_transpose3d_f32 without AVX-512. Output rows go by (yo, zo), all output channels of one together. The
-// input rows (iz, iy) that a (zo, yo) reads are first copied, every channel of them, into a cache of rows:
-// - in x the channels of a row lie Z * Y * X floats apart, a multiple of 4 KiB on the usual power-of-two grids, so
-//   they all fall into the same cache sets and evict each other (measured on the 32 -> 8 layer: 30 ms on a 64-wide
-//   grid against 16 ms on a 63-wide one, one thread);
-// - a tap j reads the row shifted by j, which would make most vector loads straddle two cache lines (1.5x slower
-//   measured); the cache holds one copy per shift, copy j starting j floats into a 32-byte aligned row, so that
-//   every load is aligned and the zeros around the copy stand for the row's ends.
-// The cache keeps every iz for the last few iy, so each row of x is copied about once per shift.
+// occ_conv_transpose3d_f32 without AVX-512. Output rows go by (yo, zo), all output channels of one together. Per
+// output channel, each x tap's sums over the input rows and channels are computed at input resolution (y[tx][a],
+// tap_segment), then combined: output xo takes y[tx][a] for each tx with xo = a * sx + tx - px. The input rows
+// (iz, iy) that a (zo, yo) reads are first copied, every channel of them, into a cache of rows: in x the channels
+// of a row lie Z * Y * X floats apart, a multiple of 4 KiB on the usual power-of-two grids, so they all fall into
+// the same cache sets and evict each other (measured on the 32 -> 8 layer: 30 ms on a 64-wide grid against 16 ms
+// on a 63-wide one, one thread); the copy is 32-byte aligned and zero beyond the row's end. The cache keeps every
+// iz for the last few iy, so each row of x is copied about once.
 int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w,
                             const float* bias, int c_out, const int32_t* kernel, const int32_t* stride,
                             const int32_t* padding, int z_out, int y_out, int x_out, int relu, float* out,
@@ -700,34 +716,40 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
     const int kz = kernel[0], ky = kernel[1], kx = kernel[2];
     const int sz = stride[0], sy = stride[1], sx = stride[2];
     const int pz = padding[0], py = padding[1], px = padding[2];
+    if (x_out > ROW || x_in > ROW) return -1;
     const int64_t plane = int64_t(y_in) * x_in, volume = int64_t(z_in) * plane;
     const int64_t w_ci = int64_t(c_out) * kz * ky * kx, w_co = int64_t(kz) * ky * kx;
-    const int phase_len = (x_out + px) / sx + 1;  // a = (xo + px) / sx runs over 0 .. phase_len - 1
-    if (phase_len > ROW) return -1;
-    const int vectors = (phase_len + W - 1) / W, span = vectors * W;
-    const int shifts = (kx - 1) / sx + 1;  // the taps' j: 0 .. shifts - 1
-    // a cached row, per shift j: j zeros, the row, zeros to the last vector's end; a whole number of vectors
-    const int64_t pitch = (std::max(span, x_in + shifts - 1) + W - 1) / W * W;
-    const int64_t row_floats = int64_t(shifts) * c_in * pitch;  // one (iz, iy): every shift and channel
-    const int per_y = (ky + sy - 1) / sy + 1;  // iy rows alive at once: those of yo and of yo + 1
+    const int vectors = (x_in + W - 1) / W;
+    const int64_t pitch = int64_t(vectors) * W;   // a cached row: the row, zeros to the last vector's end
+    const int64_t row_floats = int64_t(c_in) * pitch;  // one (iz, iy): every channel
+    const int64_t y_pitch = pitch + W;            // y[tx]: zeros past `pitch`, read by the combination's shifts
+    const int per_y = (ky + sy - 1) / sy + 1;     // iy rows alive at once: those of yo and of yo + 1
     const int max_rows = ((kz + sz - 1) / sz) * ((ky + sy - 1) / sy);  // (iz, iy) rows one (zo, yo) reads
-    PhaseSegment segment[MAX_V + 1] = {nullptr};
-    for (int v = 1; v <= MAX_V; ++v) segment[v] = pick_phase_segment(v, std::make_integer_sequence<int, MAX_V>{});
-    // the weights as [c_out][tap][c_in]: the channels of one tap adjacent, so that one (zo, yo) touches only the
-    // few taps it uses (in PyTorch's [c_in][c_out][tap] every tap's weights share the cache lines)
+    TapSegment segment[MAX_T + 1][MAX_ACC + 1] = {};
+    fill_segments<1>(segment[1], std::make_integer_sequence<int, MAX_ACC>{});
+    fill_segments<2>(segment[2], std::make_integer_sequence<int, MAX_ACC>{});
+    fill_segments<3>(segment[3], std::make_integer_sequence<int, MAX_ACC>{});
+    // the weights as [c_out][tz][ty][c_in][tx]: what one input row and channel multiplies, adjacent
     std::vector<float> wt(size_t(c_in) * w_ci);
     for (int ci = 0; ci < c_in; ++ci)
         for (int co = 0; co < c_out; ++co)
-            for (int64_t t = 0; t < w_co; ++t) wt[(co * w_co + t) * c_in + ci] = w[ci * w_ci + co * w_co + t];
+            for (int tzy = 0; tzy < kz * ky; ++tzy)
+                for (int tx = 0; tx < kx; ++tx)
+                    wt[((int64_t(co) * kz * ky + tzy) * c_in + ci) * kx + tx] =
+                        w[ci * w_ci + co * w_co + int64_t(tzy) * kx + tx];
     parallel_rows(int64_t(z_out) * y_out, threads, [&](int64_t begin, int64_t end) {
-        // cache slot (iz, iy % per_y) holds row iy of plane iz (tag), every shift and channel at `pitch`
+        // cache slot (iz, iy % per_y) holds row iy of plane iz (tag), every channel at `pitch`
         std::vector<float> storage(size_t(z_in) * per_y * row_floats + W, 0.f);
         float* cache = storage.data();
         while (reinterpret_cast<uintptr_t>(cache) % (W * sizeof(float))) ++cache;  // 32-byte aligned rows
         std::vector<int> tag(size_t(z_in) * per_y, -1);
-        std::vector<float> acc(size_t(sx) * span);
-        std::vector<const float*> src(size_t(max_rows) * kx), rows(max_rows);
-        std::vector<int64_t> wo(size_t(max_rows) * kx), row_w(max_rows);
+        std::vector<float> y_storage(size_t(kx) * y_pitch + W, 0.f);
+        float* y_base = y_storage.data();
+        while (reinterpret_cast<uintptr_t>(y_base) % (W * sizeof(float))) ++y_base;
+        std::vector<float*> ys(kx);
+        for (int tx = 0; tx < kx; ++tx) ys[tx] = y_base + tx * y_pitch;
+        std::vector<const float*> rows(max_rows), w_rows(max_rows);
+        std::vector<int64_t> row_tzy(max_rows);
         for (int64_t g = begin; g < end; ++g) {
             const int yo = int(g / z_out), zo = int(g % z_out);
             int n_rows = 0;
@@ -740,59 +762,61 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
                     const int64_t slot = int64_t(iz) * per_y + iy % per_y;
                     float* row = cache + slot * row_floats;
                     if (tag[slot] != iy) {
-                        for (int j = 0; j < shifts; ++j)
-                            for (int ci = 0; ci < c_in; ++ci)
-                                std::memcpy(row + (int64_t(j) * c_in + ci) * pitch + j,
-                                            x + ci * volume + iz * plane + int64_t(iy) * x_in,
-                                            size_t(x_in) * sizeof(float));
+                        for (int ci = 0; ci < c_in; ++ci)
+                            std::memcpy(row + ci * pitch, x + ci * volume + iz * plane + int64_t(iy) * x_in,
+                                        size_t(x_in) * sizeof(float));
                         tag[slot] = iy;
                     }
-                    rows[n_rows] = row, row_w[n_rows] = (tz * ky + ty) * kx, ++n_rows;
+                    rows[n_rows] = row, row_tzy[n_rows] = tz * ky + ty, ++n_rows;
                 }
             }
             for (int co = 0; co < c_out; ++co) {
-                for (int r = 0; r < sx; ++r) {
-                    float* phase = acc.data() + r * span;
-                    int n_taps = 0;
-                    for (int i = 0; i < n_rows; ++i)
-                        for (int j = 0; r + sx * j < kx; ++j, ++n_taps)
-                            src[n_taps] = rows[i] + int64_t(j) * c_in * pitch,
-                            wo[n_taps] = (co * w_co + row_w[i] + r + sx * j) * c_in;
-                    if (!n_taps) {
-                        std::fill(phase, phase + span, 0.f);
-                        continue;
-                    }
-                    for (int v0 = 0; v0 < vectors; v0 += MAX_V) {
-                        const int len = std::min(MAX_V, vectors - v0);
-                        segment[len](src.data(), wo.data(), n_taps, c_in, pitch, wt.data(), 1, v0 * W,
-                                     phase + v0 * W);
-                    }
-                }
-                // output xo = a * sx + r - px reads phase r = (xo + px) % sx at a = (xo + px) / sx; then bias, ReLU
                 const float b = bias ? bias[co] : 0.f;
                 float* dst = out + ((int64_t(co) * z_out + zo) * y_out + yo) * x_out;
+                if (!n_rows) {  // no input reaches this row
+                    std::fill(dst, dst + x_out, relu ? std::max(b, 0.f) : b);
+                    continue;
+                }
+                for (int tx0 = 0; tx0 < kx; tx0 += MAX_T) {
+                    const int n_t = std::min(MAX_T, kx - tx0), max_v = MAX_ACC / n_t;
+                    for (int i = 0; i < n_rows; ++i)
+                        w_rows[i] = wt.data() + (int64_t(co) * kz * ky + row_tzy[i]) * c_in * kx + tx0;
+                    for (int v0 = 0; v0 < vectors; v0 += max_v)
+                        segment[n_t][std::min(max_v, vectors - v0)](rows.data(), w_rows.data(), n_rows, c_in, pitch,
+                                                                    kx, v0 * W, ys.data() + tx0);
+                }
                 int xo = 0;
-                if (sx == 2 && px == 1) {
-                    // the decoder's layers: xo = 2 i from phase 1 at i, xo = 2 i + 1 from phase 0 at i + 1, two
+                if (kx == 3 && sx == 2 && px == 1) {
+                    // the decoder's layers: xo = 2 i takes y[1][i], xo = 2 i + 1 takes y[0][i + 1] + y[2][i]; two
                     // vectors at a time, interleaved in registers
-                    const float *p0 = acc.data() + 1, *p1 = acc.data() + span;
                     const vf bv = vf{} + b, zero = vf{};
-                    for (; xo + 2 * W <= x_out; xo += 2 * W) {
-                        const vf e = vload(p1 + xo / 2), o = vload(p0 + xo / 2);
+                    const bool aligned = reinterpret_cast<uintptr_t>(dst) % sizeof(vf) == 0;
+                    for (; xo + 2 * W <= x_out && xo / 2 + W <= pitch; xo += 2 * W) {
+                        const int i = xo / 2;
+                        const vf e = vload(ys[1] + i), o = vload(ys[0] + i + 1) + vload(ys[2] + i);
                         vf lo = __builtin_shuffle(e, o, vi{0, 8, 1, 9, 2, 10, 3, 11}) + bv;
                         vf hi = __builtin_shuffle(e, o, vi{4, 12, 5, 13, 6, 14, 7, 15}) + bv;
                         if (relu) lo = lo > zero ? lo : zero, hi = hi > zero ? hi : zero;
-                        vstore(dst + xo, lo);
-                        vstore(dst + xo + W, hi);
+                        if (aligned) {
+                            vstream(dst + xo, lo);
+                            vstream(dst + xo + W, hi);
+                        } else {
+                            vstore(dst + xo, lo);
+                            vstore(dst + xo + W, hi);
+                        }
                     }
                 }
                 for (; xo < x_out; ++xo) {
-                    const int k = xo + px;
-                    const float v = acc[size_t(k % sx) * span + k / sx] + b;
+                    float v = b;
+                    for (int tx = 0; tx < kx; ++tx) {
+                        const int k = xo + px - tx;
+                        if (k >= 0 && k % sx == 0 && k / sx < x_in) v += ys[tx][k / sx];
+                    }
                     dst[xo] = relu ? std::max(v, 0.f) : v;
                 }
             }
         }
+        std::atomic_thread_fence(std::memory_order_seq_cst);
     });
     return 0;
 }
@@ -803,13 +827,14 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
 extern "C" {
 
 // Dense transposed 3D convolution, float32, one sample: x [C_in, Z, Y, X], w [C_in, C_out, kz, ky, kx] (PyTorch's
-// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - pz + kz + opz etc. (output padding
-// folded into the sizes the caller passes). Per output row (c_out, zo, yo) and x phase r = (xo + px) % sx, the
-// output at xo = a * sx + r - px is the sum over input channels, z and y taps and j of x[ci, iz, iy, a - j] *
-// w[ci, co, tz, ty, r + sx * j]: multiply-adds over contiguous input rows and no scatter. A phase row goes in
-// segments of vectors held in registers through every tap and channel: with AVX-512, up to 10 vectors of 16 read
-// from x with masked loads at the rows' ends; in the portable code, up to 12 vectors of 8 read from a zero-padded
-// copy of the input rows that one (zo, yo) needs (see conv_transpose3d_packed).
+// ConvTranspose3d layout), out [C_out, Zo, Yo, Xo] with Zo = (Z - 1) * sz - 2 pz + kz + opz etc. (output padding
+// folded into the sizes the caller passes). Multiply-adds over contiguous input rows and no scatter, in segments
+// of vectors held in registers through every input row and channel of one output row (c_out, zo, yo). With
+// AVX-512, per x phase r = (xo + px) % sx: the output at xo = a * sx + r - px is the sum over input channels, z
+// and y taps and j of x[ci, iz, iy, a - j] * w[ci, co, tz, ty, r + sx * j], up to 10 vectors of 16 read from x with
+// masked loads at the rows' ends. In the portable code, per x tap at input resolution, up to 12 vectors of 8 (up
+// to 3 taps sharing each load) read from a zero-padded copy of the input rows, then combined into the output row
+// (see conv_transpose3d_packed).
 // Returns 0, or -1 where an output row is longer than the kernel's buffer (4096).
 int occ_conv_transpose3d_f32(const float* x, int c_in, int z_in, int y_in, int x_in, const float* w, const float* bias,
                              int c_out, const int32_t* kernel, const int32_t* stride, const int32_t* padding,
