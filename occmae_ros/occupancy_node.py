@@ -286,14 +286,16 @@ class OccupancyNode(Node):
                 continue
             try:
                 self._process(msg)
-            except (PointCloudLayoutError, ValueError, KeyError) as exc:
-                self.rejected += 1
-                self._last_rejection = str(exc)
-                self.get_logger().warning(f"rejected cloud ({_describe_cloud(msg)}): {exc}")
             except Exception as exc:  # the node must not die on one message
+                if _shut_down_by_signal(exc):
+                    return  # a signal shut ROS down under this cloud: its outputs have no one to go to
                 self.rejected += 1
-                self._last_rejection = f"{type(exc).__name__}: {exc}"
-                self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
+                if isinstance(exc, (PointCloudLayoutError, ValueError, KeyError)):
+                    self._last_rejection = str(exc)
+                    self.get_logger().warning(f"rejected cloud ({_describe_cloud(msg)}): {exc}")
+                else:
+                    self._last_rejection = f"{type(exc).__name__}: {exc}"
+                    self.get_logger().error(f"failed on a cloud: {type(exc).__name__}: {exc}")
 
     def _features(self, msg: SerializedCloud) -> np.ndarray:
         pts = decode(msg, self._model_fields(msg)).points
