@@ -8,11 +8,29 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# A private DDS domain for this test run, on this machine only, inherited by every process the tests start.
-os.environ["ROS_DOMAIN_ID"] = os.environ.get("OCCMAE_TEST_DOMAIN_ID", str(1 + os.getpid() % 100))
+# scripts/test.sh runs the suite on two pytest-xdist workers. Each worker and every process it starts computes on
+# one thread: two workers of two threads each on two cores took the longest test 90 -> 260 s (torch's threads
+# spin while they wait for each other).
+WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # "gw0", "gw1", ...; None outside xdist
+if WORKER:
+    os.environ["OMP_NUM_THREADS"] = "1"
+# A private DDS domain for this test run, on this machine only, inherited by every process the tests start: one per
+# worker, so that two workers' nodes never hear each other's topics.
+if WORKER:
+    run = int(os.environ.get("PYTEST_XDIST_TESTRUNUID", "0")[:8] or "0", 16)
+    _domain = 1 + (run % 25) * 4 + int(WORKER[2:]) % 4
+else:
+    _domain = 1 + os.getpid() % 100
+os.environ["ROS_DOMAIN_ID"] = os.environ.get("OCCMAE_TEST_DOMAIN_ID", str(_domain))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 REALDATA = Path(os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
 SAMPLE_BAG = ROOT / "bags" / "sample_vlp16"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Tests marked ``long`` (a minute or more of CPU) first, so that the workers end together instead of one
+    starting a long test when the other has run out of work."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
 
 
 @pytest.fixture(scope="session")

@@ -270,6 +270,7 @@ def test_info_names_each_damaged_file_and_what_is_readable(drive, tmp_path):
     assert f"{readable} PointCloud2 messages readable" in lines[0]
 
 
+@pytest.mark.long
 def test_runs_stop_before_any_work_on_damage_and_skip_bad_uses_what_is_readable(drive, tmp_path):
     cut = tmp_path / "cut.mcap"
     data = drive["mcap"].read_bytes()

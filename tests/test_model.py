@@ -222,6 +222,7 @@ def test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable():
     assert focal_loss(torch.tensor([80.0, -80.0, 80.0]), torch.tensor([1.0, 0.0, 0.0]), weight=weight).item() < 1e-6
 
 
+@pytest.mark.long
 def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
     """The paper's encoder-decoder on its own (no shortcut, every voxel supervised, random last layer): 100 CPU
     steps on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans far above

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,6 +41,7 @@ def run_as_written(lines: list[str], tmp_path: Path) -> list[subprocess.Complete
     return out
 
 
+@pytest.mark.long
 def test_the_evaluation_quick_start_scores_the_node_and_the_local_map_as_the_readme_says(tmp_path):
     lines = quick_start("Evaluation")
     assert [line.split()[1:3] for line in lines] == [["simulate", "--sensor"], ["eval", "--online"], ["eval", "--map"]]

@@ -585,6 +585,7 @@ def ros2cli(tmp_path_factory) -> Path:
     return target
 
 
+@pytest.mark.long
 def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2cli):
     """What a user types: ``ros2 run occmae_ros occupancy_node``; then ``ros2 param describe`` shows every
     parameter's description (and range where it has one), and ``ros2 topic echo --once`` receives each output."""

@@ -230,6 +230,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_weights(realdata, 
         seg.train_segmentation(src, stopped, init="scratch", steps=5, frames=2, progress=False, resume=True)
 
 
+@pytest.mark.long
 def test_segment_cli_train_and_eval_on_a_held_out_drive(realdata, tmp_path):
     occmae = [sys.executable, "-m", "occmae_core.cli"]
     out = tmp_path / "run"

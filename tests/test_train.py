@@ -319,6 +319,7 @@ def test_a_full_disk_ends_pretraining_with_a_clear_error_and_the_last_checkpoint
 
 
 # ------------------------------------------------------------------ export and eval
+@pytest.mark.long
 def test_export_loads_every_backbone_key_into_voxelbackbone8x(small_bag, tmp_path):
     from occmae_core.model.encoder import VoxelBackBone8x
 
@@ -354,6 +355,7 @@ def test_export_loads_every_backbone_key_into_voxelbackbone8x(small_bag, tmp_pat
     assert "loads 71 of 72" in res.stdout
 
 
+@pytest.mark.long
 def test_eval_writes_json_and_pictures(small_bag, eval_bag, tmp_path):
     run = tmp_path / "run"
     pretrain(preset("realtime"), PretrainOptions(sources=[str(small_bag)], out_dir=run, batch_size=4, epochs=1,
@@ -410,6 +412,7 @@ TRAIN_DRIVES = ("00", "01", "03")
 HELD_OUT_SCANS = (("02", "000000"), ("04", "000005"))
 
 
+@pytest.mark.long
 def test_acceptance_realtime_3_epochs_on_real_kitti(realdata, tmp_path):
     """The acceptance run: 3 epochs of the realtime preset on 36 real scans (the 6 KITTI object scans and KITTI
     odometry drives 00, 01 and 03), evaluated on scans of two drives that training never saw (odometry 02 and
@@ -546,6 +549,7 @@ def test_carving_starts_at_the_nearest_band_from_which_it_raises_every_band_beyo
     assert choose_carve_beyond(kept, [0.71, 0.49, 0.48]) == 50.0  # a band it harms stops it from starting nearer
 
 
+@pytest.mark.long
 def test_online_stage_and_eval_online_on_a_simulated_drive(sim_bag, tmp_path):
     """pretrain -> train-online -> eval --online on a simulated drive with /tf: the JSON has the issue's layout,
     the node's default threshold becomes the online one, and the pictures are written."""
@@ -623,6 +627,7 @@ def test_yaml_configs_load_safely_and_name_unknown_keys_and_wrong_types(tmp_path
             OccMAEConfig.from_yaml(path)
 
 
+@pytest.mark.long
 def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
     """A diverging run (learning rate 1e8) reaches a non-finite loss within a few steps: it stops naming the step
     and frames with the last good weights saved, or with --on-nan skip leaves those steps out and still ends; a
