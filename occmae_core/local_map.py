@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from occmae_core.config import MapConfig, VoxelConfig
-from occmae_core.rays import ray_crossings
+from occmae_core.rays import ray_mask
 
 #: values of :meth:`LocalMap.grid`, nav2's trinary costmap convention (its static layer reads 100 as lethal, -1 as
 #: unknown and anything else as free)
@@ -118,13 +118,10 @@ class LocalMap:
         hits, completions = flat[inside & obs], flat[inside & ~obs]
         t1 = time.perf_counter()
         lower = self.lower
-        crossed_flat = ray_crossings(origin - lower, (pts[observed] - lower).astype(np.float32), self.window())
+        crossed = ray_mask(origin - lower, (pts[observed] - lower).astype(np.float32), self.window()).view(-1)
         t2 = time.perf_counter()
         c = self.config
-        n = self.log_odds.numel()
-        crossed = torch.zeros(n, dtype=torch.bool)
-        crossed[crossed_flat] = True
-        delta = torch.zeros(n).masked_fill_(crossed, c.miss)
+        delta = torch.zeros(crossed.numel()).masked_fill_(crossed, c.miss)
         delta[completions] = c.completion
         delta[hits] = c.hit
         log_odds = self.log_odds.view(-1)

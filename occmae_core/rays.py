@@ -57,11 +57,27 @@ def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, mi
     return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
 
 
+def ray_mask(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, use_native: bool | None = None
+             ) -> torch.Tensor:
+    """[nz, ny, nx] bool: the voxels :func:`ray_crossings` lists, set in a grid. Where the native kernels build,
+    they set them as they enumerate them, without the list (millions of indices for a 64-beam cloud through the
+    local map's window: its copy and its scatter took more than the traversal itself)."""
+    mask = torch.zeros(grid_shape(voxel), dtype=torch.bool)
+    flat = mask.view(-1)
+
+    def mark(idx: torch.Tensor) -> None:
+        flat[idx] = True
+
+    _traverse(origin, points, voxel, CHUNK_SAMPLES, 0.0, mark, use_native, mask)
+    return mask
+
+
 def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int, min_range: float,
-              mark_flat, use_native: bool | None = None) -> None:
+              mark_flat, use_native: bool | None = None, mask: torch.Tensor | None = None) -> None:
     """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time. The crossings are
     enumerated by the native kernels where they build (``use_native`` None or True; False: PyTorch), which give
-    the same voxels."""
+    the same voxels; given ``mask`` ([nz, ny, nx] bool), the native kernels set them there instead of calling
+    ``mark_flat``."""
     nz, ny, nx = grid_shape(voxel)
     if min_range > 0 and len(points):
         # the horizontal distance from the origin grows along every ray: a ray ending nearer never gets there
@@ -104,6 +120,10 @@ def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_
     first_cell = torch.floor(p_in)
     crossings = (torch.floor(p_out) - first_cell).abs().long()  # (R, 3) planes crossed per axis
     if use_native is not False and native.library() is not None:
+        if mask is not None:
+            native.ray_cells(o.contiguous(), u.contiguous(), p_in.contiguous(), crossings.contiguous(), (nz, ny, nx),
+                             mask)
+            return
         # the same enumeration in C++ (native.ray_cells), a chunk of rays of about chunk_samples voxels at a time
         ends = torch.cumsum(1 + crossings.sum(dim=1), 0)
         start = 0

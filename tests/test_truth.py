@@ -8,7 +8,7 @@ import torch
 
 from occmae_core.config import VoxelConfig
 from occmae_core.sources.frame import Frame, FrameOrigin
-from occmae_core.rays import ray_free_space
+from occmae_core.rays import grid_shape, ray_free_space
 from occmae_core.truth import fused_truth, voxel_hits
 
 #: 1 m voxels over x -10..10, y -5..15, z -2..2 (not symmetric: the y axis is offset)
@@ -220,9 +220,10 @@ def test_online_samples_take_the_scene_target_from_the_drives_own_simulation(sim
 def test_native_and_pytorch_traversals_give_the_same_voxels():
     """Exactly the same flat indices, repeats included: random rays from an asymmetric origin, rays that start
     outside the grid, rays along an axis, and rays from a voxel corner to voxel corners (where a rounding
-    difference would pick another voxel); with and without a minimum range, and in chunks of a few voxels."""
+    difference would pick another voxel); with and without a minimum range, and in chunks of a few voxels. The
+    native grid of the same voxels (``ray_mask``, what the local map fuses) holds exactly those."""
     from occmae_core.model import native
-    from occmae_core.rays import ray_crossings
+    from occmae_core.rays import ray_crossings, ray_mask
 
     if native.library() is None:
         pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
@@ -238,5 +239,9 @@ def test_native_and_pytorch_traversals_give_the_same_voxels():
             a = ray_crossings(origin, ends, grid, min_range, use_native=True)
             b = ray_crossings(origin, ends, grid, min_range, use_native=False)
             assert len(a) > 0 and torch.equal(torch.sort(a).values, torch.sort(b).values), (origin, min_range)
+        want = torch.zeros(grid_shape(grid), dtype=torch.bool)
+        want.view(-1)[ray_crossings(origin, ends, grid, use_native=False)] = True
+        for use_native in (True, False):
+            assert torch.equal(ray_mask(origin, ends, grid, use_native=use_native), want), (origin, use_native)
         chunked = ray_free_space(origin, ends, grid, chunk_samples=7, use_native=True)
         assert torch.equal(chunked, ray_free_space(origin, ends, grid, use_native=False))

@@ -100,7 +100,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_set_dense_cells.argtypes, lib.occ_set_dense_cells.restype = [i64], i64
     lib.occ_conv_map.argtypes = [p, i64, p, i64, p, p, p, p, p, i32]
     lib.occ_conv_map.restype = None
-    lib.occ_ray_cells.argtypes, lib.occ_ray_cells.restype = [p, p, p, p, i64, p, p], i64
+    lib.occ_ray_cells.argtypes, lib.occ_ray_cells.restype = [p, p, p, p, i64, p, p, p], i64
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
     lib.occ_shortcut_add.argtypes = [p, i32, i32, i32, i32, p, i64, p]
@@ -214,12 +214,13 @@ def conv_map(in_coords: torch.Tensor, out_coords: torch.Tensor, shape, kernel, s
     return nbr
 
 
-def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossings: torch.Tensor, shape
-              ) -> torch.Tensor:
+def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossings: torch.Tensor, shape,
+              mask: torch.Tensor | None = None) -> torch.Tensor | None:
     """Flat indices (z * ny + y) * nx + x into a grid of ``shape`` (nz, ny, nx) of the voxels the rays cross:
     per ray (voxel units, float64: ``origin`` (3,), direction ``u`` (R, 3), entry point ``p_in`` (R, 3), and
     ``crossings`` (R, 3) int64, the integer planes it passes per axis), its entry voxel and the voxel beyond each
-    plane; what :func:`occmae_core.rays.ray_crossings` enumerates in PyTorch, the same voxels exactly."""
+    plane; what :func:`occmae_core.rays.ray_crossings` enumerates in PyTorch, the same voxels exactly. With
+    ``mask`` (a contiguous bool grid of ``shape``), those voxels are set True there instead, and None returned."""
     lib = library()
     _check(origin, torch.float64, (3,), "origin")
     _check(u, torch.float64, (None, 3), "u")
@@ -227,9 +228,13 @@ def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossin
     _check(crossings, torch.int64, (len(u), 3), "crossings")
     if len(crossings) and int(crossings.min()) < 0:
         raise ValueError("crossings: counts of planes cannot be negative")
-    out = torch.empty(len(u) + int(crossings.sum()), dtype=torch.int64)
     grid = _triple(shape)  # held here: a temporary's buffer would be freed before the call reads it
-    n = lib.occ_ray_cells(_ptr(origin), _ptr(u), _ptr(p_in), _ptr(crossings), len(u), _ptr(grid), _ptr(out))
+    if mask is not None:
+        _check(mask, torch.bool, tuple(int(n) for n in shape), "mask")
+        lib.occ_ray_cells(_ptr(origin), _ptr(u), _ptr(p_in), _ptr(crossings), len(u), _ptr(grid), None, _ptr(mask))
+        return None
+    out = torch.empty(len(u) + int(crossings.sum()), dtype=torch.int64)
+    n = lib.occ_ray_cells(_ptr(origin), _ptr(u), _ptr(p_in), _ptr(crossings), len(u), _ptr(grid), _ptr(out), None)
     return out[:n]
 
 

@@ -529,18 +529,24 @@ int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_
 // from its entry point p_in, the voxel p_in lies in, then for each axis a the crossings[a] integer planes it
 // passes, each giving the voxel beyond it. Every operation is the PyTorch version's, in the same order and float64,
 // and FMA contraction is off for this function, so both give the same voxels even where a ray meets a plane at a
-// voxel's edge. Writes rays + the sum of crossings indices to out; returns that count.
+// voxel's edge. Writes rays + the sum of crossings indices to out, or, where mask is given (a grid of the same
+// shape, one byte per voxel), sets each of those voxels to 1 there instead (what the local map needs, without
+// the list); returns the count.
 __attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double* o, const double* u,
                                                                     const double* p_in, const int64_t* crossings,
                                                                     int64_t rays, const int32_t* shape,
-                                                                    int64_t* out) {
+                                                                    int64_t* out, uint8_t* mask) {
     const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
     const int64_t bound[3] = {nx, ny, nz};  // the voxel units' axes are x, y, z
     int64_t n = 0;
     auto emit = [&](const int64_t* idx) {
         int64_t c[3];
         for (int b = 0; b < 3; ++b) c[b] = std::min(std::max(idx[b], int64_t(0)), bound[b] - 1);  // box faces
-        out[n++] = (c[2] * ny + c[1]) * nx + c[0];
+        const int64_t flat = (c[2] * ny + c[1]) * nx + c[0];
+        if (mask)
+            mask[flat] = 1, ++n;
+        else
+            out[n++] = flat;
     };
     for (int64_t r = 0; r < rays; ++r) {
         const double* ur = u + 3 * r;
