@@ -10,7 +10,8 @@
    and OctoMap's insertion of the same cloud, medians of this run. One PNG per drive in --out.
 2. Moving objects (the simulated drive, whose scene gives the exact occupancy at every sweep): every cell that a
    moving object occupied at sweep t - 1 and left at t (the scene at both sweeps sampled in the same box around
-   the sensor at t, so that static surfaces cancel), that the method held occupied at t: how many clouds until
+   the sensor at t, so that static surfaces cancel; a cell with a return of sweep t is occupied at t), that the
+   method held occupied at t: how many clouds until
    it reads free (p50, p95, max), the share within 5 clouds, those held longer (and how many of them the cloud of
    that moment itself fills: its output for the map, its returns for OctoMap), and those still occupied when the
    drive ended or the object came back; the same for OctoMap in its own 0.4 m cubes.
@@ -151,7 +152,11 @@ def moving_objects(bag: Path) -> None:
         held = {"map": lambda k: local.sample(key_centres(k, lattices["map"]))[0].numpy(),
                 "octomap": lambda k: np.isin(k, octo_occupied)}
         for m, size in lattices.items():
-            now = set(lattice_keys(surface, size).tolist())
+            # occupied now: a surface sample or a return of this sweep in the cell (the samples, half a voxel
+            # apart, miss cells that a surface only clips; a return lands on a surface by construction). Left: a
+            # cell of the sweep before's samples that neither holds now (its returns would not cancel: the sensor
+            # moved between them)
+            now = set(lattice_keys(surface, size).tolist()) | set(lattice_keys(world, size).tolist())
             left = np.zeros(0, np.int64)
             if before is not None:
                 left = np.array(sorted(set(lattice_keys(before, size).tolist()) - now), np.int64)
