@@ -157,14 +157,17 @@ class MapConfig:
     far the window reaches below the sensor. Per cloud, every voxel's log-odds is first multiplied by ``decay``,
     then changes by ``hit`` where a return lands (a voxel that read free first forgets that: a return is a surface
     now, whatever was there before), by ``completion`` where the decoder publishes a voxel that holds no return,
-    and by ``miss`` (negative) where a ray from the sensor to a return crossed and the cloud publishes nothing; the
-    sum is clamped to [clamp_min, clamp_max]. threshold: probability at or above which a map voxel is occupied.
+    by ``crossed_completion`` where it publishes one that a ray of the same cloud crossed, and by ``miss``
+    (negative) where a ray from the sensor to a return crossed and the cloud publishes nothing; the sum is clamped
+    to [clamp_min, clamp_max]. threshold: probability at or above which a map voxel is occupied.
 
     The defaults were chosen on KITTI drives 00, 01 and 03 (drives 02 and 04 held out), judged by what the next
     half second reveals (``occmae eval --map``): with ``completion`` below the threshold's log-odds, a completion
     is published once four clouds in a row agree on it (0.2, 0.32, 0.39, 0.44 against 0.41); ``decay`` 0.6 lets an unconfirmed return fade within about four
     clouds (0.4 s), and ``miss`` at ``clamp_min`` makes a ray through a voxel now win over any history, so a
-    moving object's old voxels read free on the first cloud that sees through them. OctoMap's own values (hit 0.85,
+    moving object's old voxels read free on the first cloud that sees through them. ``crossed_completion`` 0 (the
+    decoder and the rays disagree: the voxel only decays) scored above both the completion's 0.2 and a miss of -0.5
+    on the tuning drives, and leaves fewer cells a moving object left held (docs/results.md). OctoMap's own values (hit 0.85,
     miss -0.41, clamping -2.0 .. 3.5, no decay) keep a cell that a parked car saturated occupied for 9 clouds of
     misses; ``decay`` 1.0 gives a map that keeps every return until a ray crosses it (measured in docs/results.md).
     """
@@ -173,6 +176,7 @@ class MapConfig:
     z_below_m: float = 5.0
     hit: float = 0.85
     completion: float = 0.2
+    crossed_completion: float = 0.0
     miss: float = -2.0
     clamp_min: float = -2.0
     clamp_max: float = 2.0
@@ -255,6 +259,9 @@ class OccMAEConfig:
                               "positive (log-odds)")
         if not 0.0 < mp.threshold < 1.0:
             raise ConfigError(f"map.threshold {mp.threshold} must lie in (0, 1)")
+        if not mp.miss <= mp.crossed_completion <= mp.completion:
+            raise ConfigError(f"map.crossed_completion {mp.crossed_completion} must lie between map.miss {mp.miss} "
+                              f"and map.completion {mp.completion}")
         if not 0.0 < mp.decay <= 1.0:
             raise ConfigError(f"map.decay {mp.decay} must lie in (0, 1] (1: no decay)")
 

@@ -5,7 +5,8 @@ holds a return) are moved into the fixed frame at the cloud's pose. Every map vo
 then changes once:
 
 - ``hit`` where a return lands (a voxel that read free first forgets it),
-- ``completion`` where the decoder publishes a voxel that holds no return (what the sweep did not see),
+- ``completion`` where the decoder publishes a voxel that holds no return (what the sweep did not see), or
+  ``crossed_completion`` where a ray of the same cloud crossed that voxel (the two disagree),
 - ``miss`` (negative) where a ray from the sensor to a return crossed and the cloud publishes nothing,
 
 and is clamped to [clamp_min, clamp_max]: OctoMap's rule with a decay and the decoder's completions as a weaker
@@ -122,7 +123,7 @@ class LocalMap:
         t2 = time.perf_counter()
         c = self.config
         delta = torch.zeros(crossed.numel()).masked_fill_(crossed, c.miss)
-        delta[completions] = c.completion
+        delta[completions] = torch.where(crossed[completions], c.crossed_completion, c.completion)
         delta[hits] = c.hit
         log_odds = self.log_odds.view(-1)
         if c.decay != 1.0:

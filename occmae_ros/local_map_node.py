@@ -48,8 +48,8 @@ MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=Qo
 INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE)
 FIELDS = ("x", "y", "z", "probability", "observed")
 #: every parameter the node declares, in declaration order
-PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion", "miss",
-                   "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min", "bev_z_max", "publish_rate",
+PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
+                   "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min", "bev_z_max", "publish_rate",
                    "transform_timeout", "sensor_in_base", "num_threads", "nice")
 
 
@@ -77,6 +77,8 @@ class LocalMapNode(Node):
         p("z_below", float(m.z_below_m), _describe("window reach below the sensor (m)", 0.0, 100.0))
         p("hit", float(m.hit), _describe("log-odds added where a return lands", 0.01, 10.0))
         p("completion", float(m.completion), _describe("log-odds added where the decoder completes", 0.0, 10.0))
+        p("crossed_completion", float(m.crossed_completion),
+          _describe("log-odds added where the decoder completes a voxel that a ray of the cloud crossed", -10.0, 10.0))
         p("miss", float(m.miss), _describe("log-odds added where a ray crossed", -10.0, -0.01))
         p("clamp_min", float(m.clamp_min), _describe("lowest log-odds", -20.0, -0.01))
         p("clamp_max", float(m.clamp_max), _describe("highest log-odds", 0.01, 20.0))
@@ -98,7 +100,8 @@ class LocalMapNode(Node):
         size = (float(g("size_xy")), float(g("size_xy")), float(g("size_z")))
         self.map_config = config.merged({"map": {
             "size_m": list(size), "z_below_m": float(g("z_below")), "hit": float(g("hit")),
-            "completion": float(g("completion")), "miss": float(g("miss")), "clamp_min": float(g("clamp_min")),
+            "completion": float(g("completion")), "crossed_completion": float(g("crossed_completion")),
+            "miss": float(g("miss")), "clamp_min": float(g("clamp_min")),
             "clamp_max": float(g("clamp_max")), "decay": float(g("decay")), "threshold": float(g("threshold"))}}).map
         self.map = LocalMap(config.voxel.voxel_size, self.map_config)
         self.map_frame = str(g("map_frame")).lstrip("/")

@@ -91,11 +91,27 @@ def test_decay_lets_an_unconfirmed_return_fade_and_completions_need_four_clouds(
     assert known_at(m, [6.05, 6.05, 0.05]) == [False]  # no ray goes to a completion: what lies before it is unknown
 
 
-def test_within_one_cloud_a_return_beats_a_completion_and_a_completion_beats_a_ray():
-    m = LocalMap(VOXEL)
+def log_odds_at(m: LocalMap, xyz) -> float:
+    flat, inside = m._cells(np.array([xyz], np.float64))
+    assert bool(inside[0])
+    return float(m.log_odds.view(-1)[flat[0]])
+
+
+def test_within_one_cloud_a_return_beats_a_completion_and_a_ray_through_a_completion_only_lets_it_decay():
     wall, completed = [20.1, 0.1, 0.1], [10.1, 0.1, 0.1]  # the completion lies on the ray to the wall
     xyz = np.array([wall, completed], np.float32)
-    for _ in range(4):  # completion 0.2 per cloud, decay 0.6: 0.435 after four, above 0.405
+    m = LocalMap(VOXEL)  # completion 0.2, crossed_completion 0.0, decay 0.6
+    for _ in range(4):  # the completion alone (no ray crosses it): 0.2, 0.32, 0.392, 0.4352 > 0.405
+        m.fuse(xyz[1:], np.ones(1, np.float32), np.zeros(1, bool), pose(0.0, 0.0, 0.0))
+    assert occupied_at(m, completed) == [True]
+    # now the wall is seen through it while the decoder still completes it: neither a completion nor a miss, the
+    # decay alone (0.4352 * 0.6); the wall's own voxel takes the hit
+    m.fuse(xyz, np.ones(2, np.float32), np.array([True, False]), pose(0.0, 0.0, 0.0))
+    assert log_odds_at(m, completed) == pytest.approx(0.4352 * 0.6, abs=1e-6)
+    assert occupied_at(m, wall, completed) == [True, False] and known_at(m, completed) == [True]
+    # with crossed_completion = completion the decoder's word wins over its own rays: occupied after four clouds
+    m = LocalMap(VOXEL, dataclasses.replace(MapConfig(), crossed_completion=0.2))
+    for _ in range(4):
         m.fuse(xyz, np.ones(2, np.float32), np.array([True, False]), pose(0.0, 0.0, 0.0))
     assert occupied_at(m, wall, completed) == [True, True]
     # a voxel the rays have made free reads occupied as soon as a return lands in it: the surface is there now
@@ -173,4 +189,6 @@ def test_map_values_that_cannot_work_are_named():
         OccMAEConfig.from_dict({"map": {"decay": 0.0}})
     with pytest.raises(ConfigError, match="map.z_below_m"):
         OccMAEConfig.from_dict({"map": {"z_below_m": 9.0}})
+    with pytest.raises(ConfigError, match="map.crossed_completion 0.5 must lie between map.miss -2.0 and map.completion 0.2"):
+        OccMAEConfig.from_dict({"map": {"crossed_completion": 0.5}})
     assert dataclasses.asdict(OccMAEConfig().map) == dataclasses.asdict(MapConfig())
