@@ -49,8 +49,8 @@ INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=
 FIELDS = ("x", "y", "z", "probability", "observed")
 #: every parameter the node declares, in declaration order
 PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
-                   "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min", "bev_z_max", "publish_rate",
-                   "transform_timeout", "sensor_in_base", "num_threads", "nice")
+                   "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min",
+                   "bev_z_max", "publish_rate", "transform_timeout", "sensor_in_base", "num_threads", "nice")
 
 
 def euler_pose(xyz_rpy: list[float]) -> np.ndarray:

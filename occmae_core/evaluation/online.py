@@ -124,8 +124,8 @@ def evaluate_online(checkpoint: str, sources: list[str], topic: str | None = Non
     true occupancy. ``threshold`` and ``carve_beyond`` (m; infinity: nothing carved) default to the checkpoint's,
     as in the node; ``max_range`` (m, horizontal) leaves farther points out of the input, as the node's parameter
     (the ground truth keeps them); ``model_range`` (m) gives the model only the voxels within it, as the node's
-    parameter (the others are published as observed). A damaged bag stops it before any scoring unless ``skip_bad`` (then its readable frames are
-    scored)."""
+    parameter (the others are published as observed). A damaged bag stops it before any scoring unless
+    ``skip_bad`` (then its readable frames are scored)."""
     from occmae_core.checkpoint import load_model
     from occmae_core.features import point_features
     from occmae_core.online import OnlinePredictor

@@ -671,7 +671,7 @@ PhaseRow pick_phase_row(int v, std::integer_sequence<int, Vs...>) {
 #endif
 
 #ifndef __AVX512F__
-constexpr int MAX_ACC = 12;  // accumulator vectors of a segment: 12 of 8, with the broadcasts and a load in 16 registers
+constexpr int MAX_ACC = 12;  // accumulator vectors of a segment: 12 of 8, the broadcasts and a load in 16 registers
 constexpr int MAX_T = 3;     // x taps of one segment
 
 // y[t][a - a0] for t in 0 .. T - 1 and a in a0 .. a0 + W V - 1: the contribution of x tap tx0 + t at input x
@@ -702,8 +702,8 @@ void tap_segment(const float* const* rows, const float* const* w_rows, int n_row
 
 using TapSegment = void (*)(const float* const*, const float* const*, int, int, int64_t, int, int, float* const*);
 template <int T, int... Vs>
-void fill_segments(TapSegment* table, std::integer_sequence<int, Vs...>) {
-    ((table[Vs + 1] = Vs + 1 <= MAX_ACC / T ? tap_segment<T, (Vs + 1 <= MAX_ACC / T ? Vs + 1 : 1)> : nullptr), ...);
+void fill_segments(TapSegment* table, std::integer_sequence<int, Vs...>) {  // table[v]: v vectors, 1 .. MAX_ACC / T
+    ((table[Vs + 1] = tap_segment<T, Vs + 1>), ...);
 }
 
 // occ_conv_transpose3d_f32 without AVX-512. Output rows go by (yo, zo), all output channels of one together. Per
@@ -732,9 +732,9 @@ int conv_transpose3d_packed(const float* x, int c_in, int z_in, int y_in, int x_
     const int per_y = (ky + sy - 1) / sy + 1;     // iy rows alive at once: those of yo and of yo + 1
     const int max_rows = ((kz + sz - 1) / sz) * ((ky + sy - 1) / sy);  // (iz, iy) rows one (zo, yo) reads
     TapSegment segment[MAX_T + 1][MAX_ACC + 1] = {};
-    fill_segments<1>(segment[1], std::make_integer_sequence<int, MAX_ACC>{});
-    fill_segments<2>(segment[2], std::make_integer_sequence<int, MAX_ACC>{});
-    fill_segments<3>(segment[3], std::make_integer_sequence<int, MAX_ACC>{});
+    fill_segments<1>(segment[1], std::make_integer_sequence<int, MAX_ACC / 1>{});
+    fill_segments<2>(segment[2], std::make_integer_sequence<int, MAX_ACC / 2>{});
+    fill_segments<3>(segment[3], std::make_integer_sequence<int, MAX_ACC / 3>{});
     // the weights as [c_out][tz][ty][c_in][tx]: what one input row and channel multiplies, adjacent
     std::vector<float> wt(size_t(c_in) * w_ci);
     for (int ci = 0; ci < c_in; ++ci)
