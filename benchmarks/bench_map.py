@@ -1,24 +1,29 @@
 """The rolling local map against OctoMap, in one run: quality, cost per cloud, moving objects, memory.
 
-    python benchmarks/bench_map.py [--sim-frames 60] [--memory-clouds 2000] [--out DIR] [--parts quality,moving,memory]
+    python benchmarks/bench_map.py [--sim-frames 60] [--memory-clouds 2000] [--out DIR]
+                                   [--parts quality,moving,memory,values]
 
 1. Quality and cost (``occmae eval --map``'s code, bundled checkpoint: simulator drives only, so every real drive
    is unseen by it): on each KITTI odometry drive (02 and 04 held out of the map's tuning; 00, 01, 03 tuned on)
-   and a simulated drive (hdl64, seed 77). At each frame t the map fused from frames 0..t, OctoMap fusing the
-   raw clouds 0..t, the single-cloud output and the input, against the truth of frames t..t+5; IoU over known
-   voxels; the map with ``decay`` 1.0 beside (a map that keeps every return until a ray crosses it). Fusion cost
-   and OctoMap's insertion of the same cloud, medians of this run. One PNG per drive in --out.
+   and a simulated drive (hdl64, seed 77). At each frame t the map fused from the returns of frames 0..t and the
+   node's completions of them, OctoMap fusing the raw clouds 0..t, the single-cloud output and the input, against
+   the truth of frames t..t+5, each on its own lattice (the map and OctoMap the fixed frame's, the others the
+   sensor's); IoU over known voxels; the map with ``decay`` 1.0 beside (a map that keeps every return until a ray
+   crosses it). Fusion cost and OctoMap's insertion of the same cloud, medians of this run. One PNG per drive in
+   --out.
 2. Moving objects (the simulated drive, whose scene gives the exact occupancy at every sweep): every cell that a
    moving object occupied at sweep t - 1 and left at t (the scene at both sweeps sampled in the same box around
    the sensor at t, so that static surfaces cancel; a cell with a return of sweep t is occupied at t), that the
-   method held occupied at t: how many clouds until
-   it reads free (p50, p95, max), the share within 5 clouds, those held longer (and how many of them the cloud of
-   that moment itself fills: its output for the map, its returns for OctoMap), and those still occupied when the
-   drive ended or the object came back; the same for OctoMap in its own 0.4 m cubes.
+   method held occupied at t: how many clouds until it reads free (p50, p95, max), the share within 5 clouds,
+   those held longer (and how many of them the cloud of that moment itself fills: its returns and the node's
+   completions for the map, its returns for OctoMap), and those still occupied when the drive ended or the
+   object came back; the same for OctoMap in its own 0.4 m cubes.
 3. Memory: a 2,000-cloud simulated drive (vlp16, a 3 km street) through the node's inference and the map: the
    process's resident memory and the fusion time at clouds 100, 500, 1000, 2000.
+4. Values (``--parts values``, not by default): the map's IoU on the tuning drives with one of its values
+   changed at a time (``VALUES``).
 
-About 15 minutes on 2 cores.
+About 15 minutes on 2 cores (the values 10 more).
 """
 from __future__ import annotations
 
@@ -56,12 +61,37 @@ def quality(drives: dict[str, Path], out: Path) -> None:
         iou = {m: res[m]["iou"] for m in ("map", "octomap", "single", "input")}
         cost = res["cost_ms"]
         rows.append([name, f"{iou['map']:.3f}", f"{iou['octomap']:.3f}", f"{iou['map'] - iou['octomap']:+.3f}",
-                     f"{iou['single']:.3f}", f"{iou['input']:.3f}", f"{keep['map']['iou']:.3f}",
+                     f"{iou['single']:.3f}", f"{iou['input']:.3f}",
+                     f"{res['map']['precision']:.3f} / {res['single']['precision']:.3f}", f"{keep['map']['iou']:.3f}",
                      f"{cost['map_per_cloud']:.1f}", f"{cost['octomap_per_cloud']:.1f}",
                      f"{cost['map_per_cloud'] / cost['octomap_per_cloud']:.2f}", res["scored_frames"],
                      "yes" if iou["map"] >= iou["octomap"] + 0.05 and iou["map"] > iou["single"] else "no"])
-    print(table(["drive", "map IoU", "OctoMap", "map - OctoMap", "single cloud", "input", "map, decay 1.0",
+    print(table(["drive", "map IoU", "OctoMap", "map - OctoMap", "single cloud", "input",
+                 "precision: map / single", "map, decay 1.0",
                  "fusion ms", "OctoMap ms", "cost ratio", "scored frames", ">= OctoMap + 0.05 and > single"], rows))
+
+
+#: the map's values changed one at a time (``values``): what the defaults were chosen against
+VALUES = {
+    "the defaults": {},
+    "crossed_completion 0.2 (the completion's own)": {"crossed_completion": 0.2},
+    "crossed_completion -0.5": {"crossed_completion": -0.5},
+    "crossed_completion -2.0 (the miss)": {"crossed_completion": -2.0},
+    "OctoMap's values, no decay": {"hit": 0.85, "miss": -0.41, "crossed_completion": -0.41, "clamp_min": -2.0,
+                                   "clamp_max": 3.5, "decay": 1.0, "threshold": 0.5},
+    "completion as strong as a hit (0.85)": {"completion": 0.85},
+    "threshold 0.5": {"threshold": 0.5},
+}
+
+
+def values(drives: dict[str, Path]) -> None:
+    tuning = {name: path for name, path in drives.items() if "tuned on" in name}
+    rows = []
+    for label, change in VALUES.items():
+        ious = [evaluate_map(str(CHECKPOINT), [str(path)], progress=False, octomap=False,
+                             map_overrides=change or None)["map"]["iou"] for path in tuning.values()]
+        rows.append([label, *(f"{v:.3f}" for v in ious), f"{np.mean(ious):.3f}"])
+    print(table(["map values", *(n.split()[0] for n in tuning), "mean"], rows))
 
 
 class Vacated:
@@ -135,11 +165,12 @@ def moving_objects(bag: Path) -> None:
         pts = predictor.in_range(point_features(f, config.features))
         with torch.no_grad():
             res = predictor.process(pts)
-        local.fuse(res.occupied_xyz, res.probabilities, res.observed, pose)
+        local.fuse(pts, res.completions(), pose)
         world = pts[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
         octo.insert(world, pose[:3, 3])
-        published = res.occupied_xyz.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-        this_cloud = {"map": set(lattice_keys(published, lattices["map"]).tolist()),
+        completed = res.completions().astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+        this_cloud = {"map": set(lattice_keys(completed, lattices["map"]).tolist())
+                      | set(lattice_keys(world, lattices["map"]).tolist()),
                       "octomap": set(lattice_keys(world, lattices["octomap"]).tolist())}
         origin = sim.sensor_pose(f.origin.index)[:3, 3]
         lo, hi = r[:3] + origin, r[3:] + origin
@@ -182,7 +213,7 @@ def memory(clouds: int) -> None:
         with torch.no_grad():
             res = predictor.process(pts.astype(np.float32))
         t0 = time.perf_counter()
-        local.fuse(res.occupied_xyz, res.probabilities, res.observed, f.sensor_pose)
+        local.fuse(pts, res.completions(), f.sensor_pose)
         times.append((time.perf_counter() - t0) * 1e3)
         if i + 1 in marks:
             rss = int(Path("/proc/self/statm").read_text().split()[1]) * 4096
@@ -199,7 +230,8 @@ def main() -> None:
     ap.add_argument("--sim-frames", type=int, default=60, help="sweeps of the simulated drive (hdl64, seed 77)")
     ap.add_argument("--memory-clouds", type=int, default=2000, help="clouds of the memory drive (0: skip)")
     ap.add_argument("--out", default="map_pngs", help="folder for the bird's-eye pictures")
-    ap.add_argument("--parts", default="quality,moving,memory", help="comma-separated: quality, moving, memory")
+    ap.add_argument("--parts", default="quality,moving,memory",
+                    help="comma-separated: quality, moving, memory, values")
     args = ap.parse_args()
     torch.set_num_threads(2)
     print(processor())
@@ -214,6 +246,9 @@ def main() -> None:
         if "quality" in parts:
             print("\n## quality and cost per cloud")
             quality(drives, out)
+        if "values" in parts:
+            print("\n## the map's values, one at a time (tuning drives)")
+            values(drives)
         if "moving" in parts:
             print("\n## cells a moving object left (simulated drive)")
             moving_objects(bag)

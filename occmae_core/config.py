@@ -166,8 +166,8 @@ class MapConfig:
     is published once four clouds in a row agree on it (0.2, 0.32, 0.39, 0.44 against 0.41); ``decay`` 0.6 lets an unconfirmed return fade within about four
     clouds (0.4 s), and ``miss`` at ``clamp_min`` makes a ray through a voxel now win over any history, so a
     moving object's old voxels read free on the first cloud that sees through them. ``crossed_completion`` 0 (the
-    decoder and the rays disagree: the voxel only decays) scored above both the completion's 0.2 and a miss of -0.5
-    on the tuning drives, and leaves fewer cells a moving object left held (docs/results.md). OctoMap's own values
+    decoder and the rays disagree: the voxel only decays) scored above the completion's 0.2, -0.5 and the miss's
+    -2.0 on the tuning drives (docs/results.md). OctoMap's own values
     (hit 0.85, miss -0.41, clamping -2.0 .. 3.5, no decay) keep a cell that a parked car saturated occupied for 9 clouds of
     misses; ``decay`` 1.0 gives a map that keeps every return until a ray crosses it (measured in docs/results.md).
     """

@@ -1,7 +1,7 @@
 """A rolling local map for planners: the node's per-cloud occupancy fused over time in a fixed frame.
 
-Per cloud (:meth:`LocalMap.fuse`), the published voxels (sensor frame, each with its probability and whether it
-holds a return) are moved into the fixed frame at the cloud's pose. Every map voxel's log-odds decays by a factor,
+Per cloud (:meth:`LocalMap.fuse`), the cloud's returns and the node's completions (the voxels it publishes that
+hold no return) are moved into the fixed frame at the cloud's pose. Every map voxel's log-odds decays by a factor,
 then changes once:
 
 - ``hit`` where a return lands (a voxel that read free first forgets it),
@@ -13,7 +13,8 @@ and is clamped to [clamp_min, clamp_max]: OctoMap's rule with a decay and the de
 kind of hit (:class:`~occmae_core.config.MapConfig` holds the values, and why they differ from OctoMap's). A voxel that no ray and no output has reached stays unknown. The map is a dense
 grid of ``size_m`` around the sensor, axis-aligned in the fixed frame, that follows the sensor a whole voxel at a
 time (what leaves the window is forgotten), so memory and time per cloud are the same after a minute or an hour.
-The rays are traversed by :mod:`occmae_core.rays` (the ground truth's exact traversal, one ray per returned voxel).
+The rays are traversed by :mod:`occmae_core.rays` (the ground truth's exact traversal, one ray per lattice cell of
+returns).
 """
 from __future__ import annotations
 
@@ -86,44 +87,75 @@ class LocalMap:
 
     def _cells(self, points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Flat window indices (z-major) of (M, 3) fixed-frame points, and which of them lie in the window."""
+        local = torch.from_numpy((np.asarray(points, dtype=np.float64) - self.lower).astype(np.float32))
+        return self._flat([local[:, 0], local[:, 1], local[:, 2]])
+
+    def _flat(self, axes: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`_cells` for the x, y and z columns ((M,) float32 each) of points relative to the window's
+        lower corner, m (float32 is exact to far below a voxel over the window)."""
         nz, ny, nx = self.shape
-        idx = torch.from_numpy(np.floor((points - self.lower) / self.voxel_size).astype(np.int64))
-        inside = ((idx >= 0) & (idx < torch.tensor([nx, ny, nz]))).all(dim=1)
-        return (idx[:, 2] * ny + idx[:, 1]) * nx + idx[:, 0], inside
+        flat = torch.zeros(len(axes[0]), dtype=torch.long)
+        inside = torch.ones(len(axes[0]), dtype=torch.bool)
+        for v, n, stride, size in zip(axes, (nx, ny, nz), (1, nx, nx * ny), self.voxel_size):
+            i = torch.floor(v * (1.0 / float(size))).long()
+            inside &= (i >= 0) & (i < n)
+            flat += i * stride
+        return flat, inside
+
+    def _to_window(self, points: np.ndarray, pose: np.ndarray) -> list[torch.Tensor]:
+        """x, y and z columns ((N,) float32 each) of (N, >= 3) sensor-frame points moved by ``pose`` (4, 4) into
+        the window's corner frame, m: column by column, three times faster than a matrix product of (N, 3)."""
+        p = torch.from_numpy(np.asarray(points, dtype=np.float32))
+        offset = pose[:3, 3] - self.lower
+        out = []
+        for row, shift in zip(pose[:3, :3], offset):
+            v = p[:, 0] * float(row[0])
+            v += p[:, 1] * float(row[1])
+            v += p[:, 2] * float(row[2])
+            v += float(shift)
+            out.append(v)
+        return out
 
     # ------------------------------------------------------------------ fusion
-    def fuse(self, xyz: np.ndarray, probability: np.ndarray, observed: np.ndarray, pose: np.ndarray
-             ) -> dict[str, float]:
-        """Fuse one cloud's published occupancy.
+    def fuse(self, returns: np.ndarray, completions: np.ndarray, pose: np.ndarray) -> dict[str, float]:
+        """Fuse one cloud: its returns and the node's completions of it.
 
         Args:
-            xyz: (K, 3) voxel centres in the sensor frame, m (``OnlineResult.occupied_xyz``).
-            probability: (K,) their probabilities (unused beyond the split below: every published voxel is
-                occupied by the node's own threshold).
-            observed: (K,) bool, the voxel holds a return of this cloud (``OnlineResult.observed``); rays are cast
-                from the sensor to these.
+            returns: (N, >= 3) the cloud's points (x, y, z first), sensor frame, m. Each is a hit in the map voxel
+                it lies in, and one ray is cast from the sensor to each map voxel holding returns (to their mean);
+                returns beyond the window do neither.
+            completions: (K, 3) centres of the voxels the node publishes that hold no return
+                (``OnlineResult.completions()``: ``~/occupancy``'s points whose ``observed`` is 0), sensor frame, m.
             pose: (4, 4) the sensor in the fixed frame at the cloud's stamp.
+
+        The returns go in themselves, not the node's voxels that hold them: the node's voxels lie on the sensor's
+        lattice, which the sensor's motion shifts and turns against the map's, so a voxel's centre falls in a map
+        voxel that its returns may miss by up to half a voxel (measured: such voxels held cells a moving car left
+        for as long as it drove beside the sensor).
 
         Returns the stages' times in ms (``follow``, ``rays``, ``update``).
         """
-        del probability  # the node's threshold already decided; its ranking below that is not a measurement
         t0 = time.perf_counter()
         pose = np.asarray(pose, dtype=np.float64)
         origin = pose[:3, 3]
         self.follow(origin)
         self.sensor_xyz = origin.copy()
-        observed = np.asarray(observed, dtype=bool)
-        pts = np.asarray(xyz, dtype=np.float64) @ pose[:3, :3].T + origin
-        flat, inside = self._cells(pts)
-        obs = torch.from_numpy(observed)
-        hits, completions = flat[inside & obs], flat[inside & ~obs]
+        flat, inside = self._flat(ends := self._to_window(np.asarray(returns)[:, :3], pose))
+        # one hit and one ray per map voxel holding returns (to their mean); returns beyond the window do neither:
+        # they share the key -1, the first after sorting (cheaper than selecting the others: most are inside)
+        hits, group = torch.unique(flat.masked_fill_(~inside, -1), return_inverse=True)
+        count = torch.bincount(group, minlength=len(hits)).clamp(min=1).to(torch.float32)
+        means = torch.stack([torch.zeros(len(hits)).index_add_(0, group, v) / count for v in ends], dim=1)
+        if len(hits) and int(hits[0]) < 0:
+            hits, means = hits[1:], means[1:]
+        flat, inside = self._flat(self._to_window(np.asarray(completions).reshape(-1, 3), pose))
+        completed = flat[inside]
         t1 = time.perf_counter()
-        lower = self.lower
-        crossed = ray_mask(origin - lower, (pts[observed] - lower).astype(np.float32), self.window()).view(-1)
+        crossed = ray_mask(origin - self.lower, means.numpy(), self.window()).view(-1)
         t2 = time.perf_counter()
         c = self.config
         delta = torch.zeros(crossed.numel()).masked_fill_(crossed, c.miss)
-        delta[completions] = torch.where(crossed[completions], c.crossed_completion, c.completion)
+        delta[completed] = torch.where(crossed[completed], c.crossed_completion, c.completion)
         delta[hits] = c.hit
         log_odds = self.log_odds.view(-1)
         if c.decay != 1.0:
@@ -133,7 +165,7 @@ class LocalMap:
         log_odds.clamp_(c.clamp_min, c.clamp_max)
         known = self.known.view(-1)
         known |= crossed
-        known[completions] = True
+        known[completed] = True
         known[hits] = True
         self.clouds += 1
         t3 = time.perf_counter()

@@ -48,6 +48,11 @@ class OnlineResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     observed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
+    def completions(self) -> np.ndarray:
+        """(C, 3) float32 centres (m) of the published voxels that hold no return: what the local map takes from
+        the node beside the cloud's returns (:meth:`~occmae_core.local_map.LocalMap.fuse`)."""
+        return self.occupied_xyz[~self.observed]
+
 
 class OnlinePredictor:
     """Per-cloud inference with the node's parameters.

@@ -66,7 +66,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     map_proc = None
     if local_map:  # the rolling map beside the node, fed the player's odometry
-        map_args = [str(bindir / "local_map_node"), "--ros-args", "-r", "odometry:=/bag_player/odometry"]
+        map_args = [str(bindir / "local_map_node"), "--ros-args", "-r", "points:=/points",
+                    "-r", "odometry:=/bag_player/odometry"]
         if checkpoint:
             map_args += ["-p", f"checkpoint:={checkpoint}"]
         map_proc = subprocess.Popen(map_args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

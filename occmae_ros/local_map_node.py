@@ -1,12 +1,13 @@
 """``local_map_node``: the occupancy node's clouds fused over time into a rolling local map for planners.
 
-Inputs: ``/occupancy_node/occupancy`` (sensor_msgs/PointCloud2 with x, y, z, probability and observed: ``occupancy_node``'s
-``~/occupancy``) and ``odometry`` (nav_msgs/Odometry of the robot in ``map_frame``; tf2_msgs is not on PyPI, so
-the node cannot listen to /tf: a cloud frame other than the odometry's child frame is placed by the
+Inputs: ``points`` (the LiDAR's sensor_msgs/PointCloud2, the occupancy node's own input: its returns are the
+map's hits and rays), ``/occupancy_node/occupancy`` (PointCloud2 with x, y, z, probability and observed:
+``occupancy_node``'s ``~/occupancy`` of the same cloud, same stamp: the voxels it publishes without a return are
+the map's completions) and ``odometry`` (nav_msgs/Odometry of the robot in ``map_frame``; tf2_msgs is not on PyPI,
+so the node cannot listen to /tf: a cloud frame other than the odometry's child frame is placed by the
 ``sensor_in_base`` parameter). Each cloud is fused at its stamp's pose, interpolated as tf2 does
-(:class:`~occmae_core.sources.poses.PoseBuffer`); a cloud whose pose is not known yet waits up to
-``transform_timeout`` seconds for later odometry, then is dropped with a warning and a diagnostic, the map left
-as it was.
+(:class:`~occmae_core.sources.poses.PoseBuffer`); a cloud whose pose or whose returns are not there yet waits up
+to ``transform_timeout`` seconds, then is dropped with a warning and a diagnostic, the map left as it was.
 
 Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz started later gets the last map):
 ``~/local_map`` (PointCloud2 in ``map_frame``: x, y, z and probability of every occupied voxel) and
@@ -30,7 +31,7 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.node import Node
-from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from occmae_core.checkpoint import checkpoint_config, load_checkpoint
@@ -47,6 +48,11 @@ MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=Qo
 #: the newest cloud only: a map that fell behind fuses the latest cloud, not a queue of old ones
 INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE)
 FIELDS = ("x", "y", "z", "probability", "observed")
+#: the LiDAR's clouds, kept until the occupancy node's answer of the same stamp comes (it takes about a period):
+#: best effort, which any driver's publisher matches
+RETURNS_QOS = qos_profile_sensor_data
+#: raw clouds held for pairing, newest last
+RETURNS_HELD = 5
 #: every parameter the node declares, in declaration order
 PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
                    "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min",
@@ -87,7 +93,7 @@ class LocalMapNode(Node):
         p("bev_z_min", -1.5, _describe("bottom of ~/local_map_grid's height band (m, from the sensor)", -20.0, 20.0))
         p("bev_z_max", 1.0, _describe("top of ~/local_map_grid's height band (m, from the sensor)", -20.0, 20.0))
         p("publish_rate", 2.0, _describe("map publications per second", 0.1, 50.0))
-        p("transform_timeout", 0.5, _describe("how long a cloud waits for its pose (s)", 0.0, 10.0))
+        p("transform_timeout", 0.5, _describe("how long a cloud waits for its pose and its LiDAR cloud (s)", 0.0, 10.0))
         p("sensor_in_base", [0.0] * 6, _describe("x y z roll pitch yaw of the cloud frame in the odometry's child "
                                                  "frame, when they differ (m, rad)"))
         p("num_threads", 1, _describe("torch CPU threads", 1, 256, integer=True))
@@ -111,7 +117,8 @@ class LocalMapNode(Node):
         self.poses = PoseBuffer()
         self.base_frame = ""
         self.pending: deque[tuple[int, str, np.ndarray, float]] = deque(maxlen=10)
-        self.fused = self.dropped = self.rejected = 0
+        self.clouds: dict[tuple[int, str], PointCloud2] = {}  # (stamp, frame) -> the LiDAR's cloud, decoded when fused
+        self.fused = self.dropped = self.unpaired = self.rejected = 0
         self.last_problem = ""
         self.fuse_ms: deque[float] = deque(maxlen=100)
         self._changed = False
@@ -119,6 +126,7 @@ class LocalMapNode(Node):
         self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
+        self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS)
         self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS)
         self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -138,6 +146,12 @@ class LocalMapNode(Node):
         self.poses.add(parent, child, stamp_ns(msg.header), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
         self._fuse_pending()
 
+    def _on_points(self, msg: PointCloud2) -> None:
+        self.clouds[(stamp_ns(msg.header), msg.header.frame_id.lstrip("/"))] = msg
+        while len(self.clouds) > RETURNS_HELD:
+            del self.clouds[next(iter(self.clouds))]
+        self._fuse_pending()
+
     def _on_occupancy(self, msg: PointCloud2) -> None:
         try:
             cloud = decode(msg, list(FIELDS)).points
@@ -146,18 +160,31 @@ class LocalMapNode(Node):
             self._problem(f"rejected occupancy cloud (frame {msg.header.frame_id!r}): {exc}; it needs fields "
                           f"{', '.join(FIELDS)} (occupancy_node's ~/occupancy)")
             return
-        self.pending.append((stamp_ns(msg.header), msg.header.frame_id.lstrip("/"), cloud, time.monotonic()))
+        completions = cloud[cloud[:, 4] <= 0.5, :3]
+        self.pending.append((stamp_ns(msg.header), msg.header.frame_id.lstrip("/"), completions, time.monotonic()))
         self._fuse_pending()
 
     def _fuse_pending(self) -> None:
-        """Fuse the waiting clouds in order while their poses are known; drop the oldest once it waited longer
-        than ``transform_timeout``."""
+        """Fuse the waiting clouds in order while their poses and returns are there; drop the oldest once it
+        waited longer than ``transform_timeout``."""
         while self.pending:
-            stamp, frame, cloud, arrived = self.pending[0]
+            stamp, frame, completions, arrived = self.pending[0]
+            late = (time.monotonic() - arrived) * 1e9 >= self.timeout_ns
+            raw = self.clouds.get((stamp, frame))
+            if raw is None:
+                if not late:
+                    return
+                self.pending.popleft()
+                self.unpaired += 1
+                self._problem(f"no cloud of frame {frame!r} at stamp {stamp / 1e9:.3f} on "
+                              f"{self.resolve_topic_name('points')}: the map fuses a cloud's returns with the "
+                              "occupancy node's completions of it (remap points to the occupancy node's input); "
+                              "the cloud is dropped and the map left as it was")
+                continue
             try:
                 pose = self._sensor_pose(frame, stamp)
             except PoseLookupError as exc:
-                if (time.monotonic() - arrived) * 1e9 < self.timeout_ns:
+                if not late:
                     return
                 self.pending.popleft()
                 self.dropped += 1
@@ -165,8 +192,14 @@ class LocalMapNode(Node):
                               "cloud is dropped and the map left as it was")
                 continue
             self.pending.popleft()
+            try:
+                returns = decode(raw, ["x", "y", "z"], drop_zeros=True).points
+            except (PointCloudLayoutError, KeyError, ValueError) as exc:
+                self.rejected += 1
+                self._problem(f"rejected cloud on {self.resolve_topic_name('points')} (frame {frame!r}): {exc}")
+                continue
             t0 = time.perf_counter()
-            self.map.fuse(cloud[:, :3], cloud[:, 3], cloud[:, 4] > 0.5, pose)
+            self.map.fuse(returns, completions, pose)
             self.fuse_ms.append((time.perf_counter() - t0) * 1e3)
             self.fused += 1
             self._changed = True
@@ -196,7 +229,8 @@ class LocalMapNode(Node):
     def _publish_diagnostics(self) -> None:
         times = sorted(self.fuse_ms)
         level = DiagnosticStatus.WARN if self.last_problem else DiagnosticStatus.OK
-        values = {"fused": self.fused, "dropped_without_pose": self.dropped, "rejected": self.rejected,
+        values = {"fused": self.fused, "dropped_without_pose": self.dropped,
+                  "dropped_without_returns": self.unpaired, "rejected": self.rejected,
                   "waiting": len(self.pending), "fuse_time_ms_p50": f"{times[len(times) // 2]:.1f}" if times else "",
                   "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
         self.pub_diag.publish(messages.diagnostics("occmae: local_map_node", self.get_fully_qualified_name(), level,

@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from occmae_core.config import ConfigError, MapConfig, OccMAEConfig
 from occmae_core.local_map import FREE, OCCUPIED, UNKNOWN, LocalMap
@@ -23,9 +24,18 @@ def pose(x: float, y: float, z: float, yaw_deg: float = 0.0) -> np.ndarray:
     return m
 
 
-def returns(*xyz) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    pts = np.array(xyz, np.float32).reshape(-1, 3)
-    return pts, np.ones(len(pts), np.float32), np.ones(len(pts), bool)
+def points(*xyz) -> np.ndarray:
+    return np.array(xyz, np.float32).reshape(-1, 3)
+
+
+def returns(*xyz) -> tuple[np.ndarray, np.ndarray]:
+    """A cloud of these returns (sensor frame, m) and no completion."""
+    return points(*xyz), points()
+
+
+def completions(*xyz) -> tuple[np.ndarray, np.ndarray]:
+    """A cloud without returns whose output completes these voxel centres (sensor frame, m)."""
+    return points(), points(*xyz)
 
 
 def occupied_at(m: LocalMap, *world) -> list[bool]:
@@ -50,6 +60,22 @@ def test_a_return_lands_where_the_rotated_pose_puts_it_and_its_ray_reads_free():
     xyz, p = m.occupied()
     assert len(xyz) == 1 and np.all(np.abs(xyz[0] - hit) <= np.array(VOXEL) / 2 + 1e-5)
     assert p[0] == pytest.approx(1 / (1 + math.exp(-0.85)), abs=1e-6)
+
+
+def test_returns_land_in_the_map_voxel_they_lie_in_whatever_the_sensors_own_lattice():
+    # the sensor 0.25 m off the map's lattice (0.4 m voxels) and turned 30 degrees: its lattice and the map's
+    # disagree, and a voxel of the sensor's lattice straddles two of the map's
+    m = LocalMap(VOXEL)
+    sensor = pose(0.25, -0.1, 0.05, 30.0)
+    near, far = np.array([4.85, 0.12, 0.1]), np.array([5.3, 0.12, 0.1])
+    m.fuse(*returns(near, far), sensor)
+    world = [sensor[:3, :3] @ p + sensor[:3, 3] for p in (near, far)]
+    assert occupied_at(m, *world) == [True, True]
+    cells = {tuple(np.floor(w / np.array(VOXEL)).astype(int)) for w in world}
+    assert len(m.occupied()[0]) == len(cells) == 2  # one map voxel per return's own voxel, nothing beside them
+    for w in world:
+        for step in ((0.4, 0, 0), (-0.4, 0, 0), (0, 0.4, 0), (0, -0.4, 0)):
+            assert occupied_at(m, w + np.array(step))[0] == (tuple(np.floor((w + step) / np.array(VOXEL)).astype(int)) in cells)
 
 
 def test_a_vacated_voxel_reads_free_after_the_clouds_the_log_odds_need():
@@ -82,10 +108,9 @@ def test_decay_lets_an_unconfirmed_return_fade_and_completions_need_four_clouds(
         fade.append(occupied_at(m, seen)[0])
     assert fade == [True, False, False]
     m = LocalMap(VOXEL)
-    completed = np.array([[12.1, 12.1, 0.1]], np.float32)
     agreed = []
     for _ in range(5):  # 0.2, 0.32, 0.392, 0.435: published from the fourth cloud on
-        m.fuse(completed, np.ones(1, np.float32), np.zeros(1, bool), pose(0.0, 0.0, 0.0))
+        m.fuse(*completions([12.1, 12.1, 0.1]), pose(0.0, 0.0, 0.0))
         agreed.append(occupied_at(m, [12.1, 12.1, 0.1])[0])
     assert agreed == [False, False, False, True, True]
     assert known_at(m, [6.05, 6.05, 0.05]) == [False]  # no ray goes to a completion: what lies before it is unknown
@@ -99,20 +124,19 @@ def log_odds_at(m: LocalMap, xyz) -> float:
 
 def test_within_one_cloud_a_return_beats_a_completion_and_a_ray_through_a_completion_only_lets_it_decay():
     wall, completed = [20.1, 0.1, 0.1], [10.1, 0.1, 0.1]  # the completion lies on the ray to the wall
-    xyz = np.array([wall, completed], np.float32)
     m = LocalMap(VOXEL)  # completion 0.2, crossed_completion 0.0, decay 0.6
     for _ in range(4):  # the completion alone (no ray crosses it): 0.2, 0.32, 0.392, 0.4352 > 0.405
-        m.fuse(xyz[1:], np.ones(1, np.float32), np.zeros(1, bool), pose(0.0, 0.0, 0.0))
+        m.fuse(*completions(completed), pose(0.0, 0.0, 0.0))
     assert occupied_at(m, completed) == [True]
     # now the wall is seen through it while the decoder still completes it: neither a completion nor a miss, the
     # decay alone (0.4352 * 0.6); the wall's own voxel takes the hit
-    m.fuse(xyz, np.ones(2, np.float32), np.array([True, False]), pose(0.0, 0.0, 0.0))
+    m.fuse(points(wall), points(completed), pose(0.0, 0.0, 0.0))
     assert log_odds_at(m, completed) == pytest.approx(0.4352 * 0.6, abs=1e-6)
     assert occupied_at(m, wall, completed) == [True, False] and known_at(m, completed) == [True]
     # with crossed_completion = completion the decoder's word wins over its own rays: occupied after four clouds
     m = LocalMap(VOXEL, dataclasses.replace(MapConfig(), crossed_completion=0.2))
     for _ in range(4):
-        m.fuse(xyz, np.ones(2, np.float32), np.array([True, False]), pose(0.0, 0.0, 0.0))
+        m.fuse(points(wall), points(completed), pose(0.0, 0.0, 0.0))
     assert occupied_at(m, wall, completed) == [True, True]
     # a voxel the rays have made free reads occupied as soon as a return lands in it: the surface is there now
     m = LocalMap(VOXEL)
@@ -141,6 +165,7 @@ def test_a_window_longer_than_wide_is_centred_on_the_sensor_and_log_odds_stay_cl
     m.fuse(*returns([40.1, 0.1, 0.1], [0.1, 20.1, 0.1], [0.1, 30.1, 0.1]), pose(10.0, 4.0, 1.0))
     assert m.corner.tolist() == [25 - 128, 10 - 64, 5 - 25]  # floor(sensor / voxel) - (nx / 2, ny / 2, 5 m)
     assert known_at(m, [50.1, 4.1, 1.1], [10.1, 24.1, 1.1], [10.1, 34.1, 1.1]) == [True, True, False]
+    assert len(m.occupied()[0]) == 2  # the return beyond the window is no hit anywhere in it
     for _ in range(3):  # the same rays again: misses on misses, hits on hits
         m.fuse(*returns([40.1, 0.1, 0.1]), pose(10.0, 4.0, 1.0))
     c = m.config
@@ -192,3 +217,33 @@ def test_map_values_that_cannot_work_are_named():
     with pytest.raises(ConfigError, match="map.crossed_completion 0.5 must lie between map.miss -2.0 and map.completion 0.2"):
         OccMAEConfig.from_dict({"map": {"crossed_completion": 0.5}})
     assert dataclasses.asdict(OccMAEConfig().map) == dataclasses.asdict(MapConfig())
+
+
+def test_the_map_of_one_cloud_judged_on_its_own_lattice_agrees_with_that_clouds_truth():
+    from occmae_core.config import VoxelConfig
+    from occmae_core.evaluation.local_map import judge_frame, lattice_pose
+    from occmae_core.sources.frame import Frame, FrameOrigin
+
+    voxel = VoxelConfig((-20.0, -20.0, -2.0, 20.0, 20.0, 2.0), VOXEL)
+    # a wall 9 m ahead and a post to the left, seen from off the lattice and turned 30 degrees: the sensor's grid
+    # and the map's disagree at every voxel
+    wall = [[9.0, y, z] for y in np.arange(-3.0, 3.0, 0.13) for z in (-0.6, 0.3)]
+    post = [[2.0, 5.05, z] for z in np.arange(-1.0, 1.0, 0.15)]
+    xyz = np.array(wall + post, np.float32)
+    sensor = pose(100.37, -40.21, 1.13, 30.0)
+    frames = [Frame(xyz, ("x", "y", "z"), i, i, "lidar", FrameOrigin("drive", "", i), pose=sensor) for i in range(2)]
+    lattice = lattice_pose(sensor, voxel)
+    assert np.allclose(lattice[:3, :3], np.eye(3)) and np.allclose(lattice[:3, 3] / VOXEL, np.round(lattice[:3, 3] / VOXEL))
+    assert np.all((sensor[:3, 3] - lattice[:3, 3] >= 0) & (sensor[:3, 3] - lattice[:3, 3] < VOXEL))
+    m = LocalMap(VOXEL)
+    m.fuse(xyz, points(), sensor)
+    # the cloud's own voxels as the single cloud's output (a model that publishes its input and nothing else)
+    judged, fixed, _ = judge_frame(frames, 0, voxel, 2, m, None, xyz, xyz)
+    for method in ("map", "single", "input"):
+        answers, truth = judged[method]
+        assert int(truth.sum()) > 40 and torch.equal(answers, truth), method
+    # the map's occupied voxels are exactly the truth's, in the fixed frame
+    occupied = {tuple(np.floor(c / np.array(VOXEL)).astype(int)) for c in m.occupied()[0]}
+    truth_cells = {tuple(np.floor((c + lattice[:3, 3]) / np.array(VOXEL)).astype(int))
+                   for c in (torch.nonzero(fixed.occupied).flip(1).numpy() + 0.5) * VOXEL + voxel.point_cloud_range[:3]}
+    assert occupied == truth_cells

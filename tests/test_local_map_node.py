@@ -1,6 +1,7 @@
-"""local_map_node with real rclpy in its own process: a voxel lands where the odometry and the mount put it, in
-metres; the ray's voxels read free; a late subscriber gets the last map; a cloud without a pose leaves the map as it
-was and says why."""
+"""local_map_node with real rclpy in its own process: a LiDAR return lands where the odometry and the mount put
+it, in metres; the ray's voxels read free; the occupancy node's completion of the same cloud is known, not yet
+occupied; a late subscriber gets the last map; an answer without a pose, or without its LiDAR cloud, leaves the
+map as it was and says why."""
 from __future__ import annotations
 
 import math
@@ -60,6 +61,7 @@ class Client:
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self.diag.append, RELIABLE)
         self.pub_odom = self.node.create_publisher(Odometry, "/odometry", RELIABLE)
         self.pub_occ = self.node.create_publisher(PointCloud2, "/occupancy_node/occupancy", RELIABLE)
+        self.pub_points = self.node.create_publisher(PointCloud2, "/points", RELIABLE)
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         threading.Thread(target=self.executor.spin, daemon=True).start()
@@ -89,6 +91,10 @@ def wait(pred, timeout=30.0) -> bool:
     return False
 
 
+def lidar_cloud(stamp_ns: int, xyz: np.ndarray) -> PointCloud2:
+    return messages.xyz_cloud(xyz.astype(np.float32), messages.header_of(stamp_ns, "lidar"))
+
+
 def occupancy_cloud(stamp_ns: int, xyz: np.ndarray, observed: np.ndarray) -> PointCloud2:
     return messages.xyz_cloud(xyz.astype(np.float32), messages.header_of(stamp_ns, "lidar"),
                               probability=np.ones(len(xyz), np.float32), observed=observed.astype(np.float32))
@@ -114,7 +120,13 @@ def test_the_map_holds_the_voxel_where_odometry_and_mount_put_it(ros):
         for k in range(3):  # odometry before and after the cloud's stamp: the pose interpolates
             client.pub_odom.publish(odometry(START_NS + k * 50_000_000))
         time.sleep(0.3)
-        client.pub_occ.publish(occupancy_cloud(START_NS + 50_000_000, target, np.array([True])))
+        # the LiDAR's cloud (its return, and a zero point as older Ouster drivers write for no return), then the
+        # occupancy node's answer: the return, and a completion a metre beyond it
+        client.pub_points.publish(lidar_cloud(START_NS + 50_000_000, np.vstack([target, np.zeros((1, 3))])))
+        time.sleep(0.1)
+        completed = target + np.array([[1.0, 0.0, 0.0]])
+        client.pub_occ.publish(occupancy_cloud(START_NS + 50_000_000, np.vstack([target, completed]),
+                                               np.array([True, False])))
         assert wait(lambda: client.maps and client.maps[-1].width > 0 and client.grids), client.diag_values()
         cloud = client.maps[-1]
         assert cloud.header.frame_id == "odom"
@@ -140,6 +152,8 @@ def test_the_map_holds_the_voxel_where_odometry_and_mount_put_it(ros):
         assert cell(behind) == -1  # beyond the return: nothing saw it
         mirrored = sensor_to_odom(target * np.array([1.0, -1.0, 1.0]))[0]
         assert cell(mirrored) == -1
+        assert cell(sensor_to_odom(completed)[0]) == 0  # one completion is known, not occupied (it needs four)
+        assert cell(sensor) == 0  # the rays start there; the zero point is no return, so no hit there
 
         # a subscriber that comes later gets the last map (TRANSIENT_LOCAL)
         late_maps, late_grids = [], []
@@ -148,12 +162,19 @@ def test_the_map_holds_the_voxel_where_odometry_and_mount_put_it(ros):
         assert late_maps[-1].width == 1
 
         # a cloud 5 s after the last odometry: no pose; dropped after the timeout, named, the map as it was
-        client.pub_occ.publish(occupancy_cloud(START_NS + 5_000_000_000, np.array([[-6.0, -4.0, 0.0]]),
-                                               np.array([True])))
+        late = START_NS + 5_000_000_000
+        client.pub_points.publish(lidar_cloud(late, np.array([[-6.0, -4.0, 0.0]])))
+        client.pub_occ.publish(occupancy_cloud(late, np.array([[-6.0, -4.0, 0.0]]), np.array([True])))
         assert wait(lambda: client.diag_values().get("dropped_without_pose") == "1", 15), client.diag_values()
         values = client.diag_values()
         assert "'lidar'" in values["message"] and "'odom'" in values["message"], values
         assert values["fused"] == "1"
+        # an answer whose LiDAR cloud never came (a pose is there): dropped after the timeout, the topic named
+        client.pub_occ.publish(occupancy_cloud(START_NS + 75_000_000, np.array([[-6.0, -4.0, 0.0]]),
+                                               np.array([True])))
+        assert wait(lambda: client.diag_values().get("dropped_without_returns") == "1", 15), client.diag_values()
+        values = client.diag_values()
+        assert "/points" in values["message"] and values["fused"] == "1", values
         time.sleep(0.5)
         assert decode(client.maps[-1], ["x", "y", "z"]).points.shape == (1, 3)
     finally:

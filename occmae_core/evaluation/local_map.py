@@ -3,8 +3,8 @@
 For every frame t of a drive, four answers to "what is occupied around the sensor now", each built from frames
 0 .. t only (causal):
 
-- ``map``: the node's output of every cloud so far fused by :class:`~occmae_core.local_map.LocalMap` (the node's
-  own fusion code, the checkpoint's ``map`` defaults);
+- ``map``: every cloud so far (its returns and the node's completions of it) fused by
+  :class:`~occmae_core.local_map.LocalMap` (the node's own fusion code, the checkpoint's ``map`` defaults);
 - ``octomap``: OctoMap (its C++ core through ``pyoctomap``) fusing the raw clouds with ray casting at the same
   resolution, its default sensor model (hit 0.7, miss 0.4, clamping 0.12 .. 0.97), discretized insertion and rays
   cut at the scoring window's half diagonal (nothing inside the window is lost);
@@ -12,11 +12,14 @@ For every frame t of a drive, four answers to "what is occupied around the senso
 
 The judge is the truth fused from frames t .. t + 5 (:func:`~occmae_core.truth.fused_truth` with ``span=(0, 5)``:
 the current sweep and what the next half second reveals, which no map has seen yet), over its known voxels in the
-model's grid around the sensor at t. Frames whose drive lacks t + 5 are fused but not scored. Counts are summed
-over the scored frames, then IoU = tp / (tp + fp + fn).
+model's grid around the sensor at t, on each method's own lattice: the sensor's at t for the single cloud and the
+input, the fixed frame's (:func:`lattice_pose`: the map's voxels) for the map and OctoMap, so that no answer is
+resampled from one lattice to another (which costs a surface up to half a voxel). Frames whose drive lacks t + 5
+are fused but not scored. Counts are summed over the scored frames, then IoU = tp / (tp + fp + fn).
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -30,7 +33,7 @@ from occmae_core.evaluation.online import Counts
 from occmae_core.local_map import LocalMap
 from occmae_core.sources import expand_sources, frames_by_drive
 from occmae_core.sources.health import usable_sources
-from occmae_core.truth import fused_truth, voxel_hits
+from occmae_core.truth import OccupancyTruth, fused_truth, voxel_hits
 from occmae_core.voxelize import voxel_centers
 
 METHODS = ("map", "octomap", "single", "input")
@@ -136,7 +139,7 @@ def evaluate_map(checkpoint: str, sources: list[str], topic: str | None = None, 
             with torch.no_grad():
                 res = predictor.process(pts)
             t0 = time.perf_counter()
-            local.fuse(res.occupied_xyz, res.probabilities, res.observed, pose)
+            local.fuse(pts, res.completions(), pose)
             cost["map"].append((time.perf_counter() - t0) * 1e3)
             world = pts[:, :3].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
             if octo is not None:
@@ -146,16 +149,14 @@ def evaluate_map(checkpoint: str, sources: list[str], topic: str | None = None, 
             bar.update(1)
             if t + AFTER >= len(frames):
                 continue
-            truth = fused_truth(frames, t, voxel, min_sweeps=min_sweeps, span=(0, AFTER))
-            answers = frame_answers(local, octo, res.occupied_xyz, pts, pose, truth.known, voxel)
-            occupied = truth.occupied[truth.known]
+            judged, fixed, lattice = judge_frame(frames, t, voxel, min_sweeps, local, octo, res.occupied_xyz, pts)
             for m in methods:
-                counts[m][drive].add(answers[m], occupied)
+                counts[m][drive].add(*judged[m])
             scored += 1
             if png_dir is not None and t + AFTER == len(frames) - 1:
                 from occmae_core.render import map_png
 
-                map_png(local, octo, truth, pose, voxel, Path(png_dir) / f"map_{drive}.png",
+                map_png(local, octo, fixed, lattice, voxel, Path(png_dir) / f"map_{drive}.png",
                         title=f"{drive} frame {t}: fused over {t + 1} clouds; truth from frames {t}..{t + AFTER}")
     bar.close()
     out: dict[str, Any] = {"frames": frames_done, "scored_frames": scored, "checkpoint": str(checkpoint),
@@ -176,16 +177,62 @@ def evaluate_map(checkpoint: str, sources: list[str], topic: str | None = None, 
     return out
 
 
-def frame_answers(local: LocalMap, octo: OctoMapBaseline | None, published_xyz: np.ndarray, points: np.ndarray,
-                  pose: np.ndarray, known: torch.Tensor, voxel: VoxelConfig) -> dict[str, torch.Tensor]:
-    """Each method's occupied-or-not at the known voxels (``known``: [nz, ny, nx] bool, the sensor's grid at
-    ``pose``), in ``torch.nonzero(known)`` order: the map and OctoMap read at the voxels' centres moved into the
-    fixed frame; the single cloud's output (``published_xyz``, (K, 3) sensor frame) and its input ``points``
-    (N, >= 3) in the sensor's own grid."""
+def judge_frame(frames: list, t: int, voxel: VoxelConfig, min_sweeps: int, local: LocalMap,
+                octo: OctoMapBaseline | None, published_xyz: np.ndarray, points: np.ndarray
+                ) -> tuple[dict[str, tuple[torch.Tensor, torch.Tensor]], OccupancyTruth, np.ndarray]:
+    """Frame ``t`` judged, each method on its own lattice: the single cloud's output (``published_xyz``, (K, 3)
+    sensor frame) and its input ``points`` (N, >= 3) on the sensor's grid at t, the map and OctoMap on the fixed
+    frame's (:func:`lattice_pose`). Returns ``{method: (answers, truth)}`` (both (V,) bool over the known voxels
+    of that method's judge), the fixed-frame truth and its lattice pose (for the picture)."""
+    truth = fused_truth(frames, t, voxel, min_sweeps=min_sweeps, span=(0, AFTER))
+    lattice = lattice_pose(frames[t].pose, voxel)
+    fixed = fused_truth(_seen_from(frames, t, lattice), t, voxel, min_sweeps=min_sweeps, span=(0, AFTER))
+    answers = cloud_answers(published_xyz, points, truth.known, voxel)
+    answers.update(map_answers(local, octo, lattice, fixed.known, voxel))
+    out = {}
+    for m, a in answers.items():
+        judge = fixed if m in ("map", "octomap") else truth
+        out[m] = (a, judge.occupied[judge.known])
+    return out, fixed, lattice
+
+
+def lattice_pose(pose: np.ndarray, voxel: VoxelConfig) -> np.ndarray:
+    """(4, 4) the frame whose grid (``voxel``'s range and voxels) is the map's own lattice around the sensor at
+    ``pose``: the fixed frame's axes, its origin the lattice point at or below the sensor on each axis. The map
+    and OctoMap are judged there, where a planner reads them, without resampling."""
+    out = np.eye(4)
+    size = np.asarray(voxel.voxel_size, dtype=np.float64)
+    out[:3, 3] = np.floor(np.asarray(pose, np.float64)[:3, 3] / size) * size
+    return out
+
+
+def _seen_from(frames: list, t: int, pose: np.ndarray) -> list:
+    """``frames`` with frame ``t`` moved into the frame at ``pose`` (its points and pose): the truth of frame t
+    built on that frame's grid."""
+    f = frames[t]
+    to = np.linalg.inv(pose) @ np.asarray(f.pose, np.float64)
+    points = f.points.copy()
+    points[:, :3] = (f.xyz.astype(np.float64) @ to[:3, :3].T + to[:3, 3]).astype(np.float32)
+    out = list(frames)
+    out[t] = dataclasses.replace(f, points=points, pose=np.asarray(pose, np.float64))
+    return out
+
+
+def cloud_answers(published_xyz: np.ndarray, points: np.ndarray, known: torch.Tensor, voxel: VoxelConfig
+                  ) -> dict[str, torch.Tensor]:
+    """The single cloud's output (``published_xyz``, (K, 3) sensor frame) and its input ``points`` (N, >= 3),
+    occupied-or-not at the ``known`` voxels ([nz, ny, nx] bool, the sensor's own grid), in ``torch.nonzero(known)``
+    order."""
+    return {"single": voxel_hits(published_xyz, voxel)[known], "input": voxel_hits(points, voxel)[known]}
+
+
+def map_answers(local: LocalMap, octo: OctoMapBaseline | None, lattice: np.ndarray, known: torch.Tensor,
+                voxel: VoxelConfig) -> dict[str, torch.Tensor]:
+    """The map and OctoMap occupied-or-not at the ``known`` voxels of the grid at ``lattice``
+    (:func:`lattice_pose`: the map's own voxels), in ``torch.nonzero(known)`` order, read at the voxels' centres."""
     idx = torch.nonzero(known)
-    centres = voxel_centers(idx, voxel).double().numpy() @ pose[:3, :3].T + pose[:3, 3]
-    single = voxel_hits(published_xyz, voxel)
-    answers = {"map": local.sample(centres)[0], "single": single[known], "input": voxel_hits(points, voxel)[known]}
+    centres = voxel_centers(idx, voxel).double().numpy() + np.asarray(lattice, np.float64)[:3, 3]
+    answers = {"map": local.sample(centres)[0]}
     if octo is not None:
         lower, upper = centres.min(axis=0), centres.max(axis=0)
         occupied = octo.occupied_keys(lower - octo.resolution, upper + octo.resolution)
