@@ -499,7 +499,7 @@ MUTATIONS = [
       ("tests/test_ros_node.py::test_sigterm_ends_the_node_as_cleanly_as_sigint",)),
     # --- the local map: fusion, clearing, the window, the planner's grid, the node, eval --map
     M("local map: the pose's rotation applied transposed", "occmae_core/local_map.py",
-      "rotation = pose[:3, :3].T", "rotation = pose[:3, :3]", LOCAL_MAP),
+      "for row, shift in zip(pose[:3, :3], offset):", "for row, shift in zip(pose[:3, :3].T, offset):", LOCAL_MAP),
     M("local map: rays cast to the sums of the returns, not their mean", "occmae_core/local_map.py",
       "index_add_(0, group, v) / count for v in ends]", "index_add_(0, group, v) for v in ends]", LOCAL_MAP),
     M("local map: the returns beyond the window kept as a voxel of their own", "occmae_core/local_map.py",

@@ -49,7 +49,7 @@ def known_at(m: LocalMap, *world) -> list[bool]:
 def test_a_return_lands_where_the_rotated_pose_puts_it_and_its_ray_reads_free():
     m = LocalMap(VOXEL)
     # the sensor at (100, -20, 1.8) turned 90 degrees left: its +x is the world's +y
-    m.fuse(*returns([6.1, 1.3, -0.5]), pose(100.0, -20.0, 1.8, 90.0))
+    m.fuse(*returns([6.1, 1.3, -0.5], [6.15, 1.35, -0.5]), pose(100.0, -20.0, 1.8, 90.0))  # one voxel, one ray
     hit = np.array([100.0 - 1.3, -20.0 + 6.1, 1.3])
     assert occupied_at(m, hit) == [True]
     assert occupied_at(m, [100.0 + 1.3, -20.0 + 6.1, 1.3], [100.0 + 6.1, -20.0 + 1.3, 1.3]) == [False, False]
