@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from occmae_core.config import MapConfig, VoxelConfig
+from occmae_core.model import native
 from occmae_core.rays import ray_mask
 
 #: values of :meth:`LocalMap.grid`, nav2's trinary costmap convention (its static layer reads 100 as lethal, -1 as
@@ -38,6 +39,8 @@ class LocalMap:
     Args:
         voxel_size: (vx, vy, vz) metres: the node's own voxels (the checkpoint's ``voxel.voxel_size``).
         config: window, log-odds and threshold.
+        use_native: False for the PyTorch path of every step (the native kernels' where they build, by default:
+            the same map but for returns within float32's rounding of a voxel's face).
 
     Attributes:
         log_odds: [nz, ny, nx] float32; ``known``: [nz, ny, nx] bool, True once a ray or an output reached the
@@ -45,8 +48,10 @@ class LocalMap:
             the fixed-frame points p with floor(p / voxel_size) == corner + (i, j, k). None before the first cloud.
     """
 
-    def __init__(self, voxel_size: tuple[float, float, float], config: MapConfig | None = None):
+    def __init__(self, voxel_size: tuple[float, float, float], config: MapConfig | None = None,
+                 use_native: bool | None = None):
         self.config = config or MapConfig()
+        self.use_native = use_native
         self.voxel_size = np.asarray(voxel_size, dtype=np.float64)
         nx, ny, nz = (int(round(s / v)) for s, v in zip(self.config.size_m, self.voxel_size))
         self.shape = (nz, ny, nx)
@@ -102,6 +107,30 @@ class LocalMap:
             flat += i * stride
         return flat, inside
 
+    def _native(self) -> bool:
+        return self.use_native is not False and native.library() is not None
+
+    def returns_by_voxel(self, returns: np.ndarray, pose: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """The window voxels that hold (N, >= 3) sensor-frame ``returns`` at ``pose`` (4, 4): (G,) flat indices,
+        in no particular order, and (G, 3) float32 the mean of each one's returns in the window's corner frame, m
+        (one hit and one ray end per voxel); returns beyond the window are left out. By the native kernels where
+        they build, else in PyTorch (the same voxels but where a return lies within float32's rounding of a
+        voxel's face)."""
+        points = np.ascontiguousarray(returns, dtype=np.float32)
+        if self._native():
+            corner = np.concatenate([pose[:3, :3], (pose[:3, 3] - self.lower)[:, None]], axis=1)
+            return native.window_cells(torch.from_numpy(points), torch.from_numpy(np.ascontiguousarray(corner)),
+                                       torch.from_numpy(self.voxel_size), self.shape)
+        flat, inside = self._flat(ends := self._to_window(points[:, :3], pose))
+        # returns beyond the window share the key -1, the first after sorting (cheaper than selecting the others:
+        # most are inside)
+        hits, group = torch.unique(flat.masked_fill_(~inside, -1), return_inverse=True)
+        count = torch.bincount(group, minlength=len(hits)).clamp(min=1).to(torch.float32)
+        means = torch.stack([torch.zeros(len(hits)).index_add_(0, group, v) / count for v in ends], dim=1)
+        if len(hits) and int(hits[0]) < 0:
+            hits, means = hits[1:], means[1:]
+        return hits, means
+
     def _to_window(self, points: np.ndarray, pose: np.ndarray) -> list[torch.Tensor]:
         """x, y and z columns ((N,) float32 each) of (N, >= 3) sensor-frame points moved by ``pose`` (4, 4) into
         the window's corner frame, m: column by column, three times faster than a matrix product of (N, 3)."""
@@ -140,31 +169,28 @@ class LocalMap:
         origin = pose[:3, 3]
         self.follow(origin)
         self.sensor_xyz = origin.copy()
-        flat, inside = self._flat(ends := self._to_window(np.asarray(returns)[:, :3], pose))
-        # one hit and one ray per map voxel holding returns (to their mean); returns beyond the window do neither:
-        # they share the key -1, the first after sorting (cheaper than selecting the others: most are inside)
-        hits, group = torch.unique(flat.masked_fill_(~inside, -1), return_inverse=True)
-        count = torch.bincount(group, minlength=len(hits)).clamp(min=1).to(torch.float32)
-        means = torch.stack([torch.zeros(len(hits)).index_add_(0, group, v) / count for v in ends], dim=1)
-        if len(hits) and int(hits[0]) < 0:
-            hits, means = hits[1:], means[1:]
+        hits, means = self.returns_by_voxel(returns, pose)
         flat, inside = self._flat(self._to_window(np.asarray(completions).reshape(-1, 3), pose))
         completed = flat[inside]
         t1 = time.perf_counter()
-        crossed = ray_mask(origin - self.lower, means.numpy(), self.window()).view(-1)
+        crossed = ray_mask(origin - self.lower, means.numpy(), self.window(), self.use_native).view(-1)
         t2 = time.perf_counter()
         c = self.config
-        delta = torch.zeros(crossed.numel()).masked_fill_(crossed, c.miss)
-        delta[completed] = torch.where(crossed[completed], c.crossed_completion, c.completion)
-        delta[hits] = c.hit
-        log_odds = self.log_odds.view(-1)
-        if c.decay != 1.0:
-            log_odds *= c.decay
-        log_odds[hits] = log_odds[hits].clamp(min=0.0)  # a return is a surface now, whatever read free before
-        log_odds += delta
-        log_odds.clamp_(c.clamp_min, c.clamp_max)
-        known = self.known.view(-1)
-        known |= crossed
+        log_odds, known = self.log_odds.view(-1), self.known.view(-1)
+        before_completed, before_hits = log_odds[completed], log_odds[hits]
+        if self._native():
+            native.map_decay_miss(log_odds, known, crossed, c.decay, c.miss, c.clamp_min, c.clamp_max)
+        else:
+            if c.decay != 1.0:
+                log_odds *= c.decay
+            log_odds += torch.zeros(len(log_odds)).masked_fill_(crossed, c.miss)
+            log_odds.clamp_(c.clamp_min, c.clamp_max)
+            known |= crossed
+        # the voxels the cloud completes, then those it hits (a hit wins), from their values before the decay
+        completion = torch.where(crossed[completed], c.crossed_completion, c.completion)
+        log_odds[completed] = (before_completed * c.decay + completion).clamp_(c.clamp_min, c.clamp_max)
+        # a return is a surface now, whatever read free before
+        log_odds[hits] = ((before_hits * c.decay).clamp(min=0.0) + c.hit).clamp_(c.clamp_min, c.clamp_max)
         known[completed] = True
         known[hits] = True
         self.clouds += 1

@@ -16,6 +16,19 @@ from occmae_core.local_map import FREE, OCCUPIED, UNKNOWN, LocalMap
 VOXEL = (0.4, 0.4, 0.2)
 
 
+@pytest.fixture(autouse=True, params=[None, False], ids=["native", "pytorch"])
+def path(request, monkeypatch):
+    """Every test on both paths of the map's steps: the native kernels' (where they build) and PyTorch's."""
+    import occmae_core.local_map as module
+
+    if request.param is None and module.native.library() is None:
+        pytest.skip("the native kernels do not build here")
+    real = module.LocalMap.__init__
+    monkeypatch.setattr(module.LocalMap, "__init__",
+                        lambda self, *a, **k: real(self, *a, **{"use_native": request.param, **k}))
+    return request.param
+
+
 def pose(x: float, y: float, z: float, yaw_deg: float = 0.0) -> np.ndarray:
     c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
     m = np.eye(4)
@@ -247,3 +260,23 @@ def test_the_map_of_one_cloud_judged_on_its_own_lattice_agrees_with_that_clouds_
     truth_cells = {tuple(np.floor((c + lattice[:3, 3]) / np.array(VOXEL)).astype(int))
                    for c in (torch.nonzero(fixed.occupied).flip(1).numpy() + 0.5) * VOXEL + voxel.point_cloud_range[:3]}
     assert occupied == truth_cells
+
+
+def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
+    import occmae_core.local_map as module
+
+    if path is False or module.native.library() is None:
+        pytest.skip("one comparison, where the native kernels build")
+    rng = np.random.default_rng(3)
+    # returns a tenth of a voxel or more from every face (float32 rounding cannot move them), 15-45 m around
+    cells = rng.integers(-100, 100, (4000, 3)) * np.array([1, 1, 0]) + np.array([0, 0, 1]) * rng.integers(-10, 5, (4000, 1))
+    cells = cells[np.hypot(cells[:, 0], cells[:, 1]) > 10]
+    xyz = ((cells + 0.5 + rng.uniform(-0.35, 0.35, cells.shape)) * VOXEL).astype(np.float32)
+    completed = ((rng.integers(-60, 60, (500, 3)) * [1, 1, 0] + 0.5) * VOXEL).astype(np.float32)
+    maps = [LocalMap(VOXEL, use_native=u) for u in (None, False)]
+    for k in range(3):  # the sensor moves whole voxels: the window follows, the lattices stay aligned
+        for m in maps:
+            m.fuse(xyz[k::3], completed, pose(0.4 * k, -0.8 * k, 0.0))
+    assert torch.equal(maps[0].known, maps[1].known) and int(maps[0].known.sum()) > 10_000
+    torch.testing.assert_close(maps[0].log_odds, maps[1].log_odds, atol=1e-6, rtol=0)
+    assert len(maps[0].occupied()[0]) > 500

@@ -101,6 +101,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_conv_map.argtypes = [p, i64, p, i64, p, p, p, p, p, i32]
     lib.occ_conv_map.restype = None
     lib.occ_ray_cells.argtypes, lib.occ_ray_cells.restype = [p, p, p, p, i64, p, p, p], i64
+    lib.occ_window_cells.argtypes, lib.occ_window_cells.restype = [p, i64, i64, p, p, p, p, p, p, p], i64
+    f32 = ctypes.c_float
+    lib.occ_map_decay_miss.argtypes, lib.occ_map_decay_miss.restype = [p, p, p, i64, f32, f32, f32, f32], None
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
     lib.occ_shortcut_add.argtypes = [p, i32, i32, i32, i32, p, i64, p]
@@ -236,6 +239,42 @@ def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossin
     out = torch.empty(len(u) + int(crossings.sum()), dtype=torch.int64)
     n = lib.occ_ray_cells(_ptr(origin), _ptr(u), _ptr(p_in), _ptr(crossings), len(u), _ptr(grid), _ptr(out), None)
     return out[:n]
+
+
+def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Tensor, shape
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The (N, C) float32 ``points`` (x, y, z first, C >= 3) moved by ``pose`` ((3, 4) float64 [R | t], into a
+    grid's corner frame, m) and grouped by the voxel of a grid of ``shape`` (nz, ny, nx) with edges ``voxel_size``
+    ((3,) float64, m) each lies in: (G,) int64 flat voxels (z * ny + y) * nx + x in order of first appearance and
+    (G, 3) float32 the mean of each group's moved points; points outside the grid are left out."""
+    lib = library()
+    _check(points, torch.float32, (None, None), "points")
+    _check(pose, torch.float64, (3, 4), "pose")
+    _check(voxel_size, torch.float64, (3,), "voxel_size")
+    if points.shape[1] < 3:
+        raise ValueError(f"points: expected x, y, z first, got {points.shape[1]} columns")
+    rt = torch.cat([pose[:, :3].reshape(-1), pose[:, 3]]).contiguous()
+    grid = _triple(shape)
+    slot = torch.full([int(v) for v in shape], -1, dtype=torch.int32)
+    n = len(points)
+    cells = torch.empty(n, dtype=torch.int64)
+    sums = torch.empty((n, 3), dtype=torch.float64)
+    counts = torch.empty(n, dtype=torch.int64)
+    g = lib.occ_window_cells(_ptr(points), n, points.shape[1], _ptr(rt), _ptr(voxel_size), _ptr(grid), _ptr(slot),
+                             _ptr(cells), _ptr(sums), _ptr(counts))
+    return cells[:g].clone(), (sums[:g] / counts[:g, None]).float()
+
+
+def map_decay_miss(log_odds: torch.Tensor, known: torch.Tensor, crossed: torch.Tensor, decay: float, miss: float,
+                   clamp_min: float, clamp_max: float) -> None:
+    """In place over a map's (V,) float32 ``log_odds`` and bool ``known``: every voxel times ``decay``, plus
+    ``miss`` clamped to [clamp_min, clamp_max] and known where ``crossed`` ((V,) bool), in one pass."""
+    lib = library()
+    _check(log_odds, torch.float32, (None,), "log_odds")
+    _check(known, torch.bool, (len(log_odds),), "known")
+    _check(crossed, torch.bool, (len(log_odds),), "crossed")
+    lib.occ_map_decay_miss(_ptr(log_odds), _ptr(known), _ptr(crossed), len(log_odds), float(decay), float(miss),
+                           float(clamp_min), float(clamp_max))
 
 
 def strided_outputs(in_coords: torch.Tensor, out_shape, kernel, stride, padding) -> torch.Tensor:

@@ -572,6 +572,56 @@ __attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double*
     return n;
 }
 
+// The returns of a cloud grouped by the voxel of a grid of shape (nz, ny, nx) each lies in (the local map's
+// hits and ray ends): n points of `stride` floats (x, y, z first, sensor frame) moved by p' = R p + t (rt: R row
+// major, then t; metres in the grid's corner frame; float64), voxel edge vs (3). slot: an int32 grid of the
+// shape holding -1 everywhere, as it is again on return. Writes each group's flat voxel (z * ny + y) * nx + x to
+// cells, in order of first appearance, the sum of its p' to sums (3 per group) and its size to counts; points
+// outside the grid are left out. Returns the number of groups.
+int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const double* rt, const double* vs,
+                         const int32_t* shape, int32_t* slot, int64_t* cells, double* sums, int64_t* counts) {
+    const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
+    const int64_t bound[3] = {nx, ny, nz};
+    int64_t groups = 0;
+    for (int64_t i = 0; i < n; ++i) {
+        const float* p = pts + i * stride;
+        double q[3];
+        int64_t idx[3];
+        bool inside = true;
+        for (int a = 0; a < 3; ++a) {
+            q[a] = rt[3 * a] * p[0] + rt[3 * a + 1] * p[1] + rt[3 * a + 2] * p[2] + rt[9 + a];
+            const double f = std::floor(q[a] / vs[a]);
+            inside = inside && f >= 0 && f < double(bound[a]);
+            idx[a] = int64_t(f);
+        }
+        if (!inside) continue;
+        const int64_t flat = (idx[2] * ny + idx[1]) * nx + idx[0];
+        int32_t g = slot[flat];
+        if (g < 0) {
+            g = slot[flat] = int32_t(groups);
+            cells[groups] = flat, counts[groups] = 0;
+            sums[3 * groups] = sums[3 * groups + 1] = sums[3 * groups + 2] = 0.0;
+            ++groups;
+        }
+        for (int a = 0; a < 3; ++a) sums[3 * g + a] += q[a];
+        ++counts[g];
+    }
+    for (int64_t g = 0; g < groups; ++g) slot[cells[g]] = -1;
+    return groups;
+}
+
+// The local map's dense step, one pass over its n voxels: log-odds times decay, plus miss (clamped to cmin ..
+// cmax) where crossed[i] (a ray of the cloud crossed the voxel), which also makes it known. The voxels the cloud
+// hits or completes are set afterwards, from their values before this step.
+void occ_map_decay_miss(float* lo, uint8_t* known, const uint8_t* crossed, int64_t n, float decay, float miss,
+                        float cmin, float cmax) {
+    for (int64_t i = 0; i < n; ++i) {
+        float v = lo[i] * decay;
+        if (crossed[i]) v = std::min(std::max(v + miss, cmin), cmax), known[i] = 1;
+        lo[i] = v;
+    }
+}
+
 // out (m, c_out) = act(bias + sum over present taps of x[nbr] @ w), float32. Returns 0, or -1 for an unsupported
 // c_out (a multiple of 16 up to 128: 16, 32, 64, 128).
 int occ_conv_f32(const float* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k, const float* w,
