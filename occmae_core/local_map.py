@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -113,15 +114,21 @@ class LocalMap:
     def returns_by_voxel(self, returns: np.ndarray, pose: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """The window voxels that hold (N, >= 3) sensor-frame ``returns`` at ``pose`` (4, 4): (G,) flat indices,
         in no particular order, and (G, 3) float32 the mean of each one's returns in the window's corner frame, m
-        (one hit and one ray end per voxel); returns beyond the window are left out. By the native kernels where
+        (one hit and one ray end per voxel); returns beyond the window, non-finite ones and (0, 0, 0), which
+        drivers write for no return, are left out. By the native kernels where
         they build, else in PyTorch (the same voxels but where a return lies within float32's rounding of a
         voxel's face)."""
         points = np.ascontiguousarray(returns, dtype=np.float32)
         if self._native():
             corner = np.concatenate([pose[:3, :3], (pose[:3, 3] - self.lower)[:, None]], axis=1)
-            return native.window_cells(torch.from_numpy(points), torch.from_numpy(np.ascontiguousarray(corner)),
+            with warnings.catch_warnings():  # a message's read-only buffer, which the kernel only reads
+                warnings.simplefilter("ignore", UserWarning)
+                rows = torch.from_numpy(points)
+            return native.window_cells(rows, torch.from_numpy(np.ascontiguousarray(corner)),
                                        torch.from_numpy(self.voxel_size), self.shape)
         flat, inside = self._flat(ends := self._to_window(points[:, :3], pose))
+        xyz = torch.from_numpy(points[:, :3])
+        inside &= torch.isfinite(xyz).all(dim=1) & (xyz != 0).any(dim=1)
         # returns beyond the window share the key -1, the first after sorting (cheaper than selecting the others:
         # most are inside)
         hits, group = torch.unique(flat.masked_fill_(~inside, -1), return_inverse=True)

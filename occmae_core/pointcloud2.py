@@ -158,6 +158,24 @@ def _views(msg: Any) -> tuple[np.ndarray, np.ndarray]:
     return view, buf
 
 
+def xyz_rows(msg: Any) -> np.ndarray | None:
+    """A zero-copy (N, point_step / 4) float32 view of ``msg.data`` whose first three columns are x, y and z, where
+    the layout allows one (x, y, z little-endian float32 at offsets 0, 4, 8, point_step a multiple of 4, rows
+    unpadded): a reader that takes every row's first three columns and skips the non-finite (and zero) points
+    needs no copy of a multi-MB cloud. None for any other layout (use :func:`decode`)."""
+    fields = {f.name: f for f in _fields_of(msg)}
+    xyz = [fields.get(n) for n in ("x", "y", "z")]
+    if any(f is None or f.datatype != 7 or f.count != 1 or f.offset != 4 * k for k, f in enumerate(xyz)):
+        return None
+    point_step = int(msg.point_step)
+    if bool(msg.is_bigendian) or point_step % 4 or int(msg.row_step) != int(msg.width) * point_step:
+        return None
+    view, _ = _views(msg)  # every size checked
+    n = int(msg.height) * int(msg.width)
+    buf = np.frombuffer(msg.data, dtype=np.uint8) if not isinstance(msg.data, np.ndarray) else msg.data.view(np.uint8)
+    return buf[:n * point_step].view(np.float32).reshape(n, point_step // 4)
+
+
 def _columns(dtype: np.dtype, wanted: Sequence[str] | None) -> list[tuple[str, str, int | None]]:
     """(channel name, field name, element index or None) for every output column."""
     names = list(dtype.names or ())

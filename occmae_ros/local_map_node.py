@@ -36,7 +36,7 @@ from sensor_msgs.msg import PointCloud2
 
 from occmae_core.checkpoint import checkpoint_config, load_checkpoint
 from occmae_core.local_map import LocalMap
-from occmae_core.pointcloud2 import PointCloudLayoutError, decode
+from occmae_core.pointcloud2 import PointCloudLayoutError, decode, xyz_rows
 from occmae_core.sources.bags import stamp_ns
 from occmae_core.sources.poses import PoseBuffer, PoseLookupError, pose_matrix
 from occmae_ros import messages
@@ -193,7 +193,10 @@ class LocalMapNode(Node):
                 continue
             self.pending.popleft()
             try:
-                returns = decode(raw, ["x", "y", "z"], drop_zeros=True).points
+                # the buffer itself where x, y, z lead each point (no copy of a multi-MB cloud), else decoded
+                returns = xyz_rows(raw)
+                if returns is None:
+                    returns = decode(raw, ["x", "y", "z"], drop_zeros=True).points
             except (PointCloudLayoutError, KeyError, ValueError) as exc:
                 self.rejected += 1
                 self._problem(f"rejected cloud on {self.resolve_topic_name('points')} (frame {frame!r}): {exc}")

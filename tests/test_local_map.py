@@ -280,3 +280,10 @@ def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
     assert torch.equal(maps[0].known, maps[1].known) and int(maps[0].known.sum()) > 10_000
     torch.testing.assert_close(maps[0].log_odds, maps[1].log_odds, atol=1e-6, rtol=0)
     assert len(maps[0].occupied()[0]) > 500
+
+
+def test_non_finite_and_zero_returns_are_no_hits():
+    m = LocalMap(VOXEL)
+    m.fuse(*returns([5.1, 2.1, 0.1], [np.nan, 1.0, 0.0], [0.0, 0.0, 0.0], [np.inf, 0.0, 0.0]), pose(3.0, 4.0, 1.0))
+    assert len(m.occupied()[0]) == 1 and occupied_at(m, [8.1, 6.1, 1.1]) == [True]
+    assert occupied_at(m, [3.0, 4.0, 1.0]) == [False]  # (0, 0, 0) is the sensor itself: a driver's "no return"

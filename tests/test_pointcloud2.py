@@ -289,3 +289,30 @@ def test_fuzzed_clouds_decode_exactly_or_raise_the_named_error(kind, seed):
     case = random_case(np.random.default_rng(seed), kind)
     result = outcome(case)
     assert result == ("decoded" if case.expected is not None else f"rejected: {kind}"), result
+
+
+@pytest.mark.parametrize("layout", sorted(LAYOUTS))
+def test_xyz_rows_is_the_buffer_itself_where_x_y_z_lead_each_point(layout):
+    from occmae_core.pointcloud2 import xyz_rows
+
+    arr = random_points(LAYOUTS[layout], 37, np.random.default_rng(5))
+    msg = encode(arr)
+    rows = xyz_rows(msg)
+    if LAYOUTS[layout].itemsize % 4:  # livox: 26-byte points do not divide into float32 columns
+        assert rows is None
+        return
+    assert rows.shape == (37, LAYOUTS[layout].itemsize // 4) and np.shares_memory(rows, np.frombuffer(msg.data, np.uint8))
+    np.testing.assert_array_equal(rows[:, :3], np.stack([arr["x"], arr["y"], arr["z"]], 1))
+
+
+def test_xyz_rows_declines_what_it_cannot_view():
+    from occmae_core.pointcloud2 import xyz_rows
+
+    arr = random_points(LAYOUTS["pcl_xyzi"], 10, np.random.default_rng(6))
+    msg = encode(arr)
+    assert xyz_rows(replace(msg, is_bigendian=True)) is None
+    assert xyz_rows(replace(msg, row_step=msg.row_step + 4, data=bytes(msg.data) + bytes(4))) is None
+    swapped = [replace(f, offset={"x": 4, "y": 0}.get(f.name, f.offset)) for f in msg.fields]
+    assert xyz_rows(replace(msg, fields=swapped)) is None  # y before x
+    doubles = encode(np.zeros(4, _dt([("x", "<f8", 0), ("y", "<f8", 8), ("z", "<f8", 16)], 24)))
+    assert xyz_rows(doubles) is None

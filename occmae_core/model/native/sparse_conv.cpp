@@ -577,7 +577,8 @@ __attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double*
 // major, then t; metres in the grid's corner frame; float64), voxel edge vs (3). slot: an int32 grid of the
 // shape holding -1 everywhere, as it is again on return. Writes each group's flat voxel (z * ny + y) * nx + x to
 // cells, in order of first appearance, the sum of its p' to sums (3 per group) and its size to counts; points
-// outside the grid are left out. Returns the number of groups.
+// outside the grid, non-finite ones and (0, 0, 0), which drivers write for no return, are left out. Returns the
+// number of groups.
 int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const double* rt, const double* vs,
                          const int32_t* shape, int32_t* slot, int64_t* cells, double* sums, int64_t* counts) {
     const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
@@ -585,13 +586,14 @@ int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const doub
     int64_t groups = 0;
     for (int64_t i = 0; i < n; ++i) {
         const float* p = pts + i * stride;
+        if (p[0] == 0.0f && p[1] == 0.0f && p[2] == 0.0f) continue;
         double q[3];
         int64_t idx[3];
         bool inside = true;
         for (int a = 0; a < 3; ++a) {
             q[a] = rt[3 * a] * p[0] + rt[3 * a + 1] * p[1] + rt[3 * a + 2] * p[2] + rt[9 + a];
             const double f = std::floor(q[a] / vs[a]);
-            inside = inside && f >= 0 && f < double(bound[a]);
+            inside = inside && f >= 0 && f < double(bound[a]);  // false for NaN
             idx[a] = int64_t(f);
         }
         if (!inside) continue;
