@@ -265,8 +265,8 @@ def test_the_map_of_one_cloud_judged_on_its_own_lattice_agrees_with_that_clouds_
 def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
     import occmae_core.local_map as module
 
-    if path is False or module.native.library() is None:
-        pytest.skip("one comparison, where the native kernels build")
+    if path is False:
+        pytest.skip("the comparison of the two paths runs once, under the native parameter")
     rng = np.random.default_rng(3)
     # returns a tenth of a voxel or more from every face (float32 rounding cannot move them), 15-45 m around
     cells = rng.integers(-100, 100, (4000, 3)) * np.array([1, 1, 0]) + np.array([0, 0, 1]) * rng.integers(-10, 5, (4000, 1))
