@@ -79,11 +79,12 @@ def _save(plt, fig, path: str | Path) -> Path:
     return path
 
 
-def _metres(ax, extent: tuple[float, float, float, float]) -> None:
-    """Axis labels, the sensor at the origin, a 10 m scale bar (white outlined in black: legible on any colour)."""
+def _metres(ax, extent: tuple[float, float, float, float], frame: str = "sensor frame") -> None:
+    """Axis labels (``frame``: the axes' frame), the sensor at the origin, a 10 m scale bar (white outlined in
+    black: legible on any colour)."""
     from matplotlib import patheffects
 
-    ax.set_xlabel("x (m, sensor frame)")
+    ax.set_xlabel(f"x (m, {frame})")
     ax.set_ylabel("y (m)")
     ax.plot([0], [0], marker="^", color="black", markersize=9, markeredgecolor="white", zorder=5)
     outline = [patheffects.withStroke(linewidth=3, foreground="black")]
@@ -141,12 +142,13 @@ def online_png(prob: torch.Tensor, published: torch.Tensor, truth, voxel, path: 
 
 
 def map_png(local, octo, truth, pose: np.ndarray, voxel, path: str | Path, title: str = "",
-            band: tuple[float, float] = (-1.5, 1.0)) -> Path:
+            band: tuple[float, float] = (-1.5, 1.0), frame: str = "sensor frame") -> Path:
     """Three bird's-eye panels around the sensor at ``pose`` (its grid, metres): the truth (an
     :class:`~occmae_core.truth.OccupancyTruth` of that grid), the fused local map read at the grid's voxels, and
     OctoMap's occupied cells (``octo``: an :class:`~occmae_core.evaluation.local_map.OctoMapBaseline`, or None), over the
-    height ``band`` (sensor frame, m; the node's grid band by default: what a planner reads). A column is occupied
-    where any of its band's voxels is, else free where any is known, else unknown."""
+    height ``band`` (m in the grid's frame; the node's grid band by default: what a planner reads). A column is
+    occupied where any of its band's voxels is, else free where any is known, else unknown. ``frame`` names the
+    grid's frame in the labels."""
     from matplotlib.colors import ListedColormap
     from matplotlib.patches import Patch
 
@@ -177,11 +179,11 @@ def map_png(local, octo, truth, pose: np.ndarray, voxel, path: str | Path, title
         img[occupied.any(0).numpy()] = 2
         ax.imshow(img, origin="lower", extent=extent, cmap=cmap, vmin=-0.5, vmax=2.5, interpolation="nearest")
         ax.set_title(name)
-        _metres(ax, extent)
+        _metres(ax, extent, frame)
     axes[-1].legend(handles=[Patch(color=TRUE_POSITIVE, label="occupied"), Patch(color=FREE, label="known free"),
                              Patch(color=UNKNOWN, label="unknown (OctoMap: not occupied)")],
                     loc="upper right", fontsize=7, framealpha=0.9)
-    fig.suptitle(f"{title}; height band {band[0]:g} .. {band[1]:g} m (sensor frame)", fontsize=9)
+    fig.suptitle(f"{title}; height band {band[0]:g} .. {band[1]:g} m ({frame})", fontsize=9)
     return _save(plt, fig, path)
 
 

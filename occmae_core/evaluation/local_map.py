@@ -157,7 +157,8 @@ def evaluate_map(checkpoint: str, sources: list[str], topic: str | None = None, 
                 from occmae_core.render import map_png
 
                 map_png(local, octo, fixed, lattice, voxel, Path(png_dir) / f"map_{drive}.png",
-                        title=f"{drive} frame {t}: fused over {t + 1} clouds; truth from frames {t}..{t + AFTER}")
+                        title=f"{drive} frame {t}: fused over {t + 1} clouds; truth from frames {t}..{t + AFTER}",
+                        frame="the fixed frame's axes, from the sensor")
     bar.close()
     out: dict[str, Any] = {"frames": frames_done, "scored_frames": scored, "checkpoint": str(checkpoint),
                            "sources": [str(s) for s in sources], "voxel_size": list(voxel.voxel_size),
