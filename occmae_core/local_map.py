@@ -115,9 +115,8 @@ class LocalMap:
         """The window voxels that hold (N, >= 3) sensor-frame ``returns`` at ``pose`` (4, 4): (G,) flat indices,
         in no particular order, and (G, 3) float32 the mean of each one's returns in the window's corner frame, m
         (one hit and one ray end per voxel); returns beyond the window, non-finite ones and (0, 0, 0), which
-        drivers write for no return, are left out. By the native kernels where
-        they build, else in PyTorch (the same voxels but where a return lies within float32's rounding of a
-        voxel's face)."""
+        drivers write for no return, are left out. By the native kernels where they build, else in PyTorch (the
+        same voxels but where a return lies within float32's rounding of a voxel's face)."""
         points = np.ascontiguousarray(returns, dtype=np.float32)
         if self._native():
             corner = np.concatenate([pose[:3, :3], (pose[:3, 3] - self.lower)[:, None]], axis=1)

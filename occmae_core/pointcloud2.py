@@ -170,9 +170,8 @@ def xyz_rows(msg: Any) -> np.ndarray | None:
     point_step = int(msg.point_step)
     if bool(msg.is_bigendian) or point_step % 4 or int(msg.row_step) != int(msg.width) * point_step:
         return None
-    view, _ = _views(msg)  # every size checked
+    _, buf = _views(msg)  # every size checked
     n = int(msg.height) * int(msg.width)
-    buf = np.frombuffer(msg.data, dtype=np.uint8) if not isinstance(msg.data, np.ndarray) else msg.data.view(np.uint8)
     return buf[:n * point_step].view(np.float32).reshape(n, point_step // 4)
 
 

@@ -118,7 +118,8 @@ class LocalMapNode(Node):
         self.base_frame = ""
         self.pending: deque[tuple[int, str, np.ndarray, float]] = deque(maxlen=10)
         self.clouds: dict[tuple[int, str], PointCloud2] = {}  # (stamp, frame) -> the LiDAR's cloud, decoded when fused
-        self.fused = self.dropped = self.unpaired = self.rejected = 0
+        self.fused = self.rejected = 0
+        self.dropped_without = {"pose": 0, "returns": 0}  # answers dropped after transform_timeout, by what lacked
         self.last_problem = ""
         self.fuse_ms: deque[float] = deque(maxlen=100)
         self._changed = False
@@ -169,27 +170,24 @@ class LocalMapNode(Node):
         waited longer than ``transform_timeout``."""
         while self.pending:
             stamp, frame, completions, arrived = self.pending[0]
-            late = (time.monotonic() - arrived) * 1e9 >= self.timeout_ns
-            raw = self.clouds.get((stamp, frame))
+            raw, missing = self.clouds.get((stamp, frame)), ""
             if raw is None:
-                if not late:
+                missing = "returns"
+                problem = (f"no cloud of frame {frame!r} at stamp {stamp / 1e9:.3f} on "
+                           f"{self.resolve_topic_name('points')}: the map fuses a cloud's returns with the "
+                           "occupancy node's completions of it (remap points to the occupancy node's input)")
+            else:
+                try:
+                    pose = self._sensor_pose(frame, stamp)
+                except PoseLookupError as exc:
+                    missing = "pose"
+                    problem = f"no pose of {frame!r} in {self.map_frame!r} at stamp {stamp / 1e9:.3f}: {exc}"
+            if missing:
+                if (time.monotonic() - arrived) * 1e9 < self.timeout_ns:
                     return
                 self.pending.popleft()
-                self.unpaired += 1
-                self._problem(f"no cloud of frame {frame!r} at stamp {stamp / 1e9:.3f} on "
-                              f"{self.resolve_topic_name('points')}: the map fuses a cloud's returns with the "
-                              "occupancy node's completions of it (remap points to the occupancy node's input); "
-                              "the cloud is dropped and the map left as it was")
-                continue
-            try:
-                pose = self._sensor_pose(frame, stamp)
-            except PoseLookupError as exc:
-                if not late:
-                    return
-                self.pending.popleft()
-                self.dropped += 1
-                self._problem(f"no pose of {frame!r} in {self.map_frame!r} at stamp {stamp / 1e9:.3f}: {exc}; the "
-                              "cloud is dropped and the map left as it was")
+                self.dropped_without[missing] += 1
+                self._problem(f"{problem}; the cloud is dropped and the map left as it was")
                 continue
             self.pending.popleft()
             try:
@@ -232,8 +230,8 @@ class LocalMapNode(Node):
     def _publish_diagnostics(self) -> None:
         times = sorted(self.fuse_ms)
         level = DiagnosticStatus.WARN if self.last_problem else DiagnosticStatus.OK
-        values = {"fused": self.fused, "dropped_without_pose": self.dropped,
-                  "dropped_without_returns": self.unpaired, "rejected": self.rejected,
+        values = {"fused": self.fused, "dropped_without_pose": self.dropped_without["pose"],
+                  "dropped_without_returns": self.dropped_without["returns"], "rejected": self.rejected,
                   "waiting": len(self.pending), "fuse_time_ms_p50": f"{times[len(times) // 2]:.1f}" if times else "",
                   "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
         self.pub_diag.publish(messages.diagnostics("occmae: local_map_node", self.get_fully_qualified_name(), level,
