@@ -179,7 +179,8 @@ class LocalMap:
         flat, inside = self._flat(self._to_window(np.asarray(completions).reshape(-1, 3), pose))
         completed = flat[inside]
         t1 = time.perf_counter()
-        crossed = ray_mask(origin - self.lower, means.numpy(), self.window(), self.use_native).view(-1)
+        crossed = ray_mask(origin - self.lower, means.numpy(), self.window(), self.use_native,
+                           grouped=True).view(-1)
         t2 = time.perf_counter()
         c = self.config
         log_odds, known = self.log_odds.view(-1), self.known.view(-1)

@@ -57,27 +57,30 @@ def ray_crossings(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, mi
     return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.long)
 
 
-def ray_mask(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, use_native: bool | None = None
-             ) -> torch.Tensor:
+def ray_mask(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, use_native: bool | None = None,
+             grouped: bool = False) -> torch.Tensor:
     """[nz, ny, nx] bool: the voxels :func:`ray_crossings` lists, set in a grid. Where the native kernels build,
     they set them as they enumerate them, without the list (millions of indices for a 64-beam cloud through the
-    local map's window: its copy and its scatter took more than the traversal itself)."""
+    local map's window: its copy and its scatter took more than the traversal itself). ``grouped``: ``points``
+    are ray ends already (the local map's, one per voxel holding returns): one ray to each, without
+    :func:`end_points`."""
     mask = torch.zeros(grid_shape(voxel), dtype=torch.bool)
     flat = mask.view(-1)
 
     def mark(idx: torch.Tensor) -> None:
         flat[idx] = True
 
-    _traverse(origin, points, voxel, CHUNK_SAMPLES, 0.0, mark, use_native, mask)
+    _traverse(origin, points, voxel, CHUNK_SAMPLES, 0.0, mark, use_native, mask, grouped)
     return mask
 
 
 def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_samples: int, min_range: float,
-              mark_flat, use_native: bool | None = None, mask: torch.Tensor | None = None) -> None:
+              mark_flat, use_native: bool | None = None, mask: torch.Tensor | None = None,
+              grouped: bool = False) -> None:
     """Hand ``mark_flat`` the flat indices of the voxels the rays cross, a chunk at a time. The crossings are
     enumerated by the native kernels where they build (``use_native`` None or True; False: PyTorch), which give
     the same voxels; given ``mask`` ([nz, ny, nx] bool), the native kernels set them there instead of calling
-    ``mark_flat``."""
+    ``mark_flat``. ``grouped``: one ray to each of ``points`` (ray ends already), not one per lattice cell."""
     nz, ny, nx = grid_shape(voxel)
     if min_range > 0 and len(points):
         # the horizontal distance from the origin grows along every ray: a ray ending nearer never gets there
@@ -91,8 +94,8 @@ def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_
     size = torch.tensor([nx, ny, nz], dtype=torch.float64)
     # voxel units (every voxel a unit cube), float64 so that plane crossings are exact to far below a voxel
     o = (torch.as_tensor(np.asarray(origin, dtype=np.float64)) - lo) / vs
-    ends = end_points(torch.as_tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32)),
-                      lo.float(), vs.float()).double()
+    ends = torch.as_tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32))
+    ends = (ends if grouped else end_points(ends, lo.float(), vs.float())).double()
     d = (ends - lo) / vs - o
     length = torch.linalg.norm(d, dim=1)
     keep = length > 1e-9

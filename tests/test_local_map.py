@@ -175,10 +175,11 @@ def test_the_window_follows_the_sensor_and_forgets_what_it_leaves():
 
 def test_a_window_longer_than_wide_is_centred_on_the_sensor_and_log_odds_stay_clamped():
     m = LocalMap(VOXEL, MapConfig(size_m=(102.4, 51.2, 8.0)))  # 256 x 128 columns
-    m.fuse(*returns([40.1, 0.1, 0.1], [0.1, 20.1, 0.1], [0.1, 30.1, 0.1]), pose(10.0, 4.0, 1.0))
+    # the last return lies 0.1 m beyond the window's far x face (61.2 m), in the first row of voxels past it
+    m.fuse(*returns([40.1, 0.1, 0.1], [0.1, 20.1, 0.1], [0.1, 30.1, 0.1], [51.3, 0.1, 0.1]), pose(10.0, 4.0, 1.0))
     assert m.corner.tolist() == [25 - 128, 10 - 64, 5 - 25]  # floor(sensor / voxel) - (nx / 2, ny / 2, 5 m)
     assert known_at(m, [50.1, 4.1, 1.1], [10.1, 24.1, 1.1], [10.1, 34.1, 1.1]) == [True, True, False]
-    assert len(m.occupied()[0]) == 2  # the return beyond the window is no hit anywhere in it
+    assert len(m.occupied()[0]) == 2  # the returns beyond the window are no hits anywhere in it
     for _ in range(3):  # the same rays again: misses on misses, hits on hits
         m.fuse(*returns([40.1, 0.1, 0.1]), pose(10.0, 4.0, 1.0))
     c = m.config

@@ -217,11 +217,32 @@ def test_online_samples_take_the_scene_target_from_the_drives_own_simulation(sim
         assert 0 < changed < 0.1 * int(multi.known.sum())
 
 
+@pytest.mark.parametrize("use_native", [True, False])
+def test_grouped_ray_ends_get_a_ray_each_where_ungrouped_ones_share_their_cells(use_native):
+    """Two ends in one 1 m cell, at (6.1, 3.9) and (6.9, 3.1) m: one per lattice cell gives one ray, to their mean
+    (6.5, 3.5); ``grouped`` (the local map's ends, one per voxel already) one ray to each, which cross other
+    voxels."""
+    from occmae_core.model import native
+    from occmae_core.rays import ray_mask
+
+    if use_native and native.library() is None:
+        pytest.skip(f"native kernels unavailable: {native.unavailable_reason()}")
+    o = np.array([0.5, 0.5, 0.5])
+    ends = np.array([[6.1, 3.9, 0.5], [6.9, 3.1, 0.5]], np.float32)
+    each = [ray_mask(o, ends[i:i + 1], GRID, use_native) for i in range(2)]
+    to_mean = ray_mask(o, np.array([[6.5, 3.5, 0.5]], np.float32), GRID, use_native)
+    assert not torch.equal(each[0] | each[1], to_mean)
+    assert each[0][idx(5.5, 3.5, 0.5)] and not each[1][idx(5.5, 3.5, 0.5)]  # the rays really part
+    assert torch.equal(ray_mask(o, ends, GRID, use_native, grouped=True), each[0] | each[1])
+    assert torch.equal(ray_mask(o, ends, GRID, use_native), to_mean)
+
+
 def test_native_and_pytorch_traversals_give_the_same_voxels():
     """Exactly the same flat indices, repeats included: random rays from an asymmetric origin, rays that start
-    outside the grid, rays along an axis, and rays from a voxel corner to voxel corners (where a rounding
-    difference would pick another voxel); with and without a minimum range, and in chunks of a few voxels. The
-    native grid of the same voxels (``ray_mask``, what the local map fuses) holds exactly those."""
+    outside the grid, rays that cross 64 planes and more backwards (the native kernel computes 64 at a time),
+    rays along an axis, and rays from a voxel corner to voxel corners (where a rounding difference would pick
+    another voxel); with and without a minimum range, and in chunks of a few voxels. The native grid of the same
+    voxels (``ray_mask``, what the local map fuses) holds exactly those."""
     from occmae_core.model import native
     from occmae_core.rays import ray_crossings, ray_mask
 
@@ -232,7 +253,9 @@ def test_native_and_pytorch_traversals_give_the_same_voxels():
     random_ends = np.c_[rng.uniform(-30, 30, (400, 2)), rng.uniform(-4, 4, 400)]
     corners = np.c_[rng.integers(-50, 50, (200, 2)) * 0.4, rng.integers(-15, 15, 200) * 0.2]
     axis = np.array([[17.0, 0.2, 0.1], [0.2, -19.0, 0.1], [0.2, 0.2, -2.9], [-19.6, 0.2, 0.1]])
+    # from near the grid's +x +y corner: rays that cross more than one batch of planes going backwards
     for origin, ends in ((np.array([0.13, -0.07, 0.31]), random_ends), (np.array([-31.0, 4.1, 0.5]), random_ends),
+                         (np.array([19.7, 18.9, 0.3]), random_ends),
                          (np.array([0.0, 0.0, 0.0]), corners), (np.array([0.2, 0.2, 0.1]), axis)):
         ends = ends.astype(np.float32)
         for min_range in (0.0, 7.5):

@@ -529,19 +529,26 @@ int64_t occ_strided_outputs(const int32_t* in_coords, int64_t m_in, const int32_
 // from its entry point p_in, the voxel p_in lies in, then for each axis a the crossings[a] integer planes it
 // passes, each giving the voxel beyond it. Every operation is the PyTorch version's, in the same order and float64,
 // and FMA contraction is off for this function, so both give the same voxels even where a ray meets a plane at a
-// voxel's edge. Writes rays + the sum of crossings indices to out, or, where mask is given (a grid of the same
+// voxel's edge; the crossings are computed 64 at a time in vector code (no-trapping-math lets GCC vectorize floor,
+// which changes no result). Writes rays + the sum of crossings indices to out, or, where mask is given (a grid of the same
 // shape, one byte per voxel), sets each of those voxels to 1 there instead (what the local map needs, without
 // the list); returns the count.
-__attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double* o, const double* u,
+__attribute__((optimize("fp-contract=off", "no-trapping-math"))) int64_t occ_ray_cells(const double* o, const double* u,
                                                                     const double* p_in, const int64_t* crossings,
                                                                     int64_t rays, const int32_t* shape,
                                                                     int64_t* out, uint8_t* mask) {
     const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
     const int64_t bound[3] = {nx, ny, nz};  // the voxel units' axes are x, y, z
+    constexpr int BATCH = 64;               // crossings computed at once: the first loop below is vector code
+    double flat[BATCH];
+    const double top[3] = {double(nx - 1), double(ny - 1), double(nz - 1)};  // the box's last cells
+    const double stride[3] = {1.0, double(nx), double(ny * nx)};
+    // not std::min / std::max: GCC inlines nothing compiled with other options (fp-contract) into this function
+    auto box = [](double v, double last) { return v < 0.0 ? 0.0 : v > last ? last : v; };
     int64_t n = 0;
     auto emit = [&](const int64_t* idx) {
         int64_t c[3];
-        for (int b = 0; b < 3; ++b) c[b] = std::min(std::max(idx[b], int64_t(0)), bound[b] - 1);  // box faces
+        for (int b = 0; b < 3; ++b) c[b] = idx[b] < 0 ? 0 : idx[b] >= bound[b] ? bound[b] - 1 : idx[b];  // box faces
         const int64_t flat = (c[2] * ny + c[1]) * nx + c[0];
         if (mask)
             mask[flat] = 1, ++n;
@@ -556,16 +563,29 @@ __attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double*
         for (int b = 0; b < 3; ++b) first[b] = std::floor(pr[b]), idx[b] = int64_t(first[b]);
         emit(idx);
         for (int a = 0; a < 3; ++a) {
-            const bool forward = ur[a] > 0;
-            for (int64_t k = 0; k < crossings[3 * r + a]; ++k) {
-                const double plane = forward ? first[a] + 1 + double(k) : first[a] - double(k);
-                const double t = (plane - o[a]) / ur[a];
-                for (int b = 0; b < 3; ++b) {
-                    const double along = ur[b] * t;
-                    idx[b] = int64_t(std::floor(o[b] + along));
+            const int b1 = (a + 1) % 3, b2 = (a + 2) % 3;
+            const double oa = o[a], ua = ur[a], o1 = o[b1], u1 = ur[b1], o2 = o[b2], u2 = ur[b2];
+            const bool forward = ua > 0;
+            // plane k (0, 1, ...) is first + 1 + k forward, first - k backward: integers, exact in any order
+            const double step = forward ? 1.0 : -1.0, cell = forward ? 0.0 : -1.0;
+            const int64_t count = crossings[3 * r + a];
+            for (int64_t k0 = 0; k0 < count; k0 += BATCH) {
+                const int m = int(count - k0 < BATCH ? count - k0 : BATCH);
+                const double base = (forward ? first[a] + 1 : first[a]) + step * double(k0);
+                for (int j = 0; j < m; ++j) {
+                    const double plane = base + step * double(j);
+                    const double t = (plane - oa) / ua;
+                    const double i1 = std::floor(o1 + u1 * t), i2 = std::floor(o2 + u2 * t);
+                    // the voxel beyond the plane, clamped to the box (rounding at its faces); in doubles, which
+                    // hold these integers exactly and keep the loop in vector code
+                    flat[j] = box(plane + cell, top[a]) * stride[a] + box(i1, top[b1]) * stride[b1] +
+                              box(i2, top[b2]) * stride[b2];
                 }
-                idx[a] = int64_t(forward ? plane : plane - 1);  // the cell beyond the plane, exactly
-                emit(idx);
+                if (mask)
+                    for (int j = 0; j < m; ++j) mask[int64_t(flat[j])] = 1;
+                else
+                    for (int j = 0; j < m; ++j) out[n + j] = int64_t(flat[j]);
+                n += m;
             }
         }
     }
@@ -579,34 +599,44 @@ __attribute__((optimize("fp-contract=off"))) int64_t occ_ray_cells(const double*
 // cells, in order of first appearance, the sum of its p' to sums (3 per group) and its size to counts; points
 // outside the grid, non-finite ones and (0, 0, 0), which drivers write for no return, are left out. Returns the
 // number of groups.
-int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const double* rt, const double* vs,
+__attribute__((optimize("no-trapping-math"))) int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const double* rt, const double* vs,
                          const int32_t* shape, int32_t* slot, int64_t* cells, double* sums, int64_t* counts) {
     const int64_t nz = shape[0], ny = shape[1], nx = shape[2];
-    const int64_t bound[3] = {nx, ny, nz};
+    const double bound[3] = {double(nx), double(ny), double(nz)};
+    const double step[3] = {1.0, double(nx), double(ny * nx)};
+    constexpr int BATCH = 256;  // points moved at once: the first loop below is vector code
+    double q[3][BATCH], at[BATCH];
     int64_t groups = 0;
-    for (int64_t i = 0; i < n; ++i) {
-        const float* p = pts + i * stride;
-        if (p[0] == 0.0f && p[1] == 0.0f && p[2] == 0.0f) continue;
-        double q[3];
-        int64_t idx[3];
-        bool inside = true;
-        for (int a = 0; a < 3; ++a) {
-            q[a] = rt[3 * a] * p[0] + rt[3 * a + 1] * p[1] + rt[3 * a + 2] * p[2] + rt[9 + a];
-            const double f = std::floor(q[a] / vs[a]);
-            inside = inside && f >= 0 && f < double(bound[a]);  // false for NaN
-            idx[a] = int64_t(f);
+    for (int64_t i0 = 0; i0 < n; i0 += BATCH) {
+        const int m = int(n - i0 < BATCH ? n - i0 : BATCH);
+        const float* base = pts + i0 * stride;
+        for (int j = 0; j < m; ++j) {  // branch-free, so that it stays vector code
+            const float* p = base + j * stride;
+            const double x = p[0], y = p[1], z = p[2];
+            const double v0 = rt[0] * x + rt[1] * y + rt[2] * z + rt[9];
+            const double v1 = rt[3] * x + rt[4] * y + rt[5] * z + rt[10];
+            const double v2 = rt[6] * x + rt[7] * y + rt[8] * z + rt[11];
+            const double f0 = std::floor(v0 / vs[0]), f1 = std::floor(v1 / vs[1]), f2 = std::floor(v2 / vs[2]);
+            const bool is_return = (x != 0.0) | (y != 0.0) | (z != 0.0);  // drivers write (0, 0, 0) for none
+            const bool in_grid = (f0 >= 0) & (f0 < bound[0]) & (f1 >= 0) & (f1 < bound[1]) & (f2 >= 0) &
+                                 (f2 < bound[2]);  // false for NaN
+            q[0][j] = v0, q[1][j] = v1, q[2][j] = v2;
+            // whole numbers below 2^53: exact in a double
+            at[j] = is_return & in_grid ? f0 * step[0] + f1 * step[1] + f2 * step[2] : -1.0;
         }
-        if (!inside) continue;
-        const int64_t flat = (idx[2] * ny + idx[1]) * nx + idx[0];
-        int32_t g = slot[flat];
-        if (g < 0) {
-            g = slot[flat] = int32_t(groups);
-            cells[groups] = flat, counts[groups] = 0;
-            sums[3 * groups] = sums[3 * groups + 1] = sums[3 * groups + 2] = 0.0;
-            ++groups;
+        for (int j = 0; j < m; ++j) {
+            if (at[j] < 0) continue;
+            const int64_t flat = int64_t(at[j]);
+            int32_t g = slot[flat];
+            if (g < 0) {
+                g = slot[flat] = int32_t(groups);
+                cells[groups] = flat, counts[groups] = 0;
+                sums[3 * groups] = sums[3 * groups + 1] = sums[3 * groups + 2] = 0.0;
+                ++groups;
+            }
+            for (int a = 0; a < 3; ++a) sums[3 * g + a] += q[a][j];
+            ++counts[g];
         }
-        for (int a = 0; a < 3; ++a) sums[3 * g + a] += q[a];
-        ++counts[g];
     }
     for (int64_t g = 0; g < groups; ++g) slot[cells[g]] = -1;
     return groups;
@@ -617,10 +647,10 @@ int64_t occ_window_cells(const float* pts, int64_t n, int64_t stride, const doub
 // hits or completes are set afterwards, from their values before this step.
 void occ_map_decay_miss(float* lo, uint8_t* known, const uint8_t* crossed, int64_t n, float decay, float miss,
                         float cmin, float cmax) {
-    for (int64_t i = 0; i < n; ++i) {
-        float v = lo[i] * decay;
-        if (crossed[i]) v = std::min(std::max(v + miss, cmin), cmax), known[i] = 1;
-        lo[i] = v;
+    for (int64_t i = 0; i < n; ++i) {  // branch-free, so that it is vector code (crossed and known hold 0 or 1)
+        const float v = lo[i] * decay, missed = std::min(std::max(v + miss, cmin), cmax);
+        lo[i] = crossed[i] ? missed : v;
+        known[i] |= crossed[i];
     }
 }
 
