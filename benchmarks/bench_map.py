@@ -1,7 +1,7 @@
 """The rolling local map against OctoMap, in one run: quality, cost per cloud, moving objects, memory.
 
     python benchmarks/bench_map.py [--sim-frames 60] [--memory-clouds 2000] [--out DIR]
-                                   [--parts quality,moving,memory,values]
+                                   [--parts quality,stages,moving,memory,values]
 
 1. Quality and cost (``occmae eval --map``'s code, bundled checkpoint: simulator drives only, so every real drive
    is unseen by it): on each KITTI odometry drive (02 and 04 held out of the map's tuning; 00, 01, 03 tuned on)
@@ -11,16 +11,18 @@
    sensor's); IoU over known voxels; the map with ``decay`` 1.0 beside (a map that keeps every return until a ray
    crosses it). Fusion cost and OctoMap's insertion of the same cloud, medians of this run. One PNG per drive in
    --out.
-2. Moving objects (the simulated drive, whose scene gives the exact occupancy at every sweep): every cell that a
+2. Stages: the fusion on one thread, as in ``local_map_node``, on held-out drive 04 (its returns as 16-byte
+   rows and as the Ouster layout's 48-byte rows): the window and the grouping of returns, the rays, the update.
+3. Moving objects (the simulated drive, whose scene gives the exact occupancy at every sweep): every cell that a
    moving object occupied at sweep t - 1 and left at t (the scene at both sweeps sampled in the same box around
    the sensor at t, so that static surfaces cancel; a cell with a return of sweep t is occupied at t), that the
    method held occupied at t: how many clouds until it reads free (p50, p95, max), the share within 5 clouds,
    those held longer (and how many of them the cloud of that moment itself fills: its returns and the node's
    completions for the map, its returns for OctoMap), and those still occupied when the drive ended or the
    object came back; the same for OctoMap in its own 0.4 m cubes.
-3. Memory: a 2,000-cloud simulated drive (vlp16, a 3 km street) through the node's inference and the map: the
+4. Memory: a 2,000-cloud simulated drive (vlp16, a 3 km street) through the node's inference and the map: the
    process's resident memory and the fusion time at clouds 100, 500, 1000, 2000.
-4. Values (``--parts values``, not by default): the map's IoU on the tuning drives with one of its values
+5. Values (``--parts values``, not by default): the map's IoU on the tuning drives with one of its values
    changed at a time (``VALUES``).
 
 About 15 minutes on 2 cores (the values 10 more).
@@ -37,7 +39,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, odometry_sequences, processor, table  # noqa: E402
+from _common import ROOT, odometry_sequences, ouster_like, processor, table  # noqa: E402
 
 from occmae_core.checkpoint import load_model  # noqa: E402
 from occmae_core.evaluation.local_map import OctoMapBaseline, evaluate_map  # noqa: E402
@@ -136,6 +138,37 @@ class Vacated:
                 self.unresolved]
 
 
+def stages(path: Path, frames: int = 40) -> None:
+    """The fusion's stages on one thread, as in ``local_map_node`` (``num_threads`` 1): medians over a held-out
+    drive's first ``frames`` clouds, the returns as float32 rows of x, y, z, intensity (16 bytes) and as the
+    Ouster layout's 48-byte rows with 10 % NaN rows (what the node reads in the message's buffer)."""
+    model, _ = load_model(str(CHECKPOINT))
+    config = model.config
+    predictor = OnlinePredictor(model, threshold=config.train.node_threshold,
+                                carve_beyond=config.train.node_carve_beyond)
+    clouds = []
+    for f in next(iter(frames_by_drive([str(path)], None, list(config.features.extra), "given").values()))[:frames]:
+        pts = predictor.in_range(point_features(f, config.features))
+        with torch.no_grad():
+            res = predictor.process(pts)
+        rows = ouster_like(pts[:, :4]).view(np.float32).reshape(-1, 12)  # x, y, z lead each 48-byte point
+        clouds.append((pts, rows, res.completions(), np.asarray(f.pose, np.float64)))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        rows = []
+        for layout, column in (("x, y, z, intensity (16 bytes)", 0), ("Ouster, 48 bytes, 10 % NaN rows", 1)):
+            local = LocalMap(config.voxel.voxel_size, config.map)
+            times = [local.fuse(c[column], c[2], c[3]) for c in clouds]
+            med = {k: float(np.median([t[k] for t in times])) for k in times[0]}
+            total = float(np.median([sum(t.values()) for t in times]))
+            rows.append([layout, len(times), f"{med['follow']:.1f}", f"{med['rays']:.1f}", f"{med['update']:.1f}",
+                         f"{total:.1f}"])
+    finally:
+        torch.set_num_threads(threads)
+    print(table(["returns", "clouds", "window and grouping ms", "rays ms", "update ms", "total ms"], rows))
+
+
 def lattice_keys(points: np.ndarray, size: np.ndarray) -> np.ndarray:
     idx = np.floor(points / size).astype(np.int64) + (1 << 20)
     return (idx[:, 0] << 42) | (idx[:, 1] << 21) | idx[:, 2]
@@ -230,8 +263,8 @@ def main() -> None:
     ap.add_argument("--sim-frames", type=int, default=60, help="sweeps of the simulated drive (hdl64, seed 77)")
     ap.add_argument("--memory-clouds", type=int, default=2000, help="clouds of the memory drive (0: skip)")
     ap.add_argument("--out", default="map_pngs", help="folder for the bird's-eye pictures")
-    ap.add_argument("--parts", default="quality,moving,memory",
-                    help="comma-separated: quality, moving, memory, values")
+    ap.add_argument("--parts", default="quality,stages,moving,memory",
+                    help="comma-separated: quality, stages, moving, memory, values")
     args = ap.parse_args()
     torch.set_num_threads(2)
     print(processor())
@@ -246,6 +279,9 @@ def main() -> None:
         if "quality" in parts:
             print("\n## quality and cost per cloud")
             quality(drives, out)
+        if "stages" in parts:
+            print("\n## the fusion's stages on one thread (drive 04, held out)")
+            stages(seqs / "04")
         if "values" in parts:
             print("\n## the map's values, one at a time (tuning drives)")
             values(drives)

@@ -1,7 +1,7 @@
 """End-to-end latency of occupancy_node at 10 Hz on real 64-beam KITTI scans, per preset (separate processes).
 
     python benchmarks/bench_node.py [--presets realtime kitti ...] [--frames 60] [--layout velodyne|ouster]
-        [--checkpoint CKPT ...] [--with-map] [--row model_range:=30 ...]
+        [--checkpoint CKPT ...] [--with-map] [--row model_range:=30 ...] [--repeat N]
 
 A temporary bag holds the 6 real KITTI sequence scans repeated to ``--frames`` clouds at 10 Hz (Velodyne layout,
 plus zero ``elongation`` / ``time_lag`` fields for the waymo / nuscenes presets; or ``--layout ouster``: 48-byte
@@ -95,6 +95,8 @@ def main() -> None:
     ap.add_argument("--row", action="append", default=[], metavar="NAME:=VALUE[,NAME:=VALUE]", help="one more "
                     "realtime row in the same run with these node parameters (again for more), e.g. "
                     "--row model_range:=30")
+    ap.add_argument("--repeat", type=int, default=1, help="run the realtime rows (the default, each --row and the "
+                    "map's) this many times, taking turns, so that a machine whose speed drifts shows in every row")
     args = ap.parse_args()
     if args.dds_defaults:
         os.environ["OCCMAE_DDS_PROFILE"] = "default"  # inherited by the node and the player
@@ -110,12 +112,16 @@ def main() -> None:
             if name == "realtime":
                 # the reference first: the same node with spconv's encoder, then the default (fast encoder)
                 runs.append((f"{name} (encoder spconv)", default_checkpoint(), ["encoder:=spconv"]))
-                runs.append((name + "".join(f", {p}" for p in args.node_param), default_checkpoint(), args.node_param))
-                for row in args.row:
-                    params = [q for q in row.split(",") if q]
-                    runs.append((name + "".join(f", {q}" for q in params), default_checkpoint(), params))
-                if args.with_map:
-                    runs.append((name + " + local_map_node", default_checkpoint(), args.node_param + ["local_map"]))
+                for i in range(args.repeat):
+                    run_no = f" [run {i + 1}]" if args.repeat > 1 else ""
+                    runs.append((name + "".join(f", {p}" for p in args.node_param) + run_no, default_checkpoint(),
+                                 args.node_param))
+                    for row in args.row:
+                        params = [q for q in row.split(",") if q]
+                        runs.append((name + "".join(f", {q}" for q in params) + run_no, default_checkpoint(), params))
+                    if args.with_map:
+                        runs.append((name + " + local_map_node" + run_no, default_checkpoint(),
+                                     args.node_param + ["local_map"]))
             else:
                 torch.manual_seed(0)
                 runs.append((name, str(save_atomic(model_checkpoint(OccupancyMAE(preset(name))),
