@@ -15,8 +15,8 @@ Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz
 costmap values); ``/diagnostics`` once a second.
 
 It is a node of its own, in its own process, one thread and a lower priority (``nice``), so that fusing (about
-40-60 ms per cloud on a 2-core AMD Zen 3) gives way to the occupancy node when the cores are busy; it fuses the
-newest cloud and skips the ones it had no time for.
+20 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3) gives way to the occupancy node when the cores are
+busy; it fuses the newest cloud and skips the ones it had no time for.
 """
 from __future__ import annotations
 
