@@ -138,21 +138,26 @@ class Vacated:
                 self.unresolved]
 
 
+def node_predictor() -> tuple:
+    """The bundled checkpoint's configuration and its predictor with the node's threshold and carving."""
+    model, _ = load_model(str(CHECKPOINT))
+    config = model.config
+    return config, OnlinePredictor(model, threshold=config.train.node_threshold,
+                                   carve_beyond=config.train.node_carve_beyond)
+
+
 def stages(path: Path, frames: int = 40) -> None:
     """The fusion's stages on one thread, as in ``local_map_node`` (``num_threads`` 1): medians over a held-out
     drive's first ``frames`` clouds, the returns as float32 rows of x, y, z, intensity (16 bytes) and as the
     Ouster layout's 48-byte rows with 10 % NaN rows (what the node reads in the message's buffer)."""
-    model, _ = load_model(str(CHECKPOINT))
-    config = model.config
-    predictor = OnlinePredictor(model, threshold=config.train.node_threshold,
-                                carve_beyond=config.train.node_carve_beyond)
+    config, predictor = node_predictor()
     clouds = []
     for f in next(iter(frames_by_drive([str(path)], None, list(config.features.extra), "given").values()))[:frames]:
         pts = predictor.in_range(point_features(f, config.features))
         with torch.no_grad():
             res = predictor.process(pts)
-        rows = ouster_like(pts[:, :4]).view(np.float32).reshape(-1, 12)  # x, y, z lead each 48-byte point
-        clouds.append((pts, rows, res.completions(), np.asarray(f.pose, np.float64)))
+        ouster = ouster_like(pts[:, :4]).view(np.float32).reshape(-1, 12)  # x, y, z lead each 48-byte point
+        clouds.append((pts, ouster, res.completions(), np.asarray(f.pose, np.float64)))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -181,11 +186,8 @@ def key_centres(keys: np.ndarray, size: np.ndarray) -> np.ndarray:
 
 
 def moving_objects(bag: Path) -> None:
-    model, _ = load_model(str(CHECKPOINT))
-    config = model.config
+    config, predictor = node_predictor()
     voxel = config.voxel
-    predictor = OnlinePredictor(model, threshold=config.train.node_threshold,
-                                carve_beyond=config.train.node_carve_beyond)
     frames = next(iter(frames_by_drive([str(bag)], None, list(config.features.extra), "given").values()))
     sim = simulation_of(bag)
     local = LocalMap(voxel.voxel_size, config.map)
@@ -232,10 +234,7 @@ def moving_objects(bag: Path) -> None:
 
 
 def memory(clouds: int) -> None:
-    model, _ = load_model(str(CHECKPOINT))
-    config = model.config
-    predictor = OnlinePredictor(model, threshold=config.train.node_threshold,
-                                carve_beyond=config.train.node_carve_beyond)
+    config, predictor = node_predictor()
     sim = Simulation("vlp16", 77, street_length_m=3000.0)
     local = LocalMap(config.voxel.voxel_size, config.map)
     marks = {100, 500, 1000, 2000, clouds}

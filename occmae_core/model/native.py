@@ -246,7 +246,8 @@ def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Ten
     """The (N, C) float32 ``points`` (x, y, z first, C >= 3) moved by ``pose`` ((3, 4) float64 [R | t], into a
     grid's corner frame, m) and grouped by the voxel of a grid of ``shape`` (nz, ny, nx) with edges ``voxel_size``
     ((3,) float64, m) each lies in: (G,) int64 flat voxels (z * ny + y) * nx + x in order of first appearance and
-    (G, 3) float32 the mean of each group's moved points; points outside the grid are left out."""
+    (G, 3) float32 the mean of each group's moved points; points outside the grid, non-finite ones and (0, 0, 0)
+    (a driver's no-return) are left out."""
     lib = library()
     _check(points, torch.float32, (None, None), "points")
     _check(pose, torch.float64, (3, 4), "pose")
