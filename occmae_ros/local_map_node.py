@@ -39,6 +39,7 @@ from occmae_core.local_map import LocalMap
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, xyz_rows
 from occmae_core.sources.bags import stamp_ns
 from occmae_core.sources.poses import PoseBuffer, PoseLookupError, pose_matrix
+from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
 from occmae_ros.occupancy_node import _describe, _shut_down_by_signal, default_checkpoint
 
@@ -117,7 +118,7 @@ class LocalMapNode(Node):
         self.poses = PoseBuffer()
         self.base_frame = ""
         self.pending: deque[tuple[int, str, np.ndarray, float]] = deque(maxlen=10)
-        self.clouds: dict[tuple[int, str], PointCloud2] = {}  # (stamp, frame) -> the LiDAR's cloud, decoded when fused
+        self.clouds: dict[tuple[int, str], SerializedCloud] = {}  # (stamp, frame) -> the LiDAR's cloud, decoded when fused
         self.fused = self.rejected = 0
         self.dropped_without = {"pose": 0, "returns": 0}  # answers dropped after transform_timeout, by what lacked
         self.last_problem = ""
@@ -127,8 +128,10 @@ class LocalMapNode(Node):
         self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
-        self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS)
-        self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS)
+        # serialized (raw=True), parsed without a copy: rclpy's deserializing of a multi-MB cloud into a message
+        # costs more than fusing it (2.4 ms for a 6.6 MB Ouster cloud against 0.04 ms parsed)
+        self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS, raw=True)
+        self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS, raw=True)
         self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
         self.create_timer(1.0, self._publish_diagnostics)
         self.create_timer(0.1, self._fuse_pending)  # a cloud whose pose never comes is dropped on time
@@ -147,22 +150,31 @@ class LocalMapNode(Node):
         self.poses.add(parent, child, stamp_ns(msg.header), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
         self._fuse_pending()
 
-    def _on_points(self, msg: PointCloud2) -> None:
-        self.clouds[(stamp_ns(msg.header), msg.header.frame_id.lstrip("/"))] = msg
+    def _on_points(self, raw: bytes) -> None:
+        try:
+            msg = parse_cdr_pointcloud2(raw)
+        except (WireFormatError, ValueError, OverflowError) as exc:
+            self.rejected += 1
+            self._problem(f"rejected cloud on {self.resolve_topic_name('points')}: {exc}")
+            return
+        self.clouds[(msg.header.stamp, msg.header.frame_id.lstrip("/"))] = msg
         while len(self.clouds) > RETURNS_HELD:
             del self.clouds[next(iter(self.clouds))]
         self._fuse_pending()
 
-    def _on_occupancy(self, msg: PointCloud2) -> None:
+    def _on_occupancy(self, raw: bytes) -> None:
+        msg = None
         try:
+            msg = parse_cdr_pointcloud2(raw)
             cloud = decode(msg, list(FIELDS)).points
-        except (PointCloudLayoutError, KeyError, ValueError) as exc:
+        except (PointCloudLayoutError, WireFormatError, KeyError, ValueError, OverflowError) as exc:
             self.rejected += 1
-            self._problem(f"rejected occupancy cloud (frame {msg.header.frame_id!r}): {exc}; it needs fields "
-                          f"{', '.join(FIELDS)} (occupancy_node's ~/occupancy)")
+            frame = f" (frame {msg.header.frame_id!r})" if msg is not None else ""
+            self._problem(f"rejected occupancy cloud{frame}: {exc}; it needs fields {', '.join(FIELDS)} "
+                          "(occupancy_node's ~/occupancy)")
             return
         completions = cloud[cloud[:, 4] <= 0.5, :3]
-        self.pending.append((stamp_ns(msg.header), msg.header.frame_id.lstrip("/"), completions, time.monotonic()))
+        self.pending.append((msg.header.stamp, msg.header.frame_id.lstrip("/"), completions, time.monotonic()))
         self._fuse_pending()
 
     def _fuse_pending(self) -> None:

@@ -1,7 +1,7 @@
 """local_map_node with real rclpy in its own process: a LiDAR return lands where the odometry and the mount put
 it, in metres; the ray's voxels read free; the occupancy node's completion of the same cloud is known, not yet
 occupied; a late subscriber gets the last map; an answer without a pose, or without its LiDAR cloud, leaves the
-map as it was and says why."""
+map as it was and says why; so do a malformed answer and a cloud cut short."""
 from __future__ import annotations
 
 import math
@@ -175,8 +175,22 @@ def test_the_map_holds_the_voxel_where_odometry_and_mount_put_it(ros):
         assert wait(lambda: client.diag_values().get("dropped_without_returns") == "1", 15), client.diag_values()
         values = client.diag_values()
         assert "/points" in values["message"] and values["fused"] == "1", values
+        # bad input, each named, the node alive and the map as it was: an answer without the observed field, and
+        # a LiDAR cloud cut short in transport (the serialized bytes as they came)
+        client.pub_occ.publish(messages.xyz_cloud(np.array([[3.0, 1.0, 0.0]], np.float32),
+                                                  messages.header_of(START_NS + 80_000_000, "lidar"),
+                                                  probability=np.ones(1, np.float32)))
+        assert wait(lambda: client.diag_values().get("rejected") == "1", 15), client.diag_values()
+        assert "'observed'" in client.diag_values()["message"], client.diag_values()
+        from rclpy.serialization import serialize_message
+
+        whole = serialize_message(lidar_cloud(START_NS + 90_000_000, np.ones((40, 3))))
+        client.pub_points.publish(whole[: len(whole) // 2])
+        assert wait(lambda: client.diag_values().get("rejected") == "2", 15), client.diag_values()
+        assert "/points" in client.diag_values()["message"], client.diag_values()
         time.sleep(0.5)
         assert decode(client.maps[-1], ["x", "y", "z"]).points.shape == (1, 3)
+        assert proc.poll() is None
     finally:
         client.close()
         out = stop_process(proc)
