@@ -211,12 +211,8 @@ class LocalMap:
 
     def occupied(self) -> tuple[np.ndarray, np.ndarray]:
         """(K, 3) float32 fixed-frame centres (m) of the occupied voxels and (K,) float32 their probabilities."""
-        occ = torch.nonzero(self.occupied_mask())
-        if self.corner is None:
-            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-        centres = (occ.flip(1).numpy() + 0.5) * self.voxel_size + self.lower
-        p = torch.sigmoid(self.log_odds[occ[:, 0], occ[:, 1], occ[:, 2]])
-        return centres.astype(np.float32), p.numpy().astype(np.float32)
+        xyz, p, _ = self._read(torch.zeros(self.shape[0], dtype=torch.bool))
+        return xyz, p
 
     def sample(self, points: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """Occupied and known (both (M,) bool) at (M, 3) fixed-frame points (m): those of the voxel each lies in;
@@ -235,16 +231,38 @@ class LocalMap:
         (ny, nx) int8 of :data:`OCCUPIED` (any voxel of the column's band occupied), :data:`FREE` (some known,
         none occupied) or :data:`UNKNOWN`, row-major with x along a row (``data[iy * nx + ix]``, as
         nav_msgs/OccupancyGrid), and the fixed-frame (x, y) of cell (0, 0)'s corner."""
+        _, _, cells, origin = self.read(z_min, z_max)
+        return cells, origin
+
+    def read(self, z_min: float, z_max: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float]]:
+        """What a node publishes, from one pass over the map: :meth:`occupied`'s centres and probabilities, then
+        :meth:`grid`'s cells and origin for the band ``z_min`` .. ``z_max`` (m from the sensor)."""
+        nz = self.shape[0]
+        if self.corner is None:
+            band = torch.zeros(nz, dtype=torch.bool)
+        else:
+            zc = self.lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2] - self.sensor_xyz[2]
+            band = torch.from_numpy((zc >= z_min) & (zc <= z_max))
+        xyz, p, cells = self._read(band)
+        return xyz, p, cells, ((float(self.lower[0]), float(self.lower[1])) if self.corner is not None else (0.0, 0.0))
+
+    def _read(self, band: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The occupied voxels' (K, 3) float32 centres (m, fixed frame) and (K,) float32 probabilities, and the
+        (ny, nx) int8 grid of the slices where ``band`` ((nz,) bool), in one pass."""
         nz, ny, nx = self.shape
         if self.corner is None:
-            return np.full((ny, nx), UNKNOWN, np.int8), (0.0, 0.0)
-        lower = self.lower
-        zc = lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2] - self.sensor_xyz[2]
-        band = torch.from_numpy((zc >= z_min) & (zc <= z_max))
-        out = np.full((ny, nx), UNKNOWN, np.int8)
-        out[self.known[band].any(dim=0).numpy()] = FREE
-        out[self.occupied_mask()[band].any(dim=0).numpy()] = OCCUPIED
-        return out, (float(lower[0]), float(lower[1]))
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32), np.full((ny, nx), UNKNOWN, np.int8)
+        if self._native():
+            flat, state = native.map_read(self.log_odds, self.known, self._occupied_logit, band)
+        else:
+            occ = self.occupied_mask()
+            flat = torch.nonzero(occ.view(-1)).view(-1)
+            state = self.known[band].any(dim=0).to(torch.uint8) + occ[band].any(dim=0).to(torch.uint8)
+        cell = torch.stack([flat % nx, flat // nx % ny, flat // (nx * ny)], dim=1).numpy()  # (x, y, z) indices
+        centres = ((cell + 0.5) * self.voxel_size + self.lower).astype(np.float32)
+        p = torch.sigmoid(self.log_odds.view(-1)[flat]).numpy()
+        cells = np.array([UNKNOWN, FREE, OCCUPIED], np.int8)[state.numpy()]  # state 0 unknown, 1 known, 2 occupied
+        return centres, p, cells
 
     @property
     def nbytes(self) -> int:

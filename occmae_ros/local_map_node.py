@@ -234,9 +234,8 @@ class LocalMapNode(Node):
         self._changed = False
         now = self.get_clock().now()
         header = messages.header_of(now.nanoseconds, self.map_frame)
-        xyz, prob = self.map.occupied()
+        xyz, prob, cells, origin = self.map.read(*self.band)
         self.pub_map.publish(messages.xyz_cloud(xyz, header, probability=prob))
-        cells, origin = self.map.grid(*self.band)
         self.pub_grid.publish(messages.occupancy_grid(cells, float(self.map.voxel_size[0]), origin, header))
 
     def _publish_diagnostics(self) -> None:

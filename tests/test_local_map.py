@@ -280,7 +280,13 @@ def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
             m.fuse(xyz[k::3], completed, pose(0.4 * k, -0.8 * k, 0.0))
     assert torch.equal(maps[0].known, maps[1].known) and int(maps[0].known.sum()) > 10_000
     torch.testing.assert_close(maps[0].log_odds, maps[1].log_odds, atol=1e-6, rtol=0)
-    assert len(maps[0].occupied()[0]) > 500
+    # the native read and PyTorch's, both of one map: the same voxels in the same order, the same grid
+    maps[1].log_odds = maps[0].log_odds.clone()
+    native_read, torch_read = (m.read(-1.5, 1.0) for m in maps)
+    assert len(native_read[0]) > 500 and len(np.unique(native_read[2])) == 3
+    for a, b in zip(native_read[:3], torch_read[:3]):
+        np.testing.assert_array_equal(a, b)
+    assert native_read[3] == torch_read[3]
 
 
 def test_non_finite_and_zero_returns_are_no_hits():

@@ -104,6 +104,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_window_cells.argtypes, lib.occ_window_cells.restype = [p, i64, i64, p, p, p, p, p, p, p], i64
     f32 = ctypes.c_float
     lib.occ_map_decay_miss.argtypes, lib.occ_map_decay_miss.restype = [p, p, p, i64, f32, f32, f32, f32], None
+    lib.occ_map_read.argtypes, lib.occ_map_read.restype = [p, p, i64, i64, f32, p, p, p], i64
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
     lib.occ_shortcut_add.argtypes = [p, i32, i32, i32, i32, p, i64, p]
@@ -276,6 +277,23 @@ def map_decay_miss(log_odds: torch.Tensor, known: torch.Tensor, crossed: torch.T
     _check(crossed, torch.bool, (len(log_odds),), "crossed")
     lib.occ_map_decay_miss(_ptr(log_odds), _ptr(known), _ptr(crossed), len(log_odds), float(decay), float(miss),
                            float(clamp_min), float(clamp_max))
+
+
+def map_read(log_odds: torch.Tensor, known: torch.Tensor, threshold: float, band: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One pass over a map's [nz, ny, nx] float32 ``log_odds`` and bool ``known``: (K,) int64 the flat indices of
+    the occupied voxels (known, log-odds >= ``threshold``), ascending, and (ny, nx) uint8 each column's highest
+    state over the slices where ``band`` ((nz,) bool): 0 unknown, 1 known, 2 occupied."""
+    lib = library()
+    _check(log_odds, torch.float32, (None, None, None), "log_odds")
+    _check(known, torch.bool, tuple(log_odds.shape), "known")
+    _check(band, torch.bool, (log_odds.shape[0],), "band")
+    nz, ny, nx = log_odds.shape
+    occupied = torch.empty(log_odds.numel(), dtype=torch.int64)  # untouched pages cost nothing
+    column = torch.empty((ny, nx), dtype=torch.uint8)
+    n = lib.occ_map_read(_ptr(log_odds), _ptr(known), nz, ny * nx, float(threshold), _ptr(band), _ptr(occupied),
+                         _ptr(column))
+    return occupied[:n].clone(), column
 
 
 def strided_outputs(in_coords: torch.Tensor, out_shape, kernel, stride, padding) -> torch.Tensor:

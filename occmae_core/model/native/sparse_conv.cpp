@@ -654,6 +654,37 @@ void occ_map_decay_miss(float* lo, uint8_t* known, const uint8_t* crossed, int64
     }
 }
 
+// The local map read for publishing, one pass over its nz slices of nxy voxels: the flat indices of the occupied
+// voxels (known and log-odds >= thr), in order, into occupied (room for all), and per column of the slices where
+// band[k] the highest state of its voxels into column (nxy): 0 unknown, 1 known, 2 occupied. Returns the count.
+int64_t occ_map_read(const float* lo, const uint8_t* known, int64_t nz, int64_t nxy, float thr, const uint8_t* band,
+                     int64_t* occupied, uint8_t* column) {
+    constexpr int64_t B = 64;
+    int64_t n = 0;
+    for (int64_t c = 0; c < nxy; ++c) column[c] = 0;
+    for (int64_t k = 0; k < nz; ++k) {
+        const float* l = lo + k * nxy;
+        const uint8_t* kn = known + k * nxy;
+        if (band[k]) {
+            for (int64_t c = 0; c < nxy; ++c) {  // vector code: known holds 0 or 1
+                const uint8_t state = uint8_t(kn[c] + (kn[c] & uint8_t(l[c] >= thr)));
+                column[c] = state > column[c] ? state : column[c];
+            }
+        }
+        for (int64_t c0 = 0; c0 < nxy; c0 += B) {
+            const int64_t c1 = c0 + B < nxy ? c0 + B : nxy;
+            uint8_t any = 0;
+            for (int64_t c = c0; c < c1; ++c) any |= kn[c] & uint8_t(l[c] >= thr);  // vector code
+            if (!any) continue;  // most blocks: the map is mostly free or unknown
+            for (int64_t c = c0; c < c1; ++c) {
+                occupied[n] = k * nxy + c;
+                n += kn[c] & uint8_t(l[c] >= thr);
+            }
+        }
+    }
+    return n;
+}
+
 // out (m, c_out) = act(bias + sum over present taps of x[nbr] @ w), float32. Returns 0, or -1 for an unsupported
 // c_out (a multiple of 16 up to 128: 16, 32, 64, 128).
 int occ_conv_f32(const float* x, int64_t n_in, int c_in, const int32_t* nbr, int64_t m, int k, const float* w,
