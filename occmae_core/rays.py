@@ -95,9 +95,14 @@ def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_
     # voxel units (every voxel a unit cube), float64 so that plane crossings are exact to far below a voxel
     o = (torch.as_tensor(np.asarray(origin, dtype=np.float64)) - lo) / vs
     ends = torch.as_tensor(np.ascontiguousarray(points[:, :3], dtype=np.float32))
-    ends = (ends if grouped else end_points(ends, lo.float(), vs.float())).double()
-    d = (ends - lo) / vs - o
-    length = torch.linalg.norm(d, dim=1)
+    ends = ends if grouped else end_points(ends, lo.float(), vs.float())
+    native_kernels = use_native is not False and native.library() is not None
+    if native_kernels and mask is not None and min_range == 0:
+        native.ray_mask(o.contiguous(), ends.contiguous(), lo, vs, (nz, ny, nx), mask)  # the steps below, in C++
+        return
+    d = (ends.double() - lo) / vs - o
+    # written out (not torch.linalg.norm): the native kernels compute the same, and must get the same bits
+    length = torch.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
     keep = length > 1e-9
     d, length = d[keep], length[keep]
     u = d / length[:, None]
@@ -122,7 +127,7 @@ def _traverse(origin: np.ndarray, points: np.ndarray, voxel: VoxelConfig, chunk_
 
     first_cell = torch.floor(p_in)
     crossings = (torch.floor(p_out) - first_cell).abs().long()  # (R, 3) planes crossed per axis
-    if use_native is not False and native.library() is not None:
+    if native_kernels:
         if mask is not None:
             native.ray_cells(o.contiguous(), u.contiguous(), p_in.contiguous(), crossings.contiguous(), (nz, ny, nx),
                              mask)

@@ -104,6 +104,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.occ_window_cells.argtypes, lib.occ_window_cells.restype = [p, i64, i64, p, p, p, p, p, p, p], i64
     f32 = ctypes.c_float
     lib.occ_map_decay_miss.argtypes, lib.occ_map_decay_miss.restype = [p, p, p, i64, f32, f32, f32, f32], None
+    lib.occ_ray_mask.argtypes, lib.occ_ray_mask.restype = [p, p, i64, p, p, p, p], i64
     lib.occ_map_read.argtypes, lib.occ_map_read.restype = [p, p, i64, i64, f32, p, p, p], i64
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
@@ -240,6 +241,23 @@ def ray_cells(origin: torch.Tensor, u: torch.Tensor, p_in: torch.Tensor, crossin
     out = torch.empty(len(u) + int(crossings.sum()), dtype=torch.int64)
     n = lib.occ_ray_cells(_ptr(origin), _ptr(u), _ptr(p_in), _ptr(crossings), len(u), _ptr(grid), _ptr(out), None)
     return out[:n]
+
+
+def ray_mask(origin: torch.Tensor, ends: torch.Tensor, lo: torch.Tensor, voxel_size: torch.Tensor, shape,
+             mask: torch.Tensor) -> int:
+    """Set in ``mask`` (a contiguous bool grid of ``shape`` (nz, ny, nx)) the voxels that the rays from ``origin``
+    ((3,) float64, voxel units) to ``ends`` ((R, 3) float32, m) cross, the grid's lower corner at ``lo`` and its
+    voxel edge ``voxel_size`` ((3,) float64 each, m): :func:`occmae_core.rays.ray_mask`'s clipping and
+    :func:`ray_cells`' enumeration in one call, the same voxels exactly. Returns the voxels set (repeats counted)."""
+    lib = library()
+    _check(origin, torch.float64, (3,), "origin")
+    _check(ends, torch.float32, (None, 3), "ends")
+    _check(lo, torch.float64, (3,), "lo")
+    _check(voxel_size, torch.float64, (3,), "voxel_size")
+    _check(mask, torch.bool, tuple(int(n) for n in shape), "mask")
+    grid = _triple(shape)
+    return int(lib.occ_ray_mask(_ptr(origin), _ptr(ends), len(ends), _ptr(lo), _ptr(voxel_size), _ptr(grid),
+                                _ptr(mask)))
 
 
 def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Tensor, shape

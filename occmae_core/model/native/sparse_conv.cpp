@@ -592,6 +592,50 @@ __attribute__((optimize("fp-contract=off", "no-trapping-math"))) int64_t occ_ray
     return n;
 }
 
+// Rays from the origin o (3, voxel units) to n ends (float32 x, y, z, m, in the frame of the grid whose lower
+// corner is lo (3, m) and voxel edge vs (3, m)), clipped to the grid's box and set in mask (one byte per voxel of
+// shape (nz, ny, nx)) by occ_ray_cells: the clipping is occmae_core/rays.py's, operation for operation in float64
+// (FMA contraction off), so that both give the same entry points and plane counts. Returns the voxels set
+// (repeats counted).
+__attribute__((optimize("fp-contract=off", "no-trapping-math"))) int64_t occ_ray_mask(const double* o, const float* ends,
+                                                                   int64_t n, const double* lo, const double* vs,
+                                                                   const int32_t* shape, uint8_t* mask) {
+    constexpr int BATCH = 256;  // rays clipped at once, then traversed
+    double u[3 * BATCH], p_in[3 * BATCH];
+    int64_t crossings[3 * BATCH];
+    const double size[3] = {double(shape[2]), double(shape[1]), double(shape[0])};
+    int64_t marked = 0;
+    for (int64_t r0 = 0; r0 < n; r0 += BATCH) {
+        const int64_t r1 = r0 + BATCH < n ? r0 + BATCH : n;
+        int m = 0;
+        for (int64_t r = r0; r < r1; ++r) {
+            double d[3];
+            for (int a = 0; a < 3; ++a) d[a] = (double(ends[3 * r + a]) - lo[a]) / vs[a] - o[a];
+            const double length = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+            if (!(length > 1e-9)) continue;
+            double t_in = 0.0, t_out = length, dir[3];  // t_in: the largest entry of the slabs, at least 0
+            for (int a = 0; a < 3; ++a) {
+                dir[a] = d[a] / length;
+                const double inv = std::fabs(dir[a]) > 1e-12 ? 1.0 / dir[a] : 1e12;
+                const double t0 = (0.0 - o[a]) * inv, t1 = (size[a] - o[a]) * inv;
+                const double near = t0 < t1 ? t0 : t1, far = t0 > t1 ? t0 : t1;
+                t_in = near > t_in ? near : t_in;
+                t_out = far < t_out ? far : t_out;
+            }
+            if (!(t_out > t_in)) continue;
+            for (int a = 0; a < 3; ++a) {
+                u[3 * m + a] = dir[a];
+                p_in[3 * m + a] = o[a] + dir[a] * t_in;
+                const double p_out = o[a] + dir[a] * (t_out - 1e-9);
+                crossings[3 * m + a] = int64_t(std::fabs(std::floor(p_out) - std::floor(p_in[3 * m + a])));
+            }
+            ++m;
+        }
+        marked += occ_ray_cells(o, u, p_in, crossings, m, shape, nullptr, mask);
+    }
+    return marked;
+}
+
 // The returns of a cloud grouped by the voxel of a grid of shape (nz, ny, nx) each lies in (the local map's
 // hits and ray ends): n points of `stride` floats (x, y, z first, sensor frame) moved by p' = R p + t (rt: R row
 // major, then t; metres in the grid's corner frame; float64), voxel edge vs (3). slot: an int32 grid of the
