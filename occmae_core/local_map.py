@@ -63,6 +63,7 @@ class LocalMap:
         self.clouds = 0
         c = self.config
         self._occupied_logit = math.log(c.threshold / (1.0 - c.threshold))
+        self._slot: torch.Tensor | None = None  # the native grouping's -1 grid, kept from cloud to cloud
 
     # ------------------------------------------------------------------ the window
     @property
@@ -81,8 +82,12 @@ class LocalMap:
         want -= np.array([nx // 2, ny // 2, below])
         if self.corner is not None and np.any(want != self.corner):
             shift = want - self.corner
-            self.log_odds = _shifted(self.log_odds, shift, 0.0)
-            self.known = _shifted(self.known, shift, False)
+            if self._native():  # in place: a new 13 MB window per moving cloud cost more than the move
+                native.shift_zero(self.log_odds, shift)
+                native.shift_zero(self.known, shift)
+            else:
+                self.log_odds = _shifted(self.log_odds, shift, 0.0)
+                self.known = _shifted(self.known, shift, False)
         self.corner = want
 
     def window(self) -> VoxelConfig:
@@ -123,8 +128,10 @@ class LocalMap:
             with warnings.catch_warnings():  # a message's read-only buffer, which the kernel only reads
                 warnings.simplefilter("ignore", UserWarning)
                 rows = torch.from_numpy(points)
+            if self._slot is None:
+                self._slot = torch.full(self.shape, -1, dtype=torch.int32)
             return native.window_cells(rows, torch.from_numpy(np.ascontiguousarray(corner)),
-                                       torch.from_numpy(self.voxel_size), self.shape)
+                                       torch.from_numpy(self.voxel_size), self.shape, self._slot)
         flat, inside = self._flat(ends := self._to_window(points[:, :3], pose))
         xyz = torch.from_numpy(points[:, :3])
         inside &= torch.isfinite(xyz).all(dim=1) & (xyz != 0).any(dim=1)

@@ -275,9 +275,11 @@ def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
     xyz = ((cells + 0.5 + rng.uniform(-0.35, 0.35, cells.shape)) * VOXEL).astype(np.float32)
     completed = ((rng.integers(-60, 60, (500, 3)) * [1, 1, 0] + 0.5) * VOXEL).astype(np.float32)
     maps = [LocalMap(VOXEL, use_native=u) for u in (None, False)]
-    for k in range(3):  # the sensor moves whole voxels: the window follows, the lattices stay aligned
+    # the sensor moves whole voxels (forward, then back in every axis): the window follows, the lattices stay
+    # aligned
+    for k, at in enumerate([(0.0, 0.0, 0.0), (0.4, -0.8, 0.2), (0.8, -1.6, 0.4), (-0.4, 0.4, -0.2)]):
         for m in maps:
-            m.fuse(xyz[k::3], completed, pose(0.4 * k, -0.8 * k, 0.0))
+            m.fuse(xyz[k % 3::3], completed, pose(*at))
     assert torch.equal(maps[0].known, maps[1].known) and int(maps[0].known.sum()) > 10_000
     torch.testing.assert_close(maps[0].log_odds, maps[1].log_odds, atol=1e-6, rtol=0)
     # the native read and PyTorch's, both of one map: the same voxels in the same order, the same grid
@@ -287,6 +289,22 @@ def test_the_native_and_the_pytorch_steps_make_the_same_map(path):
     for a, b in zip(native_read[:3], torch_read[:3]):
         np.testing.assert_array_equal(a, b)
     assert native_read[3] == torch_read[3]
+
+
+def test_the_native_window_move_is_pytorchs_in_every_direction(path):
+    import itertools
+
+    from occmae_core.local_map import _shifted
+    from occmae_core.model import native
+
+    if path is False:
+        pytest.skip("the native move against PyTorch's: once, under the native parameter")
+    grid = torch.rand(5, 7, 11) + 0.5  # asymmetric, no zero in it: every cleared voxel shows
+    for shift in [*itertools.product((-3, 0, 2), (-1, 0, 4), (-2, 0, 1)), (11, 0, 0), (0, -7, 0), (0, 0, 5)]:
+        for g, fill in ((grid, 0.0), (grid > 0.9, False)):
+            moved = g.clone()
+            native.shift_zero(moved, np.array(shift))
+            assert torch.equal(moved, _shifted(g, np.array(shift), fill)), (shift, g.dtype)
 
 
 def test_non_finite_and_zero_returns_are_no_hits():

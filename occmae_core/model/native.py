@@ -105,6 +105,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     f32 = ctypes.c_float
     lib.occ_map_decay_miss.argtypes, lib.occ_map_decay_miss.restype = [p, p, p, i64, f32, f32, f32, f32], None
     lib.occ_ray_mask.argtypes, lib.occ_ray_mask.restype = [p, p, i64, p, p, p, p], i64
+    lib.occ_shift_zero.argtypes, lib.occ_shift_zero.restype = [p, i64, i64, i64, i64, i64, i64, i64], None
     lib.occ_map_read.argtypes, lib.occ_map_read.restype = [p, p, i64, i64, f32, p, p, p], i64
     lib.occ_strided_outputs.argtypes = [p, i64, p, p, p, p, p]
     lib.occ_strided_outputs.restype = i64
@@ -260,13 +261,15 @@ def ray_mask(origin: torch.Tensor, ends: torch.Tensor, lo: torch.Tensor, voxel_s
                                 _ptr(mask)))
 
 
-def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Tensor, shape
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
+def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Tensor, shape,
+                 slot: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The (N, C) float32 ``points`` (x, y, z first, C >= 3) moved by ``pose`` ((3, 4) float64 [R | t], into a
     grid's corner frame, m) and grouped by the voxel of a grid of ``shape`` (nz, ny, nx) with edges ``voxel_size``
     ((3,) float64, m) each lies in: (G,) int64 flat voxels (z * ny + y) * nx + x in order of first appearance and
     (G, 3) float32 the mean of each group's moved points; points outside the grid, non-finite ones and (0, 0, 0)
-    (a driver's no-return) are left out."""
+    (a driver's no-return) are left out. ``slot``: an int32 grid of ``shape`` holding -1 everywhere, as it does
+    again after the call, for a caller that groups cloud after cloud (a new one is 10 MB to fill for the local
+    map's window); default: a new one."""
     lib = library()
     _check(points, torch.float32, (None, None), "points")
     _check(pose, torch.float64, (3, 4), "pose")
@@ -275,7 +278,9 @@ def window_cells(points: torch.Tensor, pose: torch.Tensor, voxel_size: torch.Ten
         raise ValueError(f"points: expected x, y, z first, got {points.shape[1]} columns")
     rt = torch.cat([pose[:, :3].reshape(-1), pose[:, 3]]).contiguous()
     grid = _triple(shape)
-    slot = torch.full([int(v) for v in shape], -1, dtype=torch.int32)
+    if slot is None:
+        slot = torch.full([int(v) for v in shape], -1, dtype=torch.int32)
+    _check(slot, torch.int32, tuple(int(v) for v in shape), "slot")
     n = len(points)
     cells = torch.empty(n, dtype=torch.int64)
     sums = torch.empty((n, 3), dtype=torch.float64)
@@ -295,6 +300,15 @@ def map_decay_miss(log_odds: torch.Tensor, known: torch.Tensor, crossed: torch.T
     _check(crossed, torch.bool, (len(log_odds),), "crossed")
     lib.occ_map_decay_miss(_ptr(log_odds), _ptr(known), _ptr(crossed), len(log_odds), float(decay), float(miss),
                            float(clamp_min), float(clamp_max))
+
+
+def shift_zero(grid: torch.Tensor, shift) -> None:
+    """In place: the contiguous [nz, ny, nx] ``grid`` seen from a window moved by ``shift`` (dx, dy, dz) voxels,
+    new [k, j, i] = old [k + dz, j + dy, i + dx], zero (0.0, False) where the old window held nothing."""
+    lib = library()
+    if grid.dim() != 3 or not grid.is_contiguous() or grid.device.type != "cpu":
+        raise ValueError(f"grid: expected a contiguous CPU [nz, ny, nx] tensor, got shape {tuple(grid.shape)}")
+    lib.occ_shift_zero(_ptr(grid), grid.element_size(), *grid.shape, int(shift[2]), int(shift[1]), int(shift[0]))
 
 
 def map_read(log_odds: torch.Tensor, known: torch.Tensor, threshold: float, band: torch.Tensor

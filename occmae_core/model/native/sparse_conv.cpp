@@ -698,6 +698,33 @@ void occ_map_decay_miss(float* lo, uint8_t* known, const uint8_t* crossed, int64
     }
 }
 
+// The local map's window moved by (dx, dy, dz) voxels, in place: a grid of nz x ny x nx elements of `elem` bytes
+// whose new [k, j, i] is old [k + dz, j + dy, i + dx], and zero bytes where the old window held nothing (0.0f and
+// false). Rows are visited in the order that reads every source row before it is overwritten.
+void occ_shift_zero(uint8_t* data, int64_t elem, int64_t nz, int64_t ny, int64_t nx, int64_t dz, int64_t dy,
+                    int64_t dx) {
+    const int64_t rows = nz * ny, row_bytes = nx * elem;
+    const bool ahead = dz > 0 || (dz == 0 && dy > 0) || (dz == 0 && dy == 0 && dx >= 0);  // source after dest
+    const int64_t keep = dx >= 0 ? nx - dx : nx + dx;  // elements of a row that stay in the window
+    for (int64_t q = 0; q < rows; ++q) {
+        const int64_t r = ahead ? q : rows - 1 - q;
+        const int64_t k = r / ny, j = r % ny, sk = k + dz, sj = j + dy;
+        uint8_t* row = data + r * row_bytes;
+        if (sk < 0 || sk >= nz || sj < 0 || sj >= ny || keep <= 0) {
+            std::memset(row, 0, size_t(row_bytes));
+            continue;
+        }
+        const uint8_t* src = data + (sk * ny + sj) * row_bytes;
+        if (dx >= 0) {
+            std::memmove(row, src + dx * elem, size_t(keep * elem));
+            std::memset(row + keep * elem, 0, size_t(dx * elem));
+        } else {
+            std::memmove(row - dx * elem, src, size_t(keep * elem));
+            std::memset(row, 0, size_t(-dx * elem));
+        }
+    }
+}
+
 // The local map read for publishing, one pass over its nz slices of nxy voxels: the flat indices of the occupied
 // voxels (known and log-odds >= thr), in order, into occupied (room for all), and per column of the slices where
 // band[k] the highest state of its voxels into column (nxy): 0 unknown, 1 known, 2 occupied. Returns the count.
