@@ -261,7 +261,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-frames", type=int, default=60, help="sweeps of the simulated drive (hdl64, seed 77)")
     ap.add_argument("--memory-clouds", type=int, default=2000, help="clouds of the memory drive (0: skip)")
-    ap.add_argument("--out", default="map_pngs", help="folder for the bird's-eye pictures")
+    ap.add_argument("--out", default="out/map_pngs", help="folder for the bird's-eye pictures (default under "
+                    "out/, which git ignores: pictures of the real drives must not enter the repository)")
     ap.add_argument("--parts", default="quality,stages,moving,memory",
                     help="comma-separated: quality, stages, moving, memory, values")
     args = ap.parse_args()

@@ -15,7 +15,7 @@ Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz
 costmap values); ``/diagnostics`` once a second.
 
 It is a node of its own, in its own process, one thread and a lower priority (``nice``), so that fusing (about
-20 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3) gives way to the occupancy node when the cores are
+15 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3) gives way to the occupancy node when the cores are
 busy; it fuses the newest cloud and skips the ones it had no time for.
 """
 from __future__ import annotations
@@ -128,8 +128,8 @@ class LocalMapNode(Node):
         self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
-        # serialized (raw=True), parsed without a copy: rclpy's deserializing of a multi-MB cloud into a message
-        # costs more than fusing it (2.4 ms for a 6.6 MB Ouster cloud against 0.04 ms parsed)
+        # serialized (raw=True), parsed without a copy: rclpy's deserializing of a 6.6 MB Ouster cloud into a
+        # message took 2.4 ms, parsing it 0.04 ms (a 2-core AMD Zen 3)
         self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS, raw=True)
         self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS, raw=True)
         self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
