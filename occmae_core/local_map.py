@@ -245,13 +245,11 @@ class LocalMap:
         """What a node publishes, from one pass over the map: :meth:`occupied`'s centres and probabilities, then
         :meth:`grid`'s cells and origin for the band ``z_min`` .. ``z_max`` (m from the sensor)."""
         nz = self.shape[0]
-        if self.corner is None:
-            band = torch.zeros(nz, dtype=torch.bool)
-        else:
-            zc = self.lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2] - self.sensor_xyz[2]
-            band = torch.from_numpy((zc >= z_min) & (zc <= z_max))
-        xyz, p, cells = self._read(band)
-        return xyz, p, cells, ((float(self.lower[0]), float(self.lower[1])) if self.corner is not None else (0.0, 0.0))
+        if self.corner is None:  # nothing fused yet: no voxels, every cell unknown
+            return (*self._read(torch.zeros(nz, dtype=torch.bool)), (0.0, 0.0))
+        zc = self.lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2] - self.sensor_xyz[2]
+        xyz, p, cells = self._read(torch.from_numpy((zc >= z_min) & (zc <= z_max)))
+        return xyz, p, cells, (float(self.lower[0]), float(self.lower[1]))
 
     def _read(self, band: torch.Tensor) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The occupied voxels' (K, 3) float32 centres (m, fixed frame) and (K,) float32 probabilities, and the
