@@ -82,7 +82,7 @@ class LocalMap:
         want -= np.array([nx // 2, ny // 2, below])
         if self.corner is not None and np.any(want != self.corner):
             shift = want - self.corner
-            if self._native():  # in place: a new 13 MB window per moving cloud cost more than the move
+            if self._native():  # in place: a new 13 MB window per move costs about four times the move
                 native.shift_zero(self.log_odds, shift)
                 native.shift_zero(self.known, shift)
             else:

@@ -129,7 +129,7 @@ class LocalMapNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
         # serialized (raw=True), parsed without a copy: rclpy's deserializing of a 6.6 MB Ouster cloud into a
-        # message took 2.4 ms, parsing it 0.04 ms (a 2-core AMD Zen 3)
+        # message takes 2.4 ms, parsing it 0.04 ms (a 2-core AMD Zen 3)
         self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS, raw=True)
         self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS, raw=True)
         self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
