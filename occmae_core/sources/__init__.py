@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import glob
+import logging
 from pathlib import Path
 from typing import Collection, Iterable, Iterator, Sequence
 
@@ -12,6 +13,8 @@ from occmae_core.sources.files import PointFileError, is_point_file, iter_point_
 from occmae_core.sources.frame import Frame, FrameOrigin
 from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
 
+log = logging.getLogger(__name__)
+
 __all__ = ["Bag", "BagReadError", "Frame", "FrameOrigin", "PointFileError", "SourceError", "TopicInfo",
            "KittiSequence", "expand_sources", "frames_by_drive", "is_kitti_sequence", "iter_frames", "normalize_intensity",
            "scale_intensity"]
@@ -21,10 +24,29 @@ class SourceError(ValueError):
     """A path that names nothing readable."""
 
 
+def _is_source(p: Path) -> bool:
+    return is_bag(p) or is_kitti_sequence(p) or (p.is_file() and is_point_file(p))
+
+
+def _walk(folder: Path) -> Iterator[Path]:
+    """The sources under ``folder`` at any depth, depth-first in name order; a bag folder or KITTI sequence is
+    one source (never entered), symbolic links to folders are not followed (no loops)."""
+    try:
+        children = sorted(folder.iterdir())
+    except OSError as exc:
+        raise SourceError(f"{folder}: cannot list the folder ({exc.strerror or exc})") from exc
+    for q in children:
+        if _is_source(q):
+            yield q
+        elif q.is_dir() and not q.is_symlink():
+            yield from _walk(q)
+
+
 def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
     """Bags, KITTI odometry sequence folders and point files named by ``paths``: files, bag folders, sequence
-    folders, plain folders (their bags, sequences and point files, sorted; a ``sequences/`` folder inside counts)
-    and glob patterns. Raises :class:`SourceError` for a path that names none."""
+    folders, plain folders (every bag, sequence and point file below them, at any depth, in name order) and
+    glob patterns. A source named twice (the same file or folder, or a storage file inside a bag folder that is
+    also named) is read once, with a warning. Raises :class:`SourceError` for a path that names none."""
     out: list[Path] = []
     for raw in paths:
         s = str(raw)
@@ -34,19 +56,34 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
         for p in matches:
             if not p.exists():
                 raise SourceError(f"{p}: no such file or folder")
-            if is_bag(p) or is_kitti_sequence(p) or (p.is_file() and is_point_file(p)):
+            if _is_source(p):
                 out.append(p)
             elif p.is_dir():
-                base = p / "sequences" if (p / "sequences").is_dir() else p
-                inner = sorted(q for q in base.iterdir()
-                               if is_bag(q) or is_kitti_sequence(q) or (q.is_file() and is_point_file(q)))
+                inner = list(_walk(p))
                 if not inner:
-                    raise SourceError(f"{p}: the folder holds no bag or point cloud file")
+                    raise SourceError(f"{p}: the folder holds no bag or point cloud file, at any depth")
                 out.extend(inner)
             else:
                 raise SourceError(f"{p}: not a bag (.mcap, .db3, .bag, rosbag2 folder), KITTI sequence folder or "
                                   "point file (.bin, .pcd)")
-    return out
+    return _once(out)
+
+
+def _once(paths: list[Path]) -> list[Path]:
+    """``paths`` without repeats: the same resolved path, or a file inside a folder source that is also listed."""
+    seen: dict[Path, Path] = {}
+    folders = {p.resolve() for p in paths if p.is_dir()}
+    kept: list[Path] = []
+    for p in paths:
+        real = p.resolve()
+        inside = next((f for f in real.parents if f in folders), None)
+        if real in seen or inside is not None:
+            first = seen.get(real) or inside
+            log.warning("%s is named twice (also as %s); it is read once", p, first)
+            continue
+        seen[real] = p
+        kept.append(p)
+    return kept
 
 
 def iter_frames(paths: Iterable[str | Path], topic: str | None = None, *, fields: Sequence[str] | None = None,
