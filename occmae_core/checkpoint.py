@@ -17,14 +17,11 @@ import torch
 
 from occmae_core import __version__
 from occmae_core.config import OccMAEConfig
+from occmae_core.errors import CheckpointError
 from occmae_core.model.encoder import SPCONV_WEIGHT_LAYOUT
 from occmae_core.model.occmae import OccupancyMAE
 
 FORMAT = "occmae-checkpoint-1"
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used as asked; the message names the file and what differs."""
 
 
 def versions() -> dict[str, str]:

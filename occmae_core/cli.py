@@ -8,7 +8,7 @@ import math
 import sys
 from typing import Sequence
 
-from occmae_core.checkpoint import CheckpointError
+from occmae_core.errors import CheckpointError
 from occmae_core.pointcloud2 import PointCloudLayoutError
 from occmae_core.sources import BagReadError, PointFileError, SourceError
 
@@ -21,7 +21,8 @@ def _info(args: argparse.Namespace) -> int:
     from occmae_core import info
 
     reports = info.info(args.paths, args.topic)
-    print(json.dumps(info.to_json(reports), indent=2) if args.json else info.format_text(reports))
+    print(json.dumps(info.to_json(reports), indent=2) if args.json
+          else info.format_text(reports, True if args.details else None))
     damaged = [r for r in reports if r.damaged]
     for r in damaged:  # one line per damaged file on stderr, for scripts; the report above has the details
         of = f" of {r.declared} declared" if r.declared is not None else ""
@@ -41,8 +42,12 @@ def _simulate(args: argparse.Namespace) -> int:
 def _pretrain(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    import os
+
     from occmae_core.config import OccMAEConfig, preset
-    from occmae_core.train.loop import PretrainOptions, pretrain
+    from occmae_core.sources.dedup import DedupParams
+    from occmae_core.train.corpus import Sampling
+    from occmae_core.train.loop import EXIT_INTERRUPTED, PretrainOptions, TrainingInterrupted, pretrain
 
     config = preset(args.preset)
     if args.decoder:
@@ -55,9 +60,18 @@ def _pretrain(args: argparse.Namespace) -> int:
                            batch_size=args.batch_size, accumulate=args.accumulate, workers=args.workers,
                            shuffle_buffer=args.shuffle_buffer, seed=args.seed, checkpoint_every=args.checkpoint_every,
                            resume=args.resume, device=args.device, augment=not args.no_augment,
-                           skip_bad=args.skip_bad)
-    path = pretrain(config, opts)
-    print(f"checkpoint: {path}")
+                           skip_bad=args.skip_bad,
+                           dedup=DedupParams(not args.no_dedup, args.dedup_distance, args.dedup_angle,
+                                             args.dedup_overlap, args.dedup_cell),
+                           sampling=Sampling(args.every, args.keep_fraction, args.max_frames),
+                           interleave=args.interleave, index_cache=Path(args.index_cache) if args.index_cache else None,
+                           index_workers=args.index_workers)
+    try:
+        path = pretrain(config, opts)
+    except TrainingInterrupted:
+        return EXIT_INTERRUPTED  # every rank; rank 0 has said where the checkpoint is
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"checkpoint: {path}")
     return 0
 
 
@@ -241,7 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "organized or not, points per frame, rate, xyz and intensity ranges.", formatter_class=fmt)
     q.add_argument("paths", nargs="+", help=sources_help)
     q.add_argument("--topic", help="only this PointCloud2 topic gets statistics (default: every one)")
-    q.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    q.add_argument("--json", action="store_true", help="print one JSON object instead of text, with the totals")
+    q.add_argument("--details", action="store_true", help="every source's topics, layouts and ranges even beyond "
+                   "20 sources (by default one line each there)")
     q.set_defaults(func=_info)
 
     q = sub.add_parser("simulate", help="write a simulated street drive as a rosbag2 MCAP",
@@ -287,6 +303,30 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")
+    q.add_argument("--no-dedup", action="store_true", help="train on every frame, near-duplicates too (by default a "
+                   "frame is skipped when the sensor moved less than --dedup-distance and turned less than "
+                   "--dedup-angle since the last kept one, or, in a source without poses, when --dedup-overlap of "
+                   "its occupied coarse cells were occupied in the last kept one)")
+    q.add_argument("--dedup-distance", type=float, default=0.2, help="metres the sensor must move for a frame to "
+                   "count as new")
+    q.add_argument("--dedup-angle", type=float, default=2.0, help="degrees the sensor must turn for a frame to "
+                   "count as new")
+    q.add_argument("--dedup-overlap", type=float, default=0.9, help="without poses: share (0..1) of a frame's "
+                   "occupied coarse cells, occupied in the last kept frame too, from which it is a duplicate")
+    q.add_argument("--dedup-cell", type=float, default=1.0, help="without poses: edge (m) of the coarse cells")
+    q.add_argument("--every", type=int, default=1, help="keep every N-th frame of each source (after duplicates "
+                   "are skipped)")
+    q.add_argument("--keep-fraction", type=float, default=1.0, help="keep each frame with this probability "
+                   "(seeded by --seed)")
+    q.add_argument("--max-frames", type=int, help="at most this many frames, drawn uniformly from the corpus "
+                   "(seeded by --seed)")
+    q.add_argument("--interleave", type=int, default=8, help="sources each data-loader worker reads at once, "
+                   "drawing every next frame from a random one of them")
+    q.add_argument("--index-cache", help="the shared source index (JSON; default $OCCMAE_CACHE/sources.json, "
+                   "~/.cache/occmae/sources.json): what the first look at each bag learned, reused while its "
+                   "files are unchanged")
+    q.add_argument("--index-workers", type=int, help="processes for the first look at the sources (default: the "
+                   "cores)")
     q.set_defaults(func=_pretrain)
 
     q = sub.add_parser("train-online", help="train a pretrained checkpoint's decoder for what the node publishes",

@@ -1,13 +1,18 @@
-"""Streaming frames for pretraining: sharded over ranks and data-loader workers, shuffled through a bounded
-buffer, with label-free augmentation only (flip, rotation, scaling; never ground-truth copy-paste).
+"""Streaming frames for pretraining: the whole corpus shuffled every epoch, sharded over ranks and data-loader
+workers, with label-free augmentation only (flip, rotation, scaling; never ground-truth copy-paste).
 
-Frame ``g`` (its position in the concatenation of all sources, in order) belongs to shard ``g % num_shards``.
-Every shard is read by exactly one (rank, accumulation slot, worker), so no frame is read twice in an epoch, and
-the order within a shard depends only on (seed, epoch, shard): a run on 2 ranks sees the same batches as a run on
-1 rank that accumulates 2 micro-batches.
+Every epoch the sources are put in a new order (seeded by (seed, epoch), the same on every rank) and their
+trained frames concatenated; position ``p`` of that sequence belongs to sub-shard ``p % (shards x workers)``.
+Each sub-shard reads its sources ``interleave`` at a time, drawing each next frame from a random open one, and
+passes the frames through a shuffle buffer, so that consecutive batches come from distant bags even when a bag
+holds thousands of frames. Which frame comes when is decided from the corpus's frame counts alone, before any
+cloud is read: a resumed run skips what was trained by position, undecoded, and workers know which batches
+are theirs. Micro-batch ``a`` of rank ``r`` is shard ``r * accumulate + a``, so a run on 2 ranks sees the same
+batches as a run on 1 rank that accumulates 2 micro-batches.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,10 +24,12 @@ from torch.utils.data import IterableDataset, get_worker_info
 
 from occmae_core.config import OccMAEConfig
 from occmae_core.features import point_features
-from occmae_core.sources import expand_sources
-from occmae_core.sources.bags import Bag, is_bag
+from occmae_core.sources.bags import Bag, BagReadError
 from occmae_core.sources.files import read_point_file
-from occmae_core.sources.kitti import KittiSequence, is_kitti_sequence
+from occmae_core.sources.kitti import KittiSequence
+from occmae_core.train.corpus import Corpus, corpus_of
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -34,21 +41,6 @@ class Sample:
     origin: str
     index: int
     target: torch.Tensor | None = None
-
-
-def count_frames(paths: list[Path], topic: str | None, salvage: Collection[str] = ()) -> list[int]:
-    """Frames in each source (bags: the declared count of the cloud topic, or the readable count of a bag in
-    ``salvage``; KITTI sequences: their scans; files: 1)."""
-    counts = []
-    for p in paths:
-        if is_kitti_sequence(p):
-            counts.append(len(KittiSequence(p)))
-        elif is_bag(p):
-            with Bag(p, salvage=str(p) in salvage) as bag:
-                counts.append(bag.pointcloud_topic(topic).count)
-        else:
-            counts.append(1)
-    return counts
 
 
 def shard_sizes(total: int, num_shards: int) -> list[int]:
@@ -92,96 +84,192 @@ def augment(points: torch.Tensor, rng: np.random.Generator, *also: torch.Tensor 
 
 
 class FrameStream(IterableDataset):
-    """Frames of shard ``shard`` of ``num_shards`` for one epoch, shuffled and augmented.
+    """Frames of shard ``shard`` of ``num_shards``, epoch after epoch, shuffled and augmented.
+
+    Iterating it again gives the next epoch (persistent data-loader workers keep one copy each, so every
+    worker counts its own epochs). In a data-loader with ``W`` workers, worker ``j`` reads sub-shard
+    ``shard + num_shards * ((j + role_offset) % W)``; the loader takes one batch from each worker in turn, so
+    batch ``i`` of the epoch is a batch of role ``i % W``.
 
     Args:
-        sources: bags, point files, folders, globs.
-        config: gives the point features.
+        sources: bags, point files, folders, globs (read into a corpus of every frame), or a :class:`Corpus`.
+        config: gives the point features and the multi-frame targets.
         shard, num_shards: this stream's share (data-loader workers subdivide it further).
         shuffle_buffer: frames held for shuffling (memory: about this many clouds).
-        seed, epoch: the order and the augmentation follow from (seed, epoch, shard).
-        skip: samples to drop at the start (resuming mid-epoch).
-        limit: stop after this many samples (whole batches per shard).
-        salvage: damaged bags to read through the salvaging readers (their readable frames).
+        seed, epoch: the order and the augmentation follow from (seed, epoch); ``epoch`` is the first one.
+        batch_size, start_step: with ``batch_size``, the first epoch starts at step ``start_step`` of the loader:
+            each role skips, by position and undecoded, the batches of the steps before it.
+        limit: at most this many samples per role and epoch.
+        interleave: sources open at once per role.
+        skip_bad: a bag found damaged while reading is read on through the salvaging readers, and its
+            unreadable frames are left out with a warning (else the error stops the run).
+        salvage: damaged bags (paths) to read through the salvaging readers from the start.
     """
 
-    def __init__(self, sources: list[str | Path], config: OccMAEConfig, topic: str | None = None, shard: int = 0,
-                 num_shards: int = 1, shuffle_buffer: int = 16, seed: int = 0, epoch: int = 0,
-                 augment: bool = True, skip: int = 0, limit: int | None = None, salvage: Collection[str] = ()):
+    def __init__(self, sources: list[str | Path] | Corpus, config: OccMAEConfig, topic: str | None = None,
+                 shard: int = 0, num_shards: int = 1, shuffle_buffer: int = 16, seed: int = 0, epoch: int = 0,
+                 augment: bool = True, batch_size: int | None = None, start_step: int = 0,
+                 limit: int | None = None, interleave: int = 8, role_offset: int = 0, skip_bad: bool = False,
+                 salvage: Collection[str] = ()):
         super().__init__()
-        self.paths = expand_sources(sources)
-        self.config, self.topic = config, topic
+        self.corpus = sources if isinstance(sources, Corpus) else corpus_of(sources, topic)
+        self.config = config
         self.shard, self.num_shards = shard, num_shards
         self.shuffle_buffer, self.seed, self.epoch = max(1, shuffle_buffer), seed, epoch
-        self.augment, self.skip, self.limit = augment, skip, limit
-        self.salvage = frozenset(salvage)
+        self.augment, self.batch_size, self.start_step, self.limit = augment, batch_size, start_step, limit
+        self.interleave, self.role_offset, self.skip_bad = max(1, interleave), role_offset, skip_bad
+        self.salvage = frozenset(salvage) | {s.path for s in self.corpus.sources if s.salvage}
+        self._iterations = 0
 
-    def _frames(self, shard: int, num_shards: int) -> Iterator[Sample]:
-        """This shard's frames in source order, decoded (frames of other shards are skipped undecoded)."""
-        g0 = 0
-        k = self.config.loss.target_frames
-        for p in self.paths:
-            if is_bag(p) or is_kitti_sequence(p):
-                n = yield from self._sequence(p, g0, shard, num_shards, k)
-                g0 += n
-            else:
-                if g0 % num_shards == shard:
-                    f = read_point_file(p, g0)
-                    yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), g0)
-                g0 += 1
+    # ---------------------------------------------------------------- the plan: decided from counts alone
+    def epoch_order(self, epoch: int) -> tuple[np.ndarray, np.ndarray]:
+        """(source, frame) arrays of the whole corpus in epoch ``epoch``'s order, the same on every rank."""
+        c = self.corpus
+        order = np.random.default_rng([self.seed, epoch, 3]).permutation(len(c.sources))
+        src = np.concatenate([np.full(len(c.frames[j]), j, np.int64) for j in order] or [np.zeros(0, np.int64)])
+        frm = np.concatenate([c.frames[j] for j in order] or [np.zeros(0, np.int64)])
+        return src, frm
 
-    def _sequence(self, path: Path, base: int, shard: int, num_shards: int, k: int):
-        """This shard's frames of one bag or KITTI sequence (global indices from ``base``); returns its length.
-        With multi-frame targets (k > 1) a frame is also read when one of the next k - 1 frames is ours."""
-        mine = lambda i: (base + i) % num_shards == shard  # noqa: E731
-        needed = lambda i: any(mine(i + j) for j in range(k))  # noqa: E731
-        history: list = []
+    def plan(self, epoch: int, sub: int, subs: int) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """(read order, emit order) of sub-shard ``sub`` of ``subs`` in ``epoch``: lists of (source, frame)."""
+        src, frm = self.epoch_order(epoch)
+        src, frm = src[sub::subs], frm[sub::subs]
+        rng = np.random.default_rng([self.seed, epoch, sub, subs, 7])
+        cuts = np.flatnonzero(np.diff(src)) + 1  # the runs of one source, in the epoch's source order
+        queues = [list(zip(s.tolist(), f.tolist())) for s, f in zip(np.split(src, cuts), np.split(frm, cuts))
+                  if len(s)]
+        queues.reverse()  # pop() takes the next source
+        active = [queues.pop() for _ in range(min(self.interleave, len(queues)))]
+        heads = [0] * len(active)
+        read: list[tuple[int, int]] = []
+        while active:
+            j = int(rng.integers(len(active)))
+            read.append(active[j][heads[j]])
+            heads[j] += 1
+            if heads[j] == len(active[j]):
+                if queues:
+                    active[j], heads[j] = queues.pop(), 0
+                else:
+                    active.pop(j)
+                    heads.pop(j)
+        emit: list[tuple[int, int]] = []
+        buffer: list[tuple[int, int]] = []
+        for item in read:
+            buffer.append(item)
+            if len(buffer) >= self.shuffle_buffer:
+                emit.append(buffer.pop(int(rng.integers(len(buffer)))))
+        while buffer:
+            emit.append(buffer.pop(int(rng.integers(len(buffer)))))
+        return read, emit
 
-        def samples(frames):
-            nonlocal history
-            for f in frames:
-                i = f.origin.index
-                history = [h for h in history if h.origin.index >= i - (k - 1)] + [f]
-                if mine(i):
-                    yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), base + i,
-                                 _fused_target(history[:-1], f) if k > 1 else None)
-
-        if is_kitti_sequence(path):
-            seq = KittiSequence(path)
-            yield from samples(seq.frames(select=needed))
-            return len(seq)
-        with Bag(path, salvage=str(path) in self.salvage) as bag:
-            n = bag.pointcloud_topic(self.topic).count
-            frames = bag.frames(self.topic, fields=list(self.config.features.extra), select=needed,
-                                poses=_poses_for_targets(bag, k))
-            yield from samples(frames)
-        return n
-
+    # ---------------------------------------------------------------- reading
     def __iter__(self) -> Iterator[Sample]:
         info = get_worker_info()
-        shard, num_shards = self.shard, self.num_shards
-        if info is not None and info.num_workers > 1:
-            # g % (S * W) == k + S * w implies g % S == k: each worker reads a part of this shard
-            shard, num_shards = shard + num_shards * info.id, num_shards * info.num_workers
-        rng = np.random.default_rng([self.seed, self.epoch, shard, num_shards])
+        workers = info.num_workers if info is not None else 1
+        first = self._iterations == 0
+        epoch = self.epoch + self._iterations
+        self._iterations += 1
+        role = ((info.id if info is not None else 0) + (self.role_offset if first else 0)) % workers
+        subs = self.num_shards * workers
+        read, emit = self.plan(epoch, self.shard + self.num_shards * role, subs)
+        stop = len(emit)
+        skip = 0
+        if self.batch_size is not None:
+            per_role = steps_per_epoch(self.corpus.total, subs, self.batch_size)
+            stop = min(stop, per_role * self.batch_size)
+            if first:
+                skip = min(stop, len(range(role, self.start_step, workers)) * self.batch_size)
+        if self.limit is not None:
+            stop = min(stop, skip + self.limit)
+        yield from self._read(read, emit[skip:stop], epoch)
 
-        def shuffled() -> Iterator[Sample]:
-            buffer: list[Sample] = []
-            for sample in self._frames(shard, num_shards):
-                buffer.append(sample)
-                if len(buffer) >= self.shuffle_buffer:
-                    yield buffer.pop(int(rng.integers(len(buffer))))
-            while buffer:
-                yield buffer.pop(int(rng.integers(len(buffer))))
-
-        for n, sample in enumerate(shuffled()):
-            if self.limit is not None and n >= self.skip + self.limit:
-                return
-            if self.augment:  # drawn for skipped samples too, so that a resumed run continues the same stream
-                pts, target = augment(sample.points, rng, sample.target)
-                sample = Sample(pts, sample.origin, sample.index, target)
-            if n >= self.skip:
+    def _read(self, read: list[tuple[int, int]], want: list[tuple[int, int]], epoch: int) -> Iterator[Sample]:
+        """The samples of ``want`` in that order; sources are read in ``read`` order, and frames not wanted are
+        skipped undecoded. Holds at most the shuffle buffer's frames beyond what it yields."""
+        wanted = set(want)
+        per_source: dict[int, list[int]] = {}
+        for s, f in read:
+            if (s, f) in wanted:
+                per_source.setdefault(s, []).append(f)
+        readers: dict[int, Iterator[Sample]] = {}
+        left = {s: len(fs) for s, fs in per_source.items()}
+        ready: dict[tuple[int, int], Sample] = {}
+        missing: set[tuple[int, int]] = set()  # wanted, but the damaged source skipped them
+        dead: set[int] = set()
+        r = 0
+        for item in want:
+            while item not in ready and item not in missing and item[0] not in dead:
+                s, f = read[r]
+                r += 1
+                if (s, f) not in wanted or s in dead or (s, f) in missing:
+                    continue
+                if s not in readers:
+                    readers[s] = self._source(s, per_source[s])
+                sample = next(readers[s], None)
+                if sample is None:  # the source ended early (damage, with skip_bad)
+                    dead.add(s)
+                    continue
+                got = sample.index - self.corpus.offsets[s]
+                missing.update((s, g) for g in per_source[s] if f <= g < got)
+                ready[(s, got)] = sample
+                left[s] -= 1
+                if left[s] == 0:
+                    readers.pop(s).close()
+            if item in ready:
+                sample = ready.pop(item)
+                if self.augment:
+                    rng = np.random.default_rng([self.seed, epoch, sample.index, 11])
+                    pts, target = augment(sample.points, rng, sample.target)
+                    sample = Sample(pts, sample.origin, sample.index, target)
                 yield sample
+        for reader in readers.values():
+            reader.close()
+
+    def _source(self, j: int, frames: list[int]) -> Iterator[Sample]:
+        """Samples of frames ``frames`` (ascending) of source ``j``, in order."""
+        src = self.corpus.sources[j]
+        base = self.corpus.offsets[j]
+        path = Path(src.path)
+        if src.kind == "file":
+            f = read_point_file(path, base)
+            yield Sample(torch.from_numpy(point_features(f, self.config.features)), str(f.origin), base)
+            return
+        k = self.config.loss.target_frames
+        mine = set(frames)
+        needed = set(i - d for i in frames for d in range(k)) if k > 1 else mine
+        history: list = []
+        done = -1
+
+        def samples(stream):
+            nonlocal history, done
+            for fr in stream:
+                i = fr.origin.index
+                history = [h for h in history if h.origin.index >= i - (k - 1)] + [fr]
+                if i in mine:
+                    done = i
+                    yield Sample(torch.from_numpy(point_features(fr, self.config.features)), str(fr.origin),
+                                 base + i, _fused_target(history[:-1], fr) if k > 1 else None)
+
+        if src.kind == "kitti":
+            yield from samples(KittiSequence(path).frames(select=needed.__contains__))
+            return
+        salvage = src.path in self.salvage
+        try:
+            with Bag(path, salvage=salvage) as bag:
+                yield from samples(bag.frames(src.topic, fields=list(self.config.features.extra),
+                                              select=needed.__contains__, poses=_poses_for_targets(bag, k)))
+            return
+        except BagReadError as exc:
+            if not self.skip_bad or salvage:
+                raise
+            log.warning("--skip-bad: %s; reading the rest of it through the salvaging readers", exc)
+        later = {i for i in needed if i > done}
+        try:
+            with Bag(path, salvage=True) as bag:
+                yield from samples(bag.frames(src.topic, fields=list(self.config.features.extra),
+                                              select=later.__contains__, poses=_poses_for_targets(bag, k)))
+        except BagReadError as exc:
+            log.warning("--skip-bad: %s; the rest of it is left out of this epoch", exc)
 
 
 def _poses_for_targets(bag: Bag, k: int):

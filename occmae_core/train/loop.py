@@ -4,10 +4,16 @@ torchrun, atomic checkpoints with an exact resume, SIGINT/SIGTERM handling, tqdm
 A global batch is ``world_size x accumulate x batch_size`` frames. Micro-batch ``a`` of rank ``r`` reads shard
 ``r * accumulate + a`` and masks with a generator seeded from (seed, epoch, step, shard), so the run's result
 does not depend on how the global batch is split over processes.
+
+Rank 0 alone looks at the sources (:mod:`occmae_core.sources.index`) and sends the index to the other ranks.
+Before every step the ranks agree (one all-reduce) on whether any process of any node was signalled or ran out
+of readable frames; a signal anywhere stops every rank at the same step, rank 0 writes the one checkpoint, and
+every rank raises :class:`TrainingInterrupted` (the command exits with :data:`EXIT_INTERRUPTED`).
 """
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import os
 import signal
@@ -26,11 +32,27 @@ from occmae_core.checkpoint import load_checkpoint, model_checkpoint, remove_sta
 from occmae_core.config import OccMAEConfig
 from occmae_core.evaluation.masked import calibrate_threshold
 from occmae_core.model.occmae import OccupancyMAE, recalibrate_batchnorm
-from occmae_core.sources import expand_sources
-from occmae_core.sources.health import usable_sources
-from occmae_core.train.dataset import FrameStream, collate, count_frames, frames_left_out, steps_per_epoch
+from occmae_core.sources import SourceError, expand_sources
+from occmae_core.sources.dedup import DedupParams
+from occmae_core.sources.health import BagHealth, UsableSources
+from occmae_core.sources.index import IndexedSource, default_cache, entries_from_json, entries_to_json, \
+    index_sources, write_index
+from occmae_core.train.corpus import Corpus, Sampling, build_corpus, sampling_dict
+from occmae_core.train.dataset import FrameStream, collate, frames_left_out, steps_per_epoch
 
 log = logging.getLogger(__name__)
+
+#: exit status of ``occmae pretrain`` on every rank of a run stopped by SIGINT or SIGTERM (EX_TEMPFAIL: the
+#: checkpoint is whole; continue with --resume); a finished run exits 0, bad input 2
+EXIT_INTERRUPTED = 75
+
+
+class TrainingInterrupted(Exception):
+    """A run stopped by a signal between two steps; ``checkpoint`` is the one rank 0 wrote."""
+
+    def __init__(self, signal_name: str, step: int, checkpoint: Path):
+        super().__init__(f"interrupted by {signal_name} at step {step}: checkpoint {checkpoint}")
+        self.signal_name, self.step, self.checkpoint = signal_name, step, checkpoint
 
 
 @dataclass
@@ -54,6 +76,11 @@ class PretrainOptions:
     skip_bad: bool = False             # damaged bags: use their readable frames instead of stopping
     recalibrate_frames: int = 32       # BatchNorm statistics (and the threshold) re-estimated on these at the end
     max_steps: int | None = None       # stop early (tests)
+    dedup: DedupParams = DedupParams()  # near-duplicate frames skipped (occmae_core.sources.dedup)
+    sampling: Sampling = Sampling()    # every N-th, a kept fraction, a cap
+    interleave: int = 8                # sources each data-loader role reads at once
+    index_cache: Path | None = None    # shared source index; default ~/.cache/occmae/sources.json
+    index_workers: int | None = None   # processes for the first look at the sources (default: the cores)
 
 
 def _device(name: str) -> torch.device:
@@ -127,19 +154,19 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     # the run's own values, so that config.yaml and every checkpoint say what ran
     config = config.merged({"train": {"epochs": epochs, "batch_size": batch}})
     shards = world * opts.accumulate
-    usable = usable_sources(expand_sources(opts.sources), opts.topic, opts.skip_bad, announce=rank == 0)
-    sources = [str(p) for p in usable.paths]
-    salvage = usable.salvage
-    total = sum(count_frames(usable.paths, opts.topic, salvage))
-    if total < shards:
-        raise ValueError(f"{total} frames cannot give each of the {shards} ranks x accumulation slots one frame; "
-                         "use fewer ranks or --accumulate")
-    per_epoch = steps_per_epoch(total, shards, batch)
-    left_out = frames_left_out(total, shards, batch)
+    workers = max(1, opts.workers)
+    corpus = _corpus(opts, rank, distributed, out)
+    total = corpus.total
+    sources = [s.path for s in corpus.sources]
+    if total < shards * workers:
+        raise ValueError(f"{total} frames cannot give each of the {shards} ranks x accumulation slots x {workers} "
+                         "data-loader workers one frame; use fewer ranks, --accumulate or --workers")
+    per_epoch = workers * steps_per_epoch(total, shards * workers, batch)
+    left_out = frames_left_out(total, shards * workers, batch)
     if left_out and rank == 0:
         msg = (f"each epoch trains on {total - left_out} of {total} frames: every one of the {shards} ranks x "
-               f"accumulation slots must take the same {per_epoch} steps of at most {batch} frames, and the "
-               f"smallest shard fills only those")
+               f"accumulation slots x {workers} workers must take the same number of batches of at most {batch} "
+               "frames, and the smallest share fills only those")
         log.warning(msg)
         print(msg)
     total_steps = epochs * per_epoch
@@ -148,6 +175,11 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
         for stale in remove_stale_temporaries(out):
             log.warning("removed %s, left by a checkpoint write that was killed", stale)
         (out / "config.yaml").write_text(config.to_yaml())
+        write_index(out / "index.json", {f"{Path(x.path).absolute()}\t{opts.topic or ''}": _entry(x)
+                                         for x in corpus.sources})
+        data = {**corpus.report(), "frames_per_epoch": total - left_out, "steps_per_epoch": per_epoch,
+                "dedup": opts.dedup.to_dict(), "sampling": sampling_dict(opts.sampling), "seed": opts.seed}
+        (out / "data.json").write_text(json.dumps(data, indent=1))
 
     torch.manual_seed(opts.seed)
     model = OccupancyMAE(config).to(device)
@@ -159,6 +191,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
             raise FileNotFoundError(f"--resume: no checkpoint at {last}")
         ckpt = load_checkpoint(last, device)
         _check_resumable(ckpt, config, world, opts.accumulate, batch, opts.seed, last)
+        _check_same_data(ckpt, corpus, opts.workers, last)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["scheduler"])
@@ -183,86 +216,112 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
             model, optimizer=opt.state_dict(), scheduler=sched.state_dict(), epoch=epoch, step_in_epoch=step_in_epoch,
             global_step=global_step, rng={"torch": torch.get_rng_state()}, world_size=world,
             accumulate=opts.accumulate, batch_size=batch, seed=opts.seed, sources=sources, frames_per_epoch=total,
-            steps_per_epoch=per_epoch), path)
+            steps_per_epoch=per_epoch, workers=opts.workers, corpus=corpus.fingerprint()), path)
 
     bar = tqdm(total=total_steps, initial=global_step, desc="pretrain", unit="step",
                disable=not opts.progress or rank != 0)
-    stopped = None
+    stopped: int | None = None
+    finished = False
     skipped: list[str] = []
     with _Stop() as stop:
-        for epoch in range(start_epoch, epochs):
-            skip = start_step * batch if epoch == start_epoch else 0
-            loaders = [iter(DataLoader(FrameStream(sources, config, opts.topic, rank * opts.accumulate + a, shards,
-                                                   opts.shuffle_buffer, opts.seed, epoch, opts.augment, skip=skip,
-                                                   limit=(per_epoch - (skip // batch)) * batch, salvage=salvage),
-                                       batch_size=batch, collate_fn=collate, num_workers=opts.workers))
-                       for a in range(opts.accumulate)]
-            first = start_step if epoch == start_epoch else 0
-            for step in range(first, per_epoch):
-                t0 = time.perf_counter()
-                net.train()
-                opt.zero_grad(set_to_none=True)
-                logged: dict[str, float] = {}
-                frames = 0
-                bad: str | None = None
-                for a, loader in enumerate(loaders):
-                    samples = next(loader)
-                    frames += len(samples)
-                    shard = rank * opts.accumulate + a
-                    gen = torch.Generator().manual_seed(_seed_of(opts.seed, epoch, step, shard))
-                    sync = nullcontext() if (not distributed or a == opts.accumulate - 1) else net.no_sync()
-                    with sync, autocast():
-                        extra = [None if s.target is None else s.target.to(device) for s in samples]
-                        res = net([s.points.to(device) for s in samples], gen,
-                                  extra if any(e is not None for e in extra) else None)
-                        loss = res.loss / opts.accumulate
-                    if not torch.isfinite(res.loss):  # before backward: the weights are still the last good ones
-                        bad = (f"loss {float(res.loss)} at epoch {epoch + 1}, step {step + 1} (global step "
-                               f"{global_step + 1}), frames {', '.join(s.origin for s in samples)}")
-                        break
-                    scaler.scale(loss).backward()
-                    for k, v in res.metrics.items():
-                        logged[k] = logged.get(k, 0.0) + v / opts.accumulate
-                if bad is not None:
-                    if config.train.on_nan == "stop":
+        loaders = [_loader(FrameStream(corpus, config, opts.topic, rank * opts.accumulate + a, shards,
+                                       opts.shuffle_buffer, opts.seed, start_epoch, opts.augment, batch_size=batch,
+                                       start_step=start_step, interleave=opts.interleave,
+                                       role_offset=start_step % workers, skip_bad=opts.skip_bad),
+                           batch, opts.workers)
+                   for a in range(opts.accumulate)]
+        try:
+            for epoch in range(start_epoch, epochs):
+                iters = [iter(lo) for lo in loaders]
+                first = start_step if epoch == start_epoch else 0
+                epoch_done = False
+                for step in range(first, per_epoch):
+                    t0 = time.perf_counter()
+                    batches = [next(it, None) for it in iters]
+                    signum, short = _agree(stop.signal or 0, any(b is None for b in batches), distributed)
+                    if signum:
+                        stopped = signum
                         save(last, epoch, step)
-                        raise FloatingPointError(f"non-finite {bad}; the last good weights are in {last} "
-                                                 "(train.on_nan: skip leaves such steps out)")
-                    skipped.append(bad)
-                    log.warning("skipped a step with a non-finite %s", bad)
+                        break
+                    if short:  # a damaged bag gave fewer frames than indexed (--skip-bad): on to the next epoch
+                        msg = (f"epoch {epoch + 1} ended at step {step} of {per_epoch}: a damaged source gave "
+                               "fewer frames than its index says (--skip-bad)")
+                        log.warning(msg)
+                        if rank == 0:
+                            print(msg)
+                        global_step += per_epoch - step
+                        bar.update(per_epoch - step)
+                        epoch_done = True
+                        break
+                    net.train()
                     opt.zero_grad(set_to_none=True)
+                    logged: dict[str, float] = {}
+                    frames = 0
+                    bad: str | None = None
+                    for a, samples in enumerate(batches):
+                        frames += len(samples)
+                        shard = rank * opts.accumulate + a
+                        gen = torch.Generator().manual_seed(_seed_of(opts.seed, epoch, step, shard))
+                        sync = nullcontext() if (not distributed or a == opts.accumulate - 1) else net.no_sync()
+                        with sync, autocast():
+                            extra = [None if s.target is None else s.target.to(device) for s in samples]
+                            res = net([s.points.to(device) for s in samples], gen,
+                                      extra if any(e is not None for e in extra) else None)
+                            loss = res.loss / opts.accumulate
+                        if not torch.isfinite(res.loss):  # before backward: the weights are still the last good ones
+                            bad = (f"loss {float(res.loss)} at epoch {epoch + 1}, step {step + 1} (global step "
+                                   f"{global_step + 1}), frames {', '.join(s.origin for s in samples)}")
+                            break
+                        scaler.scale(loss).backward()
+                        for k, v in res.metrics.items():
+                            logged[k] = logged.get(k, 0.0) + v / opts.accumulate
+                    if bad is not None:
+                        if config.train.on_nan == "stop":
+                            save(last, epoch, step)
+                            raise FloatingPointError(f"non-finite {bad}; the last good weights are in {last} "
+                                                     "(train.on_nan: skip leaves such steps out)")
+                        skipped.append(bad)
+                        log.warning("skipped a step with a non-finite %s", bad)
+                        opt.zero_grad(set_to_none=True)
+                        sched.step()
+                        global_step += 1
+                        bar.update(1)
+                        continue
+                    scaler.unscale_(opt)
+                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip))
+                    scaler.step(opt)
+                    scaler.update()
                     sched.step()
                     global_step += 1
+                    fps = world * frames / (time.perf_counter() - t0)
+                    if rank == 0:
+                        row = {"global_step": global_step, "epoch": epoch, "step": step,
+                               "lr": sched.get_last_lr()[0], "grad_norm": grad_norm, "frames": frames,
+                               "frames_per_s": fps, **logged}
+                        _append_csv(metrics_csv, row)
+                        if writer is not None:
+                            for k, v in row.items():
+                                if k not in ("global_step", "epoch", "step"):
+                                    writer.add_scalar(f"pretrain/{k}", v, global_step)
+                    bar.set_postfix(loss=f"{logged['loss']:.3f}", fps=f"{fps:.1f}")
                     bar.update(1)
+                    if opts.checkpoint_every and global_step % opts.checkpoint_every == 0:
+                        save(last, epoch, step + 1)
+                    if opts.max_steps is not None and global_step >= opts.max_steps:
+                        save(last, epoch, step + 1)
+                        break
+                else:
+                    epoch_done = True
+                if epoch_done:
+                    save(last, epoch, per_epoch)
+                    save(out / f"epoch_{epoch + 1}.pth", epoch, per_epoch)
                     continue
-                scaler.unscale_(opt)
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), config.train.grad_clip))
-                scaler.step(opt)
-                scaler.update()
-                sched.step()
-                global_step += 1
-                fps = world * frames / (time.perf_counter() - t0)
-                if rank == 0:
-                    row = {"global_step": global_step, "epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
-                           "grad_norm": grad_norm, "frames": frames, "frames_per_s": fps, **logged}
-                    _append_csv(metrics_csv, row)
-                    if writer is not None:
-                        for k, v in row.items():
-                            if k not in ("global_step", "epoch", "step"):
-                                writer.add_scalar(f"pretrain/{k}", v, global_step)
-                bar.set_postfix(loss=f"{logged['loss']:.3f}", fps=f"{fps:.1f}")
-                bar.update(1)
-                if opts.checkpoint_every and global_step % opts.checkpoint_every == 0:
-                    save(last, epoch, step + 1)
-                if stop.signal is not None or (opts.max_steps is not None and global_step >= opts.max_steps):
-                    stopped = stop.signal
-                    save(last, epoch, step + 1)
-                    break
+                break
             else:
-                save(last, epoch, per_epoch)
-                save(out / f"epoch_{epoch + 1}.pth", epoch, per_epoch)
-                continue
-            break
+                finished = True
+        finally:
+            for lo in loaders:  # the workers go before the signal handlers do (they pass signals to this process)
+                _close(lo)
     bar.close()
     if writer is not None:
         writer.close()
@@ -272,26 +331,130 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
             print(f"  {line}")
     if stopped is not None:
         name = signal.Signals(stopped).name
-        log.warning("%s: checkpoint saved to %s; continue with --resume", name, last)
+        if distributed:
+            dist.barrier()  # no rank leaves before rank 0's checkpoint is whole
         if rank == 0:
+            log.warning("%s: checkpoint saved to %s; continue with --resume", name, last)
             print(f"interrupted by {name} at step {global_step}: checkpoint saved to {last}; continue with --resume")
-        return last
+        else:
+            log.warning("rank %d: stopped by %s at step %d; rank 0 wrote the checkpoint", rank, name, global_step)
+        raise TrainingInterrupted(name, global_step, last)
     final = out / "final.pth"
-    if rank == 0 and global_step >= total_steps:
-        _recalibrate(model, config, opts, sources, batch, device, salvage)
+    done = finished and global_step >= total_steps
+    if rank == 0 and done:
+        _recalibrate(model, config, opts, corpus, batch, device)
         save_atomic(model_checkpoint(model, epoch=epochs, global_step=global_step, sources=sources), final)
     if distributed:
         dist.barrier()
-    return final if global_step >= total_steps else last
+    return final if done else last
 
 
-def _recalibrate(model: OccupancyMAE, config: OccMAEConfig, opts: PretrainOptions, sources: list[str], batch: int,
-                 device: torch.device, salvage: frozenset[str]) -> None:
+def _entry(s: IndexedSource) -> dict:
+    from dataclasses import asdict
+
+    return asdict(s)
+
+
+def _corpus(opts: PretrainOptions, rank: int, distributed: bool, out: Path) -> Corpus:
+    """The run's corpus: rank 0 indexes the sources (from ``out/index.json`` and the shared cache where they
+    match, else by one look) and sends the index to every other rank; damaged bags stop the run unless
+    ``skip_bad``."""
+    text, error = "", ""
+    if rank == 0:
+        try:
+            paths = expand_sources(opts.sources)
+            found, report = index_sources(paths, opts.topic, opts.dedup, run_index=out / "index.json",
+                                          cache=opts.index_cache or default_cache(), workers=opts.index_workers,
+                                          progress=opts.progress)
+            log.info("source index: %d sources from the index, %d read (%.1f s)", report.from_index, report.probed,
+                     report.seconds)
+            text = entries_to_json(_usable(found, opts.skip_bad))
+        except (SourceError, OSError, ValueError, RuntimeError) as exc:
+            if not distributed:
+                raise
+            error = f"{type(exc).__name__}\t{exc}"
+    if distributed:
+        payload = [text or ("\0" + error)]
+        dist.broadcast_object_list(payload, src=0)
+        text = payload[0]
+        if text.startswith("\0"):
+            kind, _, msg = text[1:].partition("\t")
+            if rank == 0:
+                raise SourceError(msg)
+            raise SourceError(f"rank 0 could not index the sources: {msg}")
+    found = entries_from_json(text)
+    return build_corpus([s for s in found if s.frames > 0], opts.sampling, opts.seed)
+
+
+def _usable(found: list[IndexedSource], skip_bad: bool) -> list[IndexedSource]:
+    """``found`` if no bag is damaged; with ``skip_bad``, the damaged ones too (reported); else an error that
+    names every damaged bag and what is readable of it."""
+    damaged = [BagHealth(s.path, s.topic, s.declared, s.frames, s.problems, s.notes) for s in found if s.problems]
+    if damaged and not skip_bad:
+        raise SourceError(f"{len(damaged)} damaged source(s), nothing was trained or scored: "
+                          + " | ".join(h.describe() for h in damaged)
+                          + ". Give --skip-bad to use the readable frames and skip what is left")
+    skipped = [h.path for h in damaged if h.readable == 0]
+    if damaged and len(skipped) == len(found):
+        raise SourceError("--skip-bad: no source has a readable frame: " + " | ".join(h.describe() for h in damaged))
+    UsableSources([Path(s.path) for s in found if s.path not in skipped],
+                  frozenset(h.path for h in damaged if h.readable), damaged, skipped).announce()
+    return found
+
+
+def _agree(signum: int, short: bool, distributed: bool) -> tuple[int, bool]:
+    """(signal, ran short) as every rank sees them: the largest of every rank's (one all-reduce)."""
+    if not distributed:
+        return signum, short
+    t = torch.tensor([signum, int(short)], dtype=torch.int64)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return int(t[0]), bool(t[1])
+
+
+def _loader(stream: FrameStream, batch: int, workers: int) -> DataLoader:
+    """A data-loader over ``stream``; its workers persist over the run (each keeps its copy and counts its
+    epochs), so no epoch forks new ones, and they pass SIGINT and SIGTERM to this process."""
+    if workers == 0:
+        return DataLoader(stream, batch_size=batch, collate_fn=collate)
+    return DataLoader(stream, batch_size=batch, collate_fn=collate, num_workers=workers, persistent_workers=True,
+                      worker_init_fn=_forward_signals)
+
+
+def _forward_signals(worker_id: int) -> None:
+    """In a data-loader worker: a SIGINT or SIGTERM sent to it stops the run as if sent to the trainer."""
+    parent = os.getppid()
+
+    def forward(signum: int, frame: Any) -> None:
+        if os.getppid() == parent:
+            os.kill(parent, signum)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, forward)
+
+
+def _close(loader: DataLoader) -> None:
+    """Stop a data-loader's persistent workers now."""
+    it = getattr(loader, "_iterator", None)
+    if it is not None and hasattr(it, "_shutdown_workers"):
+        it._shutdown_workers()
+    loader._iterator = None
+
+
+def _check_same_data(ckpt: dict, corpus: Corpus, workers: int, path: Path) -> None:
+    if ckpt.get("workers", workers) != workers:
+        raise ValueError(f"{path}: --resume needs the same --workers (checkpoint: {ckpt['workers']}, now "
+                         f"{workers}): the workers' shares of each epoch depend on it")
+    if ckpt.get("corpus") not in (None, corpus.fingerprint()):
+        raise ValueError(f"{path}: --resume with other frames than the run trained on (the sources, their "
+                         "files, the de-duplication or the sampling changed); resume with the same ones")
+
+
+def _recalibrate(model: OccupancyMAE, config: OccMAEConfig, opts: PretrainOptions, corpus: Corpus, batch: int,
+                 device: torch.device) -> None:
     """BatchNorm statistics of the final weights (momentum 0.01 lags far behind a short run)."""
     if opts.recalibrate_frames <= 0:
         return
-    stream = FrameStream(sources, config, opts.topic, 0, 1, opts.shuffle_buffer, opts.seed, 10_000, augment=False,
-                         limit=opts.recalibrate_frames, salvage=salvage)
+    stream = FrameStream(corpus, config, opts.topic, 0, 1, opts.shuffle_buffer, opts.seed, 10_000, augment=False,
+                         limit=opts.recalibrate_frames, skip_bad=opts.skip_bad)
     batches = []
     for s in stream:
         batches.append([s.points.to(device)])
