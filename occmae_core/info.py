@@ -1,7 +1,8 @@
 """``occmae info``: what ``ros2 bag info`` is for bags, for LiDAR.
 
 Per source, per topic: type and declared count; per PointCloud2 topic: fields, point_step, organized or not,
-valid points per frame (min/median/max), rate from header stamps, x/y/z ranges and intensity range.
+valid points per frame (min/median/max), rate from header stamps, x/y/z ranges and intensity range; for all
+sources together: bags, clouds, hours of clouds and gigabytes on disk. Imports neither torch nor spconv.
 """
 from __future__ import annotations
 
@@ -15,7 +16,12 @@ from occmae_core.pointcloud2 import DATATYPE_NAMES, PointField, decode
 from occmae_core.sources import expand_sources
 from occmae_core.sources.bags import Bag, is_bag, stamp_ns
 from occmae_core.sources.files import read_point_file
+from occmae_core.sources.decoding import POINTCLOUD2_TYPES
 from occmae_core.sources.health import check_bag
+
+_CLOUD_TYPES = POINTCLOUD2_TYPES
+#: above this many sources, the text report gives one line per source (``--details``: every report whole)
+BRIEF_FROM = 20
 
 
 @dataclass
@@ -51,10 +57,17 @@ class SourceReport:
     notes: list[str] = field(default_factory=list)
     readable: int | None = None
     declared: int | None = None
+    bytes: int = 0
+    duration_s: float = 0.0
+    kind: str = "bag"
 
     @property
     def damaged(self) -> bool:
         return bool(self.problems)
+
+    @property
+    def clouds(self) -> int:
+        return sum(t.count for t in self.topics if t.fields is not None or t.type in _CLOUD_TYPES)
 
 
 class _CloudStats:
@@ -122,7 +135,17 @@ def bag_report(path: Path, topic: str | None = None) -> SourceReport:
         for name, s in stats.items():
             s.fill(reports[name])
         rep.topics = list(reports.values())
+        stamps = [t for s in stats.values() for t in s.stamps]
+        rep.duration_s = (max(stamps) - min(stamps)) / 1e9 if stamps else 0.0
+    rep.bytes = _size(path)
     return rep
+
+
+def _size(path: Path) -> int:
+    """Bytes on disk of a file, or of every file under a folder."""
+    if path.is_file():
+        return path.stat().st_size
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
 def files_report(paths: list[Path]) -> SourceReport:
@@ -140,7 +163,9 @@ def files_report(paths: list[Path]) -> SourceReport:
             r.organized = frame.organized_shape is not None
         stats.add(frame.points, frame.channels, frame.stamp_ns)
     stats.fill(r)
-    return SourceReport(where, [r])
+    stamps = stats.stamps
+    return SourceReport(where, [r], bytes=sum(p.stat().st_size for p in paths), kind="files",
+                        duration_s=(max(stamps) - min(stamps)) / 1e9 if len(stamps) > 1 else 0.0)
 
 
 def info(paths: Iterable[str | Path], topic: str | None = None) -> list[SourceReport]:
@@ -160,9 +185,21 @@ def info(paths: Iterable[str | Path], topic: str | None = None) -> list[SourceRe
     return out
 
 
+def totals(reports: list[SourceReport]) -> dict[str, Any]:
+    """``{"sources", "bags", "clouds", "hours", "gigabytes", "damaged"}`` over every report: clouds are the
+    PointCloud2 messages (readable ones of damaged bags), hours the sum of each source's first-to-last cloud
+    stamp, gigabytes 10^9 bytes on disk."""
+    return {"sources": len(reports), "bags": sum(r.kind == "bag" for r in reports),
+            "clouds": sum(r.clouds for r in reports),
+            "hours": round(sum(r.duration_s for r in reports) / 3600.0, 4),
+            "gigabytes": round(sum(r.bytes for r in reports) / 1e9, 4),
+            "damaged": sum(r.damaged for r in reports)}
+
+
 def to_json(reports: list[SourceReport]) -> dict[str, Any]:
-    """``{"sources": [{"path", "topics": [{"topic", "type", "count", "fields", "point_step", ...}]}]}``; a damaged
-    bag adds ``"problems"``, ``"readable_messages"`` and ``"declared_messages"``, a bag with notes ``"notes"``."""
+    """``{"sources": [{"path", "topics": [{"topic", "type", "count", "fields", "point_step", ...}], "bytes",
+    "duration_s"}], "totals": {...}}`` (:func:`totals`); a damaged bag adds ``"problems"``,
+    ``"readable_messages"`` and ``"declared_messages"``, a bag with notes ``"notes"``."""
     out = []
     for r in reports:
         src: dict[str, Any] = {"path": r.path, "topics": [{k: v for k, v in asdict(t).items() if v is not None}
@@ -171,12 +208,29 @@ def to_json(reports: list[SourceReport]) -> dict[str, Any]:
             src.update(problems=r.problems, readable_messages=r.readable, declared_messages=r.declared)
         if r.notes:
             src["notes"] = r.notes
+        src.update(bytes=r.bytes, duration_s=round(r.duration_s, 3))
         out.append(src)
-    return {"sources": out}
+    return {"sources": out, "totals": totals(reports)}
 
 
-def format_text(reports: list[SourceReport]) -> str:
-    """Human-readable report."""
+def format_totals(reports: list[SourceReport]) -> str:
+    t = totals(reports)
+    damaged = f", {t['damaged']} damaged" if t["damaged"] else ""
+    return (f"total: {t['sources']} sources ({t['bags']} bags{damaged}), {t['clouds']} clouds, "
+            f"{t['hours']:.3f} h of clouds, {t['gigabytes']:.3f} GB")
+
+
+def format_text(reports: list[SourceReport], details: bool | None = None) -> str:
+    """Human-readable report: every source whole, or with more than :data:`BRIEF_FROM` sources (``details``
+    None) or ``details=False`` one line each; then the totals."""
+    if details is None:
+        details = len(reports) <= BRIEF_FROM
+    if not details:
+        lines = [f"{'source':60s} {'clouds':>8s} {'seconds':>9s} {'MB':>9s}"]
+        for r in reports:
+            flag = f"  DAMAGED: {'; '.join(r.problems)}" if r.damaged else ""
+            lines.append(f"{r.path:60s} {r.clouds:8d} {r.duration_s:9.1f} {r.bytes / 1e6:9.1f}{flag}")
+        return "\n".join(lines + [format_totals(reports), "(--details: every topic, layout and range)"])
     lines: list[str] = []
     for src in reports:
         lines.append(f"{src.path}")
@@ -204,4 +258,4 @@ def format_text(reports: list[SourceReport]) -> str:
                 lines.append(f"    range m: {rng}")
             if t.intensity_min is not None:
                 lines.append(f"    intensity [{t.intensity_min:g}, {t.intensity_max:g}]")
-    return "\n".join(lines)
+    return "\n".join(lines + [format_totals(reports)])
