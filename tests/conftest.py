@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,8 @@ else:
     _domain = 1 + os.getpid() % 100
 os.environ["ROS_DOMAIN_ID"] = os.environ.get("OCCMAE_TEST_DOMAIN_ID", str(_domain))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+# The shared source index of pretraining (occmae_core.sources.index) in a folder of this run, never the user's.
+os.environ.setdefault("OCCMAE_CACHE", tempfile.mkdtemp(prefix="occmae-test-cache-"))
 REALDATA = Path(os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
 SAMPLE_BAG = ROOT / "bags" / "sample_vlp16"
 

@@ -208,7 +208,7 @@ def test_checkpoints_written_before_the_shortcut_load_as_they_were_built(tmp_pat
         load_model(tmp_path / "mismatch.pth")
 
 
-def test_sigterm_saves_a_checkpoint_exits_cleanly_and_resume_matches_an_uninterrupted_run(small_bag, tmp_path):
+def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_uninterrupted_run(small_bag, tmp_path):
     out = tmp_path / "run"
     # one thread: spconv's CPU kernels are bitwise deterministic only there, and the resumed run is compared
     proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",
@@ -221,8 +221,8 @@ def test_sigterm_saves_a_checkpoint_exits_cleanly_and_resume_matches_an_uninterr
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stderr[-2000:]
-    assert "interrupted by SIGTERM" in stdout and "Traceback" not in stderr
+    assert proc.returncode == 75, stderr[-2000:]  # told from a finished run (0) and from bad input (2)
+    assert "interrupted by SIGTERM" in stdout and "Traceback" not in stderr and "checkpoint: " not in stdout
     ckpt = load_checkpoint(out / "last.pth")
     stopped = ckpt["global_step"]
     assert stopped >= 2 and not (out / "final.pth").exists()
