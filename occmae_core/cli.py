@@ -275,7 +275,12 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("pretrain", help="Occupancy-MAE pretraining on bags and point files",
                        description="Range-aware masking, VoxelBackBone8x, occupancy decoder, focal loss; AdamW "
                        "one-cycle. Writes config.yaml, metrics.csv, last.pth, epoch_N.pth and final.pth under "
-                       "--out. Multi-process: torchrun --nproc-per-node N occmae pretrain ...", formatter_class=fmt)
+                       "--out, and data.json (frames read, kept, skipped as near-duplicates, per source) and "
+                       "index.json (what the first look at each source learned; with the shared --index-cache a "
+                       "second run, a resume and every rank but 0 read no bag before their first step). Every "
+                       "epoch shuffles the whole corpus. Exit status: 0 finished, 2 bad input, 75 interrupted "
+                       "by SIGINT or SIGTERM (on every rank; rank 0 wrote last.pth: continue with --resume). "
+                       "Multi-process: torchrun --nproc-per-node N occmae pretrain ...", formatter_class=fmt)
     q.add_argument("sources", nargs="+", help=sources_help)
     q.add_argument("--topic", help=topic_help)
     q.add_argument("--preset", choices=sorted(PRESETS), default="realtime", help="configuration preset")

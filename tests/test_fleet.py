@@ -26,43 +26,12 @@ from occmae_core.sources import index as index_mod
 from occmae_core.sources.dedup import DedupParams, OccupancyDeduplicator, keep_by_pose, relative_motion
 from occmae_core.sources.index import IndexedSource, index_sources, read_index
 from occmae_core.sources.writer import BagWriter
-from occmae_core.train.corpus import Corpus, Sampling, build_corpus
+from occmae_core.train.corpus import Sampling, build_corpus
 from occmae_core.train.dataset import FrameStream, steps_per_epoch
-from occmae_core.train.loop import PretrainOptions, TrainingInterrupted, pretrain
+from occmae_core.train.loop import PretrainOptions, pretrain
+from tests.fleet_data import driving, kitti_with_a_stop, write_bag
 
 BIN = Path(sys.executable).parent
-STEP = 100_000_000  # 10 Hz
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
-
-
-def write_bag(path: Path, positions: list[tuple[float, float, float]], seed: int = 0, tf: bool = True,
-              points: int = 400) -> Path:
-    """A bag of one cloud per (x, y, yaw) sensor pose: the same small scene seen from each pose (points in the
-    sensor frame), with /tf (map -> lidar) unless ``tf`` is False."""
-    rng = np.random.default_rng(seed)
-    scene = rng.uniform([-30, -30, -2], [30, 30, 3], (points, 3))
-    with BagWriter(path) as w:
-        for i, (x, y, yaw) in enumerate(positions):
-            c, s = math.cos(yaw), math.sin(yaw)
-            rel = scene - [x, y, 0.0]
-            local = np.stack([c * rel[:, 0] + s * rel[:, 1], -s * rel[:, 0] + c * rel[:, 1], rel[:, 2]], axis=1)
-            local += rng.normal(0, 0.01, local.shape)
-            stamp = 1_700_000_000_000_000_000 + i * STEP
-            if tf:
-                w.write_transforms("/tf", stamp, [("map", "lidar", np.array([x, y, 0.0]), _yaw_quat(yaw))])
-            w.write_cloud("/points", encode({"x": local[:, 0].astype(np.float32), "y": local[:, 1].astype(np.float32),
-                                             "z": local[:, 2].astype(np.float32),
-                                             "intensity": np.ones(len(local), np.float32)}), stamp, "lidar")
-    return path
-
-
-def driving(n: int, step_m: float = 1.0) -> list[tuple[float, float, float]]:
-    return [(i * step_m, 0.0, 0.0) for i in range(n)]
-
-
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory) -> Path:
     """A corpus folder of folders: 6 driving bags of 4 frames under two levels, and one parked bag (1 m, then
@@ -176,33 +145,11 @@ def test_occupancy_rule_skips_a_standing_sensor_and_keeps_a_moving_one():
     assert not dedup.keep(scene - [3.0, 0.0, 0.0])
 
 
-def _kitti_stop(src: Path, dst: Path, repeats: int) -> Path:
-    """A KITTI sequence: ``src``'s scans, then its last scan ``repeats`` times with 1 cm of noise and its pose
-    with 1 mm of noise (a car waiting at a light)."""
-    rng = np.random.default_rng(0)
-    (dst / "velodyne").mkdir(parents=True)
-    scans = sorted((src / "velodyne").glob("*.bin"))
-    poses = (src / "poses.txt").read_text().splitlines()[:len(scans)]
-    for i, f in enumerate(scans):
-        (dst / "velodyne" / f"{i:06d}.bin").write_bytes(f.read_bytes())
-    last = np.fromfile(scans[-1], dtype=np.float32).reshape(-1, 4)
-    for k in range(repeats):
-        noisy = last.copy()
-        noisy[:, :3] += rng.normal(0, 0.01, (len(last), 3)).astype(np.float32)
-        noisy.tofile(dst / "velodyne" / f"{len(scans) + k:06d}.bin")
-        row = np.array(poses[-1].split(), dtype=float)
-        row[[3, 7, 11]] += rng.normal(0, 0.001, 3)
-        poses.append(" ".join(f"{v:.9e}" for v in row))
-    (dst / "poses.txt").write_text("\n".join(poses) + "\n")
-    (dst / "calib.txt").write_text((src / "calib.txt").read_text())
-    return dst
-
-
 def test_a_real_drive_with_a_stop_keeps_the_driving_and_drops_the_wait(realdata, tmp_path):
     from occmae_core.sources.kitti import KittiSequence
 
     src = realdata / "kitti_odometry" / "sequences" / "04"
-    seq = _kitti_stop(src, tmp_path / "04_stop", repeats=20)
+    seq = kitti_with_a_stop(src, tmp_path / "04_stop", repeats=20)
     [entry], _ = index_sources([seq], workers=0, progress=False)
     moving = len(list((src / "velodyne").glob("*.bin")))
     assert entry.frames == moving + 20 and entry.poses == "kitti"
@@ -420,3 +367,29 @@ def test_occmae_info_prints_totals_without_importing_torch(fleet):
                                                 abs=1e-4)
     text = subprocess.run([str(BIN / "occmae"), "info", str(fleet)], capture_output=True, text=True, timeout=120)
     assert "total: 7 sources (7 bags), 34 clouds" in text.stdout
+
+
+def test_sigterm_to_one_rank_of_torchrun_on_one_machine_stops_both_and_resume_finishes(fleet, tmp_path):
+    out = tmp_path / "run"
+    cmd = [str(BIN / "torchrun"), "--nproc-per-node", "2", "--master-port", str(_free_port()), str(BIN / "occmae"),
+           "pretrain", str(fleet / "robot_1"), "--out", str(out), "--batch-size", "1", "--epochs", "3",
+           "--index-cache", str(tmp_path / "cache.json")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    deadline = time.time() + 180
+    csv = out / "metrics.csv"
+    while time.time() < deadline and not (csv.exists() and len(csv.read_text().splitlines()) > 3):
+        time.sleep(0.2)
+    ranks = {}
+    for pid in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split():
+        env = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+        rank = next(e for e in env if e.startswith(b"RANK=")).split(b"=")[1]
+        ranks[int(rank)] = int(pid)
+    os.kill(ranks[1], signal.SIGTERM)  # the rank's own process, not torchrun
+    log = proc.communicate(timeout=300)[0]
+    assert "interrupted by SIGTERM" in log and "rank 1: stopped by SIGTERM" in log, log[-3000:]
+    assert log.count("checkpoint saved to") == 1 and "exitcode  : 75" in log
+    assert torch.load(out / "last.pth", weights_only=True)["world_size"] == 2
+    res = subprocess.run(cmd[:3] + ["--master-port", str(_free_port())] + cmd[5:] + ["--resume"], capture_output=True,
+                         text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0 and (out / "final.pth").exists(), res.stdout[-2000:] + res.stderr[-2000:]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import glob
 import logging
+import os
 from pathlib import Path
 from typing import Collection, Iterable, Iterator, Sequence
 
@@ -32,14 +33,19 @@ def _walk(folder: Path) -> Iterator[Path]:
     """The sources under ``folder`` at any depth, depth-first in name order; a bag folder or KITTI sequence is
     one source (never entered), symbolic links to folders are not followed (no loops)."""
     try:
-        children = sorted(folder.iterdir())
+        with os.scandir(folder) as it:
+            children = sorted(it, key=lambda e: e.name)
     except OSError as exc:
         raise SourceError(f"{folder}: cannot list the folder ({exc.strerror or exc})") from exc
-    for q in children:
-        if _is_source(q):
+    for e in children:
+        q = Path(e.path)
+        if e.is_dir():  # os.scandir knows this without a stat
+            if os.path.exists(os.path.join(e.path, "metadata.yaml")) or is_kitti_sequence(q):
+                yield q
+            elif not e.is_symlink():
+                yield from _walk(q)
+        elif is_bag(q) or is_point_file(q):
             yield q
-        elif q.is_dir() and not q.is_symlink():
-            yield from _walk(q)
 
 
 def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
@@ -47,7 +53,7 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
     folders, plain folders (every bag, sequence and point file below them, at any depth, in name order) and
     glob patterns. A source named twice (the same file or folder, or a storage file inside a bag folder that is
     also named) is read once, with a warning. Raises :class:`SourceError` for a path that names none."""
-    out: list[Path] = []
+    out: list[tuple[Path, str]] = []  # each source with its real path (symbolic links resolved)
     for raw in paths:
         s = str(raw)
         matches = [Path(m) for m in sorted(glob.glob(s))] if glob.has_magic(s) else [Path(s)]
@@ -56,27 +62,34 @@ def expand_sources(paths: Iterable[str | Path]) -> list[Path]:
         for p in matches:
             if not p.exists():
                 raise SourceError(f"{p}: no such file or folder")
+            real = os.path.realpath(p)
             if _is_source(p):
-                out.append(p)
+                out.append((p, real))
             elif p.is_dir():
                 inner = list(_walk(p))
                 if not inner:
                     raise SourceError(f"{p}: the folder holds no bag or point cloud file, at any depth")
-                out.extend(inner)
+                # the walk follows no folder link, so only a source itself can be one
+                out.extend((q, os.path.realpath(q) if os.path.islink(q) else real + str(q)[len(str(p)):])
+                           for q in inner)
             else:
                 raise SourceError(f"{p}: not a bag (.mcap, .db3, .bag, rosbag2 folder), KITTI sequence folder or "
                                   "point file (.bin, .pcd)")
     return _once(out)
 
 
-def _once(paths: list[Path]) -> list[Path]:
-    """``paths`` without repeats: the same resolved path, or a file inside a folder source that is also listed."""
-    seen: dict[Path, Path] = {}
-    folders = {p.resolve() for p in paths if p.is_dir()}
+def _once(sources: list[tuple[Path, str]]) -> list[Path]:
+    """The sources without repeats: the same real path, or a file inside a folder source that is also listed."""
+    seen: dict[str, Path] = {}
+    folders = {r for p, r in sources if p.is_dir()}
     kept: list[Path] = []
-    for p in paths:
-        real = p.resolve()
-        inside = next((f for f in real.parents if f in folders), None)
+    for p, real in sources:
+        parent, inside = os.path.dirname(real), None
+        while folders and parent != os.path.dirname(parent):
+            if parent in folders:
+                inside = parent
+                break
+            parent = os.path.dirname(parent)
         if real in seen or inside is not None:
             first = seen.get(real) or inside
             log.warning("%s is named twice (also as %s); it is read once", p, first)

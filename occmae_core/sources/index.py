@@ -12,10 +12,11 @@ from __future__ import annotations
 import json
 import logging
 import os
+import stat
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -65,6 +66,10 @@ class IndexedSource:
     bytes: int = 0
     layout: dict | None = None
 
+    def to_dict(self) -> dict:
+        """The entry as plain data (shallow: its lists are shared, not copied)."""
+        return {k: getattr(self, k) for k in _FIELD_TYPES}
+
 
 _FIELD_TYPES: dict[str, Any] = {
     "path": str, "kind": str, "topic": (str, type(None)), "frames": int, "kept": list, "identity": list,
@@ -72,11 +77,12 @@ _FIELD_TYPES: dict[str, Any] = {
     "poses": (str, type(None)), "duration_s": (int, float), "bytes": int, "layout": (dict, type(None))}
 
 
-def identity(path: Path) -> list[list]:
+def identity(path: Path, kind: str | None = None) -> list[list]:
     """[[name, size, mtime_ns], ...] of every file the source consists of (a bag folder: each file in it; a KITTI
-    sequence: poses.txt, calib.txt and the velodyne folder with its scan count)."""
+    sequence: poses.txt, calib.txt and the velodyne folder with its scan count). ``kind`` ("bag", "kitti",
+    "file"), when known, spares finding it out."""
     path = Path(path)
-    if is_kitti_sequence(path):
+    if kind == "kitti" or (kind is None and is_kitti_sequence(path)):
         scans = path / "velodyne"
         st = scans.stat()
         out = [["velodyne/", sum(1 for _ in os.scandir(scans)), st.st_mtime_ns]]
@@ -87,6 +93,27 @@ def identity(path: Path) -> list[list]:
                 if e.is_file()]
     st = path.stat()
     return [[path.name, st.st_size, st.st_mtime_ns]]
+
+
+def unchanged(path: Path, ident: list[list]) -> bool:
+    """True when every file that ``ident`` (from :func:`identity`) names is still there with the same size and
+    modification time: one stat per file, no listing (a bag that gains a split file rewrites its metadata.yaml)."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISDIR(st.st_mode):
+            return len(ident) == 1 and [st.st_size, st.st_mtime_ns] == ident[0][1:]
+        for name, size, mtime in ident:
+            if name.endswith("/"):  # a KITTI scan folder: its count and modification time
+                f = os.path.join(path, name)
+                if os.stat(f).st_mtime_ns != mtime or sum(1 for _ in os.scandir(f)) != size:
+                    return False
+            else:
+                fs = os.stat(os.path.join(path, name))
+                if fs.st_size != size or fs.st_mtime_ns != mtime:
+                    return False
+    except OSError:
+        return False
+    return True
 
 
 def _valid(entry: Any) -> bool:
@@ -108,8 +135,9 @@ def _valid(entry: Any) -> bool:
                for r in entry["identity"])
 
 
-def _key(path: Path, topic: str | None) -> str:
-    return f"{Path(path).absolute()}\t{topic or ''}"
+def index_key(path: str | Path, topic: str | None) -> str:
+    """An entry's key: the source's absolute path and the topic asked for (none: its only cloud topic)."""
+    return f"{os.path.abspath(path)}\t{topic or ''}"
 
 
 def read_index(path: Path) -> dict[str, dict]:
@@ -141,8 +169,8 @@ def write_index(path: Path, entries: dict[str, dict], base: dict[str, dict] | No
     doc_entries = {**(base or {}), **entries}
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            json.dump({"format": FORMAT, "version": VERSION, "entries": doc_entries}, f, separators=(",", ":"))
+        with os.fdopen(fd, "w") as f:  # dumps, not dump: dump encodes in Python, 5x slower
+            f.write(json.dumps({"format": FORMAT, "version": VERSION, "entries": doc_entries}, separators=(",", ":")))
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -258,8 +286,8 @@ def index_sources(paths: Iterable[Path], topic: str | None = None, dedup: DedupP
     entries: list[dict | None] = []
     todo: list[int] = []
     for i, p in enumerate(paths):
-        e = known.get(_key(p, topic))
-        if e is not None and e["dedup"] == wanted and e["identity"] == identity(p):
+        e = known.get(index_key(p, topic))
+        if e is not None and e["dedup"] == wanted and unchanged(p, e["identity"]):
             entries.append({**e, "path": str(p)})
         else:
             if e is not None:
@@ -285,7 +313,7 @@ def index_sources(paths: Iterable[Path], topic: str | None = None, dedup: DedupP
         bar.close()
     if cache is not None and todo:
         try:
-            write_index(cache, {_key(p, topic): e for p, e in zip(paths, entries)}, base=cached)
+            write_index(cache, {index_key(p, topic): e for p, e in zip(paths, entries)}, base=cached)
         except OSError as exc:  # a read-only cache costs the next run its first look, nothing more
             log.warning("%s: cannot write the source index (%s)", cache, exc)
     report.seconds = time.perf_counter() - t0
@@ -294,7 +322,7 @@ def index_sources(paths: Iterable[Path], topic: str | None = None, dedup: DedupP
 
 def entries_to_json(sources: list[IndexedSource]) -> str:
     """The index of a run as one JSON string (what rank 0 sends the other ranks)."""
-    return json.dumps([asdict(s) for s in sources], separators=(",", ":"))
+    return json.dumps([s.to_dict() for s in sources], separators=(",", ":"))
 
 
 def entries_from_json(text: str) -> list[IndexedSource]:

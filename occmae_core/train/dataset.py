@@ -141,9 +141,11 @@ class FrameStream(IterableDataset):
         queues.reverse()  # pop() takes the next source
         active = [queues.pop() for _ in range(min(self.interleave, len(queues)))]
         heads = [0] * len(active)
+        # drawn in bulk (one Generator call per frame costs 5 us): the interleave's, then the buffer's
+        draws = rng.random(2 * len(src) + self.shuffle_buffer).tolist()
         read: list[tuple[int, int]] = []
         while active:
-            j = int(rng.integers(len(active)))
+            j = int(draws[len(read)] * len(active))
             read.append(active[j][heads[j]])
             heads[j] += 1
             if heads[j] == len(active[j]):
@@ -154,12 +156,14 @@ class FrameStream(IterableDataset):
                     heads.pop(j)
         emit: list[tuple[int, int]] = []
         buffer: list[tuple[int, int]] = []
-        for item in read:
+        for k, item in enumerate(read):
             buffer.append(item)
             if len(buffer) >= self.shuffle_buffer:
-                emit.append(buffer.pop(int(rng.integers(len(buffer)))))
+                emit.append(buffer.pop(int(draws[len(src) + k] * len(buffer))))
+        k = len(read)
         while buffer:
-            emit.append(buffer.pop(int(rng.integers(len(buffer)))))
+            emit.append(buffer.pop(int(draws[len(src) + k] * len(buffer))))
+            k += 1
         return read, emit
 
     # ---------------------------------------------------------------- reading

@@ -36,7 +36,7 @@ from occmae_core.sources import SourceError, expand_sources
 from occmae_core.sources.dedup import DedupParams
 from occmae_core.sources.health import BagHealth, UsableSources
 from occmae_core.sources.index import IndexedSource, default_cache, entries_from_json, entries_to_json, \
-    index_sources, write_index
+    index_key, index_sources, write_index
 from occmae_core.train.corpus import Corpus, Sampling, build_corpus, sampling_dict
 from occmae_core.train.dataset import FrameStream, collate, frames_left_out, steps_per_epoch
 
@@ -175,8 +175,6 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
         for stale in remove_stale_temporaries(out):
             log.warning("removed %s, left by a checkpoint write that was killed", stale)
         (out / "config.yaml").write_text(config.to_yaml())
-        write_index(out / "index.json", {f"{Path(x.path).absolute()}\t{opts.topic or ''}": _entry(x)
-                                         for x in corpus.sources})
         data = {**corpus.report(), "frames_per_epoch": total - left_out, "steps_per_epoch": per_epoch,
                 "dedup": opts.dedup.to_dict(), "sampling": sampling_dict(opts.sampling), "seed": opts.seed}
         (out / "data.json").write_text(json.dumps(data, indent=1))
@@ -209,9 +207,16 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     writer = _tensorboard(out) if rank == 0 else None
     global_step = start_epoch * per_epoch + start_step
 
+    run_index = out / "index.json"
+    index_written = False
+
     def save(path: Path, epoch: int, step_in_epoch: int) -> None:
+        nonlocal index_written
         if rank != 0:
             return
+        if not index_written:  # the run's own index, for its resume, with its first checkpoint (off the start)
+            write_index(run_index, {index_key(x.path, opts.topic): x.to_dict() for x in corpus.sources})
+            index_written = True
         save_atomic(model_checkpoint(
             model, optimizer=opt.state_dict(), scheduler=sched.state_dict(), epoch=epoch, step_in_epoch=step_in_epoch,
             global_step=global_step, rng={"torch": torch.get_rng_state()}, world_size=world,
@@ -334,7 +339,6 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
         if distributed:
             dist.barrier()  # no rank leaves before rank 0's checkpoint is whole
         if rank == 0:
-            log.warning("%s: checkpoint saved to %s; continue with --resume", name, last)
             print(f"interrupted by {name} at step {global_step}: checkpoint saved to {last}; continue with --resume")
         else:
             log.warning("rank %d: stopped by %s at step %d; rank 0 wrote the checkpoint", rank, name, global_step)
@@ -349,17 +353,12 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     return final if done else last
 
 
-def _entry(s: IndexedSource) -> dict:
-    from dataclasses import asdict
-
-    return asdict(s)
-
-
 def _corpus(opts: PretrainOptions, rank: int, distributed: bool, out: Path) -> Corpus:
     """The run's corpus: rank 0 indexes the sources (from ``out/index.json`` and the shared cache where they
     match, else by one look) and sends the index to every other rank; damaged bags stop the run unless
     ``skip_bad``."""
     text, error = "", ""
+    found: list[IndexedSource] = []
     if rank == 0:
         try:
             paths = expand_sources(opts.sources)
@@ -368,7 +367,8 @@ def _corpus(opts: PretrainOptions, rank: int, distributed: bool, out: Path) -> C
                                           progress=opts.progress)
             log.info("source index: %d sources from the index, %d read (%.1f s)", report.from_index, report.probed,
                      report.seconds)
-            text = entries_to_json(_usable(found, opts.skip_bad))
+            found = _usable(found, opts.skip_bad)
+            text = entries_to_json(found) if distributed else ""
         except (SourceError, OSError, ValueError, RuntimeError) as exc:
             if not distributed:
                 raise
@@ -378,11 +378,12 @@ def _corpus(opts: PretrainOptions, rank: int, distributed: bool, out: Path) -> C
         dist.broadcast_object_list(payload, src=0)
         text = payload[0]
         if text.startswith("\0"):
-            kind, _, msg = text[1:].partition("\t")
+            msg = text[1:].partition("\t")[2]
             if rank == 0:
                 raise SourceError(msg)
             raise SourceError(f"rank 0 could not index the sources: {msg}")
-    found = entries_from_json(text)
+    if rank != 0:
+        found = entries_from_json(text)
     return build_corpus([s for s in found if s.frames > 0], opts.sampling, opts.seed)
 
 
