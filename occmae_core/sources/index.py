@@ -272,21 +272,25 @@ class IndexReport:
 def index_sources(paths: Iterable[Path], topic: str | None = None, dedup: DedupParams = DedupParams(),
                   run_index: Path | None = None, cache: Path | None = None, workers: int | None = None,
                   progress: bool = True) -> tuple[list[IndexedSource], IndexReport]:
-    """The index entry of every source in ``paths``, in order: from ``run_index`` or ``cache`` where an entry
+    """The index entry of every source in ``paths``, in order: from ``cache`` or ``run_index`` where an entry
     for the same topic and thresholds matches the files' identity, else from :func:`probe` (``workers``
     processes: default the cores, 0 or 1 here); then ``cache`` is updated (the run writes ``run_index``)."""
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    paths = [Path(p) for p in paths]
+    paths = list(paths)
     cached = read_index(cache) if cache is not None else {}
-    known = {**cached, **(read_index(run_index) if run_index is not None else {})}  # the run's own index wins
+    own: dict[str, dict] | None = None  # the run's own index, read only for what the cache lacks
     report = IndexReport()
     wanted = dedup.to_dict()
     entries: list[dict | None] = []
     todo: list[int] = []
     for i, p in enumerate(paths):
-        e = known.get(index_key(p, topic))
+        key = index_key(p, topic)
+        e = cached.get(key)
+        if (e is None or e["dedup"] != wanted) and run_index is not None:
+            own = read_index(run_index) if own is None else own
+            e = own.get(key, e)
         if e is not None and e["dedup"] == wanted and unchanged(p, e["identity"]):
             entries.append({**e, "path": str(p)})
         else:

@@ -134,26 +134,26 @@ class FrameStream(IterableDataset):
         """(read order, emit order) of sub-shard ``sub`` of ``subs`` in ``epoch``: lists of (source, frame)."""
         src, frm = self.epoch_order(epoch)
         src, frm = src[sub::subs], frm[sub::subs]
+        if len(src) == 0:
+            return [], []
         rng = np.random.default_rng([self.seed, epoch, sub, subs, 7])
-        cuts = np.flatnonzero(np.diff(src)) + 1  # the runs of one source, in the epoch's source order
-        queues = [list(zip(s.tolist(), f.tolist())) for s, f in zip(np.split(src, cuts), np.split(frm, cuts))
-                  if len(s)]
-        queues.reverse()  # pop() takes the next source
-        active = [queues.pop() for _ in range(min(self.interleave, len(queues)))]
-        heads = [0] * len(active)
+        # the runs of one source, in the epoch's source order, as [start, end) into src / frm
+        edges = np.concatenate([[0], np.flatnonzero(np.diff(src)) + 1, [len(src)]]).tolist()
+        queues = list(zip(edges[:-1], edges[1:]))[::-1]  # pop() takes the next source
+        active = [list(queues.pop()) for _ in range(min(self.interleave, len(queues)))]
         # drawn in bulk (one Generator call per frame costs 5 us): the interleave's, then the buffer's
         draws = rng.random(2 * len(src) + self.shuffle_buffer).tolist()
-        read: list[tuple[int, int]] = []
+        order: list[int] = []
         while active:
-            j = int(draws[len(read)] * len(active))
-            read.append(active[j][heads[j]])
-            heads[j] += 1
-            if heads[j] == len(active[j]):
+            j = int(draws[len(order)] * len(active))
+            order.append(active[j][0])
+            active[j][0] += 1
+            if active[j][0] == active[j][1]:
                 if queues:
-                    active[j], heads[j] = queues.pop(), 0
+                    active[j] = list(queues.pop())
                 else:
                     active.pop(j)
-                    heads.pop(j)
+        read = list(zip(src[order].tolist(), frm[order].tolist())) if order else []
         emit: list[tuple[int, int]] = []
         buffer: list[tuple[int, int]] = []
         for k, item in enumerate(read):
