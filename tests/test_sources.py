@@ -152,7 +152,7 @@ def test_tf_poses_from_rosbag2_and_ros1_agree_and_interpolate(realdata):
 
     with pytest.raises(PoseLookupError, match="no transform names frame 'velodyne'"):
         a.lookup("velodyne", mid)
-    with pytest.raises(PoseLookupError, match="outside the recorded transforms"):
+    with pytest.raises(PoseLookupError, match="10000 ms after the newest transform"):
         a.lookup("base_link", edge.stamps[-1] + 10 ** 10)
 
 

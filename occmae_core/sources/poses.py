@@ -91,8 +91,9 @@ class _Edge:
         if i == 0 or i == len(self.stamps):
             j = 0 if i == 0 else len(self.stamps) - 1
             if abs(t - self.stamps[j]) > max_extrapolation_ns:
-                raise PoseLookupError(f"stamp {t} ns lies outside the recorded transforms "
-                                      f"[{self.stamps[0]}, {self.stamps[-1]}] ns")
+                where = "after the newest" if i else "before the oldest"
+                raise PoseLookupError(f"stamp {t} ns lies {abs(t - self.stamps[j]) / 1e6:.0f} ms {where} transform "
+                                      f"(transforms span [{self.stamps[0]}, {self.stamps[-1]}] ns)")
             return self.parents[j], pose_matrix(self.translations[j], self.rotations[j])
         a, b = i - 1, i
         if self.parents[a] != self.parents[b]:
@@ -168,6 +169,35 @@ class PoseBuffer:
             pose = m @ pose
             frame = parent
         return pose
+
+    def relative(self, target: str, frame: str, stamp: int) -> np.ndarray:
+        """(4, 4) pose of ``frame`` in ``target`` at ``stamp`` ns, through their common root (tf2's
+        lookupTransform(target, frame, stamp)); both must lie in one tree."""
+        target, frame = target.lstrip("/"), frame.lstrip("/")
+        pose = self.lookup(frame, stamp)
+        root = self.root(frame)
+        if target == root:
+            return pose
+        if target not in self.frames or self.root(target) != root:
+            where = f"under {self.root(target)!r}" if target in self.frames else "named by no transform"
+            raise PoseLookupError(f"frames {target!r} and {frame!r} are in no common tree ({frame!r} is under "
+                                  f"{root!r}, {target!r} {where})")
+        return np.linalg.solve(self.lookup(target, stamp), pose)
+
+    def forget_before(self, stamp: int) -> None:
+        """Drop the dynamic samples older than ``stamp`` ns, keeping each frame's newest sample before it (so
+        that lookups from ``stamp`` on interpolate as before): a live buffer's memory stays bounded."""
+        for edge in self._edges.values():
+            if edge.static:
+                continue
+            i = bisect.bisect_left(edge.stamps, stamp) - 1
+            if i > 0:
+                del edge.stamps[:i], edge.parents[:i], edge.translations[:i], edge.rotations[:i]
+
+    def newest(self) -> int | None:
+        """The newest stamp of any dynamic transform (ns), or None."""
+        stamps = [e.stamps[-1] for e in self._edges.values() if not e.static and e.stamps]
+        return max(stamps) if stamps else None
 
     def __len__(self) -> int:
         return sum(len(e.stamps) for e in self._edges.values())
