@@ -97,7 +97,7 @@ def test_lookups_far_outside_the_recorded_stamps_name_the_edge():
     buf.add("odom", "base", 1_000_000_000, [0.0, 0.0, 0.0], quat_z(0.0))
     buf.add("odom", "base", 2_000_000_000, [1.0, 0.0, 0.0], quat_z(0.0))
     np.testing.assert_allclose(buf.lookup("base", 2_040_000_000)[:3, 3], [1.0, 0.0, 0.0])
-    with pytest.raises(PoseLookupError, match="odom -> base: stamp 3000000000 ns lies outside"):
+    with pytest.raises(PoseLookupError, match="odom -> base: stamp 3000000000 ns lies 1000 ms after the newest transform"):
         buf.lookup("base", 3_000_000_000)
 
 

@@ -646,7 +646,6 @@ def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
     args = ["pretrain", str(src), "--epochs", "1", "--batch-size", "1", "--no-augment", "--config",
             str(tmp_path / "diverge.yaml")]
     res = subprocess.run(OCCMAE + args + ["--out", str(tmp_path / "stop")], capture_output=True, text=True, timeout=600)
-    assert "000002.bin[2]: 1 points with a non-finite intensity dropped" in res.stderr
     assert res.returncode == 2, res.stderr[-2000:]
     found = re.search(r"non-finite loss (nan|inf) at epoch 1, step (\d) \(global step \d\), frames \S+\.bin",
                       res.stderr)
@@ -656,3 +655,5 @@ def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
     res = subprocess.run(OCCMAE + args + ["--on-nan", "skip", "--out", str(tmp_path / "skip")], capture_output=True,
                          text=True, timeout=600)
     assert re.search(r"skipped \d step\(s\) with a non-finite loss", res.stdout), res.stdout[-2000:] + res.stderr[-2000:]
+    # the skipping run reads every frame (the corpus is shuffled: the stopping run may end before the NaN one)
+    assert "000002.bin[2]: 1 points with a non-finite intensity dropped" in res.stderr
