@@ -14,6 +14,7 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>tf2_msgs</exec_depend>
   <!-- Python packages with rosdep keys; torch, spconv, rosbags, mcap, kiss-icp and pypcd4 have none: pip adds
        them (docs/node.md) -->
   <exec_depend>python3-numpy</exec_depend>
