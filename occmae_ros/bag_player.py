@@ -1,10 +1,13 @@
-"""``bag_player``: publish the clouds (and the cloud frame's poses) of any bag occmae reads, at the recorded rate.
+"""``bag_player``: publish the clouds and the transforms of any bag occmae reads, at the recorded rate.
 
 For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
 the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
-(reliable or sensor_data), ``restamp`` (stamp each cloud with the time it is published). Poses, where the bag has /tf or Odometry, go out as geometry_msgs/PoseStamped on
-``~/pose`` and as nav_msgs/Odometry on ``~/odometry`` (the cloud frame in the root of its tree, what
-``local_map_node`` takes; tf2_msgs is not available from PyPI). Each pose is published before its cloud.
+(reliable or sensor_data), ``restamp`` (stamp each cloud with the time it is published, and move every
+transform's stamp by the first cloud's shift). The bag's ``/tf`` messages go out on ``/tf`` in their recorded order among the clouds, its
+``/tf_static`` transforms once on ``/tf_static``, latched (TRANSIENT_LOCAL), as tf2's static broadcaster sends
+them: what ``local_map_node`` and every tf2 listener read. Where the bag has /tf or Odometry, the cloud frame's
+pose in the root of its tree also goes out as geometry_msgs/PoseStamped on ``~/pose`` and as nav_msgs/Odometry
+on ``~/odometry`` (for ``local_map_node``'s ``pose_source:=odometry``), each before its cloud.
 """
 from __future__ import annotations
 
@@ -14,14 +17,38 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from occmae_core.sources import Bag
-from occmae_core.sources.bags import stamp_ns
+from occmae_core.sources.bags import TF_TYPES, stamp_ns
 from occmae_core.sources.poses import PoseLookupError, read_poses
 from occmae_ros.dds_profile import apply_or_exit
 from occmae_ros.messages import cloud_from_serialized, header_of
+from occmae_ros.occupancy_node import _shut_down_by_signal
+
+
+#: /tf as tf2's broadcaster sends it; /tf_static latched, one message holding every static transform
+TF_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE)
+TF_STATIC_QOS = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                           durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def _tf_message(transforms, shift_ns: int = 0):
+    """A tf2_msgs/TFMessage of the bag's transforms (any reader's message objects), stamps moved by ``shift_ns``."""
+    from geometry_msgs.msg import TransformStamped
+    from tf2_msgs.msg import TFMessage
+
+    out = TFMessage()
+    for tr in transforms:
+        m = TransformStamped(header=header_of(stamp_ns(tr.header) + shift_ns, str(tr.header.frame_id)),
+                             child_frame_id=str(tr.child_frame_id))
+        t, q = tr.transform.translation, tr.transform.rotation
+        m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = float(t.x), float(t.y), float(t.z)
+        m.transform.rotation.x, m.transform.rotation.y = float(q.x), float(q.y)
+        m.transform.rotation.z, m.transform.rotation.w = float(q.z), float(q.w)
+        out.transforms.append(m)
+    return out
 
 
 def _pose_msg(pose, stamp: int, frame: str) -> PoseStamped:
@@ -38,6 +65,13 @@ def _pose_msg(pose, stamp: int, frame: str) -> PoseStamped:
     msg.pose.orientation.y = float((m[0, 2] - m[2, 0]) / w4)
     msg.pose.orientation.z = float((m[1, 0] - m[0, 1]) / w4)
     return msg
+
+
+def bag_start_ns(bag: Bag, topic: str) -> int:
+    """The header stamp of the bag's first cloud (what ``restamp`` shifts to the present)."""
+    for _, _, msg in bag.messages([topic]):
+        return stamp_ns(msg.header)
+    return 0
 
 
 class BagPlayer(Node):
@@ -58,6 +92,15 @@ class BagPlayer(Node):
         self.pub = self.create_publisher(PointCloud2, str(self.get_parameter("output_topic").value), qos)
         self.pub_pose = self.create_publisher(PoseStamped, "~/pose", 10)
         self.pub_odometry = self.create_publisher(Odometry, "~/odometry", 10)
+        try:
+            from tf2_msgs.msg import TFMessage
+        except ImportError:  # the clouds and ~/odometry still go out
+            self.pub_tf = self.pub_tf_static = None
+            self.get_logger().warning("tf2_msgs does not import here (scripts/bootstrap.sh builds it): the bag's "
+                                      "/tf and /tf_static are not republished")
+        else:
+            self.pub_tf = self.create_publisher(TFMessage, "/tf", TF_QOS)
+            self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", TF_STATIC_QOS)
         self.published = 0
 
     def wait_for_subscribers(self, timeout: float = 5.0) -> int:
@@ -78,13 +121,22 @@ class BagPlayer(Node):
             with Bag(self.path) as bag:
                 info = bag.pointcloud_topic(topic)
                 poses = read_poses(bag)
+                tf_topics = [t.topic for t in bag.topics() if t.msgtype in TF_TYPES] if self.pub_tf else []
+                static = [t for t in tf_topics if "static" in t]
+                shift = self.get_clock().now().nanoseconds - bag_start_ns(bag, info.topic) if restamp else 0
+                if static:  # every static transform at once, latched, before anything moves
+                    transforms = [tr for _, _, m in bag.messages(static) for tr in m.transforms]
+                    self.pub_tf_static.publish(_tf_message(transforms, shift))
                 start_wall, start_log = time.monotonic(), None
-                for _, log_time, msg in bag.messages([info.topic]):
+                for name, log_time, msg in bag.messages([info.topic] + [t for t in tf_topics if t not in static]):
                     start_log = log_time if start_log is None else start_log
                     due = start_wall + (log_time - start_log) / 1e9 / max(rate, 1e-6)
                     delay = due - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
+                    if name != info.topic:
+                        self.pub_tf.publish(_tf_message(msg.transforms, shift))
+                        continue
                     stamp = stamp_ns(msg.header)
                     out = cloud_from_serialized(msg, stamp, str(msg.header.frame_id))
                     if restamp:  # the publish time, for end-to-end latency measured from the header
@@ -101,7 +153,6 @@ class BagPlayer(Node):
                 break
         return self.published
 
-
     def _publish_pose(self, poses, frame: str, stamp: int, published_stamp: int) -> None:
         """The pose of ``frame`` at the bag's ``stamp``, stamped ``published_stamp`` (the cloud's, restamped or
         not), on ~/pose and ~/odometry."""
@@ -117,15 +168,16 @@ class BagPlayer(Node):
 
 def main(args=None) -> None:
     transport = apply_or_exit("bag_player")  # the player is the driver here: its clouds travel whole
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
     node = None
     try:
         node = BagPlayer()
         node.get_logger().info(transport)
         node.wait_for_subscribers()
         node.play()
-    except KeyboardInterrupt:
-        pass
+    except BaseException as exc:  # SIGINT while publishing: rclpy's context is gone, not an error of the bag
+        if not _shut_down_by_signal(exc):
+            raise
     finally:
         if node is not None:
             node.destroy_node()

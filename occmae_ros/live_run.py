@@ -65,9 +65,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     node_proc = subprocess.Popen([str(bindir / "occupancy_node"), "--ros-args", "-r", "points:=/points", *params],
                                  env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     map_proc = None
-    if local_map:  # the rolling map beside the node, fed the player's odometry
-        map_args = [str(bindir / "local_map_node"), "--ros-args", "-r", "points:=/points",
-                    "-r", "odometry:=/bag_player/odometry"]
+    if local_map:  # the rolling map beside the node, placing each cloud by the bag's /tf and /tf_static
+        map_args = [str(bindir / "local_map_node"), "--ros-args", "-r", "points:=/points"]
         if checkpoint:
             map_args += ["-p", f"checkpoint:={checkpoint}"]
         map_proc = subprocess.Popen(map_args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -103,6 +102,21 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                     last[key] = {kv.key: kv.value for kv in st.values}
 
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    if local_map:  # what a planner gets: the map's latest cloud and grid (latched)
+        from rclpy.qos import QoSDurabilityPolicy
+
+        latched = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
+                             durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+
+        def on_map(raw: bytes):
+            with lock:
+                last["map_voxels"] = parse_cdr_pointcloud2(raw).width
+
+        def on_map_grid(msg):
+            with lock:
+                last["map_grid_known"] = int(np.count_nonzero(np.asarray(msg.data) >= 0))
+        node.create_subscription(PointCloud2, "/local_map_node/local_map", on_map, latched, raw=True)
+        node.create_subscription(OccupancyGrid, "/local_map_node/local_map_grid", on_map_grid, latched)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
@@ -156,6 +170,8 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
     summary["node"] = last.get("node", {})  # the occupancy node's last diagnostics: model_range_m, the path, ...
     if local_map:
         summary["local_map"] = last.get("map", {})  # its last diagnostics: fused, dropped_without_pose, ...
+        summary["local_map_voxels"] = last.get("map_voxels", 0)  # occupied voxels on ~/local_map
+        summary["local_map_grid_known_cells"] = last.get("map_grid_known", 0)  # known cells of ~/local_map_grid
     if png and grid is not None:
         summary["png"] = str(render_grid_png(grid, points, png, checkpoint))
     return summary
@@ -186,14 +202,21 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1.0)
     ap.add_argument("--png", default="out/last_prediction.png")
     ap.add_argument("--json")
+    ap.add_argument("--map", action="store_true", help="run local_map_node beside the node (poses from the bag's /tf "
+                    "and /tf_static) and report what it fused")
     args = ap.parse_args(argv)
-    s = run(args.bag, args.checkpoint, args.rate, args.png, args.topic)
+    s = run(args.bag, args.checkpoint, args.rate, args.png, args.topic, local_map=args.map)
     print(f"{s['bag']}: {s['frames_in']} clouds in, {s['frames_answered']} answered, {s['frames_dropped']} dropped "
           f"to keep up")
     print(f"end-to-end latency p50 {s['latency_ms_p50']:.0f} ms, p99 {s['latency_ms_p99']:.0f} ms, max "
           f"{s['latency_ms_max']:.0f} ms; node processing p50 {s['processing_ms_p50']:.0f} ms")
     if "png" in s:
         print(f"last prediction: {s['png']}")
+    if args.map:
+        m = s["local_map"]
+        print(f"local map: {m.get('fused', 0)} clouds fused in frame {m.get('map_frame', '?')!r}, "
+              f"{m.get('dropped_without_pose', '?')} dropped without a pose; ~/local_map {s['local_map_voxels']} "
+              f"occupied voxels, ~/local_map_grid {s['local_map_grid_known_cells']} known cells")
     if args.json:
         Path(args.json).write_text(json.dumps(s, indent=2))
     return 0 if s["frames_answered"] else 1

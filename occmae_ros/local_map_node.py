@@ -3,11 +3,14 @@
 Inputs: ``points`` (the LiDAR's sensor_msgs/PointCloud2, the occupancy node's own input: its returns are the
 map's hits and rays), ``/occupancy_node/occupancy`` (PointCloud2 with x, y, z, probability and observed:
 ``occupancy_node``'s ``~/occupancy`` of the same cloud, same stamp: the voxels it publishes without a return are
-the map's completions) and ``odometry`` (nav_msgs/Odometry of the robot in ``map_frame``; tf2_msgs is not on PyPI,
-so the node cannot listen to /tf: a cloud frame other than the odometry's child frame is placed by the
-``sensor_in_base`` parameter). Each cloud is fused at its stamp's pose, interpolated as tf2 does
-(:class:`~occmae_core.sources.poses.PoseBuffer`); a cloud whose pose or whose returns are not there yet waits up
-to ``transform_timeout`` seconds, then is dropped with a warning and a diagnostic, the map left as it was.
+the map's completions) and the poses: by default ``/tf`` and ``/tf_static`` (tf2_msgs/TFMessage; the transform
+from ``map_frame`` to each cloud's ``frame_id`` at the cloud's stamp, through any chain of frames, interpolated
+as tf2 does by :class:`~occmae_core.sources.poses.PoseBuffer`; static transforms latched and never expiring), or
+with ``pose_source:=odometry`` a nav_msgs/Odometry topic ``odometry`` of the robot in ``map_frame``, with a
+fixed ``sensor_in_base`` mount for a cloud frame other than the odometry's child frame. A cloud whose pose or
+whose returns are not there yet waits up to ``transform_timeout`` seconds, then is dropped with a warning and a
+diagnostic that name the frames, the stamp and how far it lies beyond the newest transform, the map left as it
+was.
 
 Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz started later gets the last map):
 ``~/local_map`` (PointCloud2 in ``map_frame``: x, y, z and probability of every occupied voxel) and
@@ -54,8 +57,14 @@ FIELDS = ("x", "y", "z", "probability", "observed")
 RETURNS_QOS = qos_profile_sensor_data
 #: raw clouds held for pairing, newest last
 RETURNS_HELD = 5
+#: /tf as tf2's listener takes it (depth 100, reliable) and /tf_static latched (transient local)
+TF_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE)
+TF_STATIC_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE,
+                           durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+#: how much history of each moving frame the node keeps (tf2's default cache time)
+TF_CACHE_NS = 10_000_000_000
 #: every parameter the node declares, in declaration order
-PARAMETER_NAMES = ("checkpoint", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
+PARAMETER_NAMES = ("checkpoint", "pose_source", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
                    "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min",
                    "bev_z_max", "publish_rate", "transform_timeout", "sensor_in_base", "num_threads", "nice")
 
@@ -78,7 +87,10 @@ class LocalMapNode(Node):
                                                         "defaults"))
         config = checkpoint_config(load_checkpoint(str(self.get_parameter("checkpoint").value)))
         m = config.map
-        p("map_frame", "odom", _describe("fixed frame of the map: the odometry's header.frame_id"))
+        p("pose_source", "tf", _describe("where each cloud's pose comes from: tf (/tf and /tf_static) or odometry "
+                                         "(nav_msgs/Odometry on odometry, with sensor_in_base)"))
+        p("map_frame", "", _describe("fixed frame of the map (default: the root of the cloud frame's TF tree, e.g. "
+                                     "map or odom; with pose_source odometry, the odometry's header.frame_id)"))
         p("size_xy", float(m.size_m[0]), _describe("window edge around the robot, x and y (m)", 1.0, 1000.0))
         p("size_z", float(m.size_m[2]), _describe("window height (m)", 0.2, 100.0))
         p("z_below", float(m.z_below_m), _describe("window reach below the sensor (m)", 0.0, 100.0))
@@ -95,8 +107,8 @@ class LocalMapNode(Node):
         p("bev_z_max", 1.0, _describe("top of ~/local_map_grid's height band (m, from the sensor)", -20.0, 20.0))
         p("publish_rate", 2.0, _describe("map publications per second", 0.1, 50.0))
         p("transform_timeout", 0.5, _describe("how long a cloud waits for its pose and its LiDAR cloud (s)", 0.0, 10.0))
-        p("sensor_in_base", [0.0] * 6, _describe("x y z roll pitch yaw of the cloud frame in the odometry's child "
-                                                 "frame, when they differ (m, rad)"))
+        p("sensor_in_base", [0.0] * 6, _describe("with pose_source odometry: x y z roll pitch yaw of the cloud frame "
+                                                 "in the odometry's child frame, when they differ (m, rad)"))
         p("num_threads", 1, _describe("torch CPU threads", 1, 256, integer=True))
         p("nice", 10, _describe("added to the process's niceness at start: the occupancy node comes first when "
                                 "the cores are busy", 0, 19, integer=True))
@@ -112,6 +124,9 @@ class LocalMapNode(Node):
             "clamp_max": float(g("clamp_max")), "decay": float(g("decay")), "threshold": float(g("threshold"))}}).map
         self.map = LocalMap(config.voxel.voxel_size, self.map_config)
         self.map_frame = str(g("map_frame")).lstrip("/")
+        self.pose_source = str(g("pose_source"))
+        if self.pose_source not in ("tf", "odometry"):
+            raise ValueError(f"pose_source {self.pose_source!r}: give tf or odometry")
         self.band = (float(g("bev_z_min")), float(g("bev_z_max")))
         self.timeout_ns = int(float(g("transform_timeout")) * 1e9)
         self.mount = euler_pose(list(g("sensor_in_base")))
@@ -127,7 +142,18 @@ class LocalMapNode(Node):
         self.pub_map = self.create_publisher(PointCloud2, "~/local_map", MAP_QOS)
         self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
+        self._pose_messages = 0
+        if self.pose_source == "tf":
+            try:
+                from tf2_msgs.msg import TFMessage
+            except ImportError as exc:
+                raise RuntimeError("pose_source tf needs the tf2_msgs message type, which does not import here: "
+                                   "scripts/bootstrap.sh builds it into .venv (a full ROS 2 install has it); or "
+                                   "set -p pose_source:=odometry") from exc
+            self.create_subscription(TFMessage, "/tf", lambda m: self._on_tf(m, False), TF_QOS)
+            self.create_subscription(TFMessage, "/tf_static", lambda m: self._on_tf(m, True), TF_STATIC_QOS)
+        else:
+            self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
         # serialized (raw=True), parsed without a copy: rclpy's deserializing of a 6.6 MB Ouster cloud into a
         # message takes 2.4 ms, parsing it 0.04 ms (a 2-core AMD Zen 3)
         self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS, raw=True)
@@ -140,14 +166,36 @@ class LocalMapNode(Node):
                                f"{self.map_frame!r} ({self.map.nbytes / 1e6:.1f} MB)")
 
     # ------------------------------------------------------------------ input
+    def _on_tf(self, msg, static: bool) -> None:
+        topic = "/tf_static" if static else "/tf"
+        for tr in msg.transforms:
+            t, q = tr.transform.translation, tr.transform.rotation
+            trans, rot = (t.x, t.y, t.z), (q.x, q.y, q.z, q.w)
+            if not (all(map(math.isfinite, trans + rot)) and sum(v * v for v in rot) > 1e-12):
+                self.rejected += 1
+                self._problem(f"rejected transform {tr.header.frame_id!r} -> {tr.child_frame_id!r} on {topic}: "
+                              f"translation {trans}, rotation {rot}")
+                continue
+            self.poses.add(tr.header.frame_id, tr.child_frame_id, stamp_ns(tr.header), trans, rot, static=static)
+        self._pose_added()
+
     def _on_odometry(self, msg: Odometry) -> None:
         parent, child = msg.header.frame_id.lstrip("/"), msg.child_frame_id.lstrip("/")
-        if parent != self.map_frame:
+        if self.map_frame and parent != self.map_frame:
             self._problem(f"odometry is in frame {parent!r}, the map in {self.map_frame!r}: set map_frame")
             return
+        self.map_frame = parent
         self.base_frame = child
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         self.poses.add(parent, child, stamp_ns(msg.header), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w))
+        self._pose_added()
+
+    def _pose_added(self) -> None:
+        self._pose_messages += 1
+        if self._pose_messages % 100 == 0:  # bounded memory over hours of /tf at 100 Hz
+            newest = self.poses.newest()
+            if newest is not None:
+                self.poses.forget_before(newest - TF_CACHE_NS)
         self._fuse_pending()
 
     def _on_points(self, raw: bytes) -> None:
@@ -193,7 +241,8 @@ class LocalMapNode(Node):
                     pose = self._sensor_pose(frame, stamp)
                 except PoseLookupError as exc:
                     missing = "pose"
-                    problem = f"no pose of {frame!r} in {self.map_frame!r} at stamp {stamp / 1e9:.3f}: {exc}"
+                    problem = (f"no pose of {frame!r} in {self.map_frame or 'the root of its TF tree'!r} at stamp "
+                               f"{stamp / 1e9:.3f}: {exc}")
             if missing:
                 if (time.monotonic() - arrived) * 1e9 < self.timeout_ns:
                     return
@@ -218,6 +267,14 @@ class LocalMapNode(Node):
             self._changed = True
 
     def _sensor_pose(self, frame: str, stamp: int) -> np.ndarray:
+        """(4, 4) pose of the cloud frame in the map frame at ``stamp`` ns."""
+        if self.pose_source == "tf":
+            if not len(self.poses):
+                raise PoseLookupError("no transform received yet on /tf or /tf_static")
+            target = self.map_frame or self.poses.root(frame)
+            pose = self.poses.relative(target, frame, stamp)
+            self.map_frame = target  # the default, the root of the cloud's tree, holds from the first cloud on
+            return pose
         if not self.base_frame:
             raise PoseLookupError(f"no odometry received yet on {self.resolve_topic_name('odometry')}")
         base = self.poses.lookup(self.base_frame, stamp)

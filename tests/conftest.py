@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -50,3 +52,20 @@ def sim_bag(tmp_path_factory) -> Path:
     from occmae_core.simulate import write_simulated_bag
 
     return write_simulated_bag(tmp_path_factory.mktemp("sim") / "hdl64", "hdl64", 5, seed=3, progress=False)
+
+
+WHEELS = ROOT.parent / "shared" / "wheels" / "ros2cli"
+
+
+@pytest.fixture(scope="session")
+def ros2cli(tmp_path_factory) -> Path:
+    """The real ``ros2`` command line (ros2cli wheels, not on PyPI) installed beside this environment, never into
+    it: a folder put on PYTHONPATH. Skips where the wheels are absent (a user's clone)."""
+    wheels = sorted(Path(os.environ.get("OCCMAE_ROS2CLI_WHEELS", WHEELS)).glob("*.whl"))
+    if not wheels:
+        pytest.skip(f"the ros2cli wheels are not at {WHEELS} (set OCCMAE_ROS2CLI_WHEELS)")
+    target = tmp_path_factory.mktemp("ros2cli")
+    res = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
+                          *map(str, wheels), "psutil", "argcomplete"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return target

@@ -109,7 +109,7 @@ def ros():
 
 def test_the_map_holds_the_voxel_where_odometry_and_mount_put_it(ros):
     proc = subprocess.Popen([os.path.join(BIN, "local_map_node"), "--ros-args", "-r", "odometry:=/odometry",
-                             "-p", f"sensor_in_base:={MOUNT}", "-p", "publish_rate:=10.0",
+                             "-p", "pose_source:=odometry", "-p", f"sensor_in_base:={MOUNT}", "-p", "publish_rate:=10.0",
                              "-p", "transform_timeout:=0.3"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     client = Client()

@@ -568,23 +568,6 @@ def test_incompatible_qos_is_logged_with_the_fix(ros):
     assert "incompatible QoS" in out and "RELIABILITY" in out and "input_qos" in out, out[-2000:]
 
 
-WHEELS = ROOT.parent / "shared" / "wheels" / "ros2cli"
-
-
-@pytest.fixture(scope="module")
-def ros2cli(tmp_path_factory) -> Path:
-    """The real ``ros2`` command line (ros2cli wheels, not on PyPI) installed beside this environment, never into
-    it: a folder put on PYTHONPATH. Skips where the wheels are absent (a user's clone)."""
-    wheels = sorted(Path(os.environ.get("OCCMAE_ROS2CLI_WHEELS", WHEELS)).glob("*.whl"))
-    if not wheels:
-        pytest.skip(f"the ros2cli wheels are not at {WHEELS} (set OCCMAE_ROS2CLI_WHEELS)")
-    target = tmp_path_factory.mktemp("ros2cli")
-    res = subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(target),
-                          *map(str, wheels), "psutil", "argcomplete"], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stderr[-2000:]
-    return target
-
-
 @pytest.mark.long
 def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2cli):
     """What a user types: ``ros2 run occmae_ros occupancy_node``; then ``ros2 param describe`` shows every
