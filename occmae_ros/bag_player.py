@@ -2,8 +2,8 @@
 
 For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
 the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
-(reliable or sensor_data), ``restamp`` (stamp each cloud with the time it is published, and move every
-transform's stamp by the first cloud's shift). The bag's ``/tf`` messages go out on ``/tf`` in their recorded order among the clouds, its
+(reliable or sensor_data), ``restamp`` (stamp each cloud and each transform with the time it is published,
+so that both follow the recorded log times). The bag's ``/tf`` messages go out on ``/tf`` in their recorded order among the clouds, its
 ``/tf_static`` transforms once on ``/tf_static``, latched (TRANSIENT_LOCAL), as tf2's static broadcaster sends
 them: what ``local_map_node`` and every tf2 listener read. Where the bag has /tf or Odometry, the cloud frame's
 pose in the root of its tree also goes out as geometry_msgs/PoseStamped on ``~/pose`` and as nav_msgs/Odometry
@@ -34,14 +34,16 @@ TF_STATIC_QOS = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
                            durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def _tf_message(transforms, shift_ns: int = 0):
-    """A tf2_msgs/TFMessage of the bag's transforms (any reader's message objects), stamps moved by ``shift_ns``."""
+def _tf_message(transforms, stamp: int | None = None):
+    """A tf2_msgs/TFMessage of the bag's transforms (any reader's message objects), each with ``stamp`` (ns)
+    where given, else its own."""
     from geometry_msgs.msg import TransformStamped
     from tf2_msgs.msg import TFMessage
 
     out = TFMessage()
     for tr in transforms:
-        m = TransformStamped(header=header_of(stamp_ns(tr.header) + shift_ns, str(tr.header.frame_id)),
+        when = stamp_ns(tr.header) if stamp is None else stamp
+        m = TransformStamped(header=header_of(when, str(tr.header.frame_id)),
                              child_frame_id=str(tr.child_frame_id))
         t, q = tr.transform.translation, tr.transform.rotation
         m.transform.translation.x, m.transform.translation.y, m.transform.translation.z = float(t.x), float(t.y), float(t.z)
@@ -65,13 +67,6 @@ def _pose_msg(pose, stamp: int, frame: str) -> PoseStamped:
     msg.pose.orientation.y = float((m[0, 2] - m[2, 0]) / w4)
     msg.pose.orientation.z = float((m[1, 0] - m[0, 1]) / w4)
     return msg
-
-
-def bag_start_ns(bag: Bag, topic: str) -> int:
-    """The header stamp of the bag's first cloud (what ``restamp`` shifts to the present)."""
-    for _, _, msg in bag.messages([topic]):
-        return stamp_ns(msg.header)
-    return 0
 
 
 class BagPlayer(Node):
@@ -104,12 +99,19 @@ class BagPlayer(Node):
         self.published = 0
 
     def wait_for_subscribers(self, timeout: float = 5.0) -> int:
-        """Wait (at most ``timeout`` s) until someone subscribes, so that the first clouds are not lost to
-        discovery; returns the subscriber count."""
+        """Wait (at most ``timeout`` s) until someone subscribes to the clouds and the subscriber counts of every
+        topic it sends (clouds, transforms, poses) have held still for half a second, so that the first messages
+        are not lost to discovery; returns the clouds' subscriber count."""
+        pubs = [p for p in (self.pub, self.pub_tf, self.pub_tf_static, self.pub_odometry, self.pub_pose) if p]
         end = time.monotonic() + timeout
-        while time.monotonic() < end and self.pub.get_subscription_count() == 0:
+        counts, since = None, time.monotonic()
+        while time.monotonic() < end:
+            now = [p.get_subscription_count() for p in pubs]
+            if now != counts:
+                counts, since = now, time.monotonic()
+            elif now[0] > 0 and time.monotonic() - since >= 0.5:
+                break
             time.sleep(0.05)
-        time.sleep(0.3)  # the remaining subscribers of the same graph change
         return self.pub.get_subscription_count()
 
     def play(self) -> int:
@@ -123,10 +125,10 @@ class BagPlayer(Node):
                 poses = read_poses(bag)
                 tf_topics = [t.topic for t in bag.topics() if t.msgtype in TF_TYPES] if self.pub_tf else []
                 static = [t for t in tf_topics if "static" in t]
-                shift = self.get_clock().now().nanoseconds - bag_start_ns(bag, info.topic) if restamp else 0
+                now = (lambda: self.get_clock().now().nanoseconds) if restamp else (lambda: None)  # noqa: E731
                 if static:  # every static transform at once, latched, before anything moves
                     transforms = [tr for _, _, m in bag.messages(static) for tr in m.transforms]
-                    self.pub_tf_static.publish(_tf_message(transforms, shift))
+                    self.pub_tf_static.publish(_tf_message(transforms, now()))
                 start_wall, start_log = time.monotonic(), None
                 for name, log_time, msg in bag.messages([info.topic] + [t for t in tf_topics if t not in static]):
                     start_log = log_time if start_log is None else start_log
@@ -135,7 +137,7 @@ class BagPlayer(Node):
                     if delay > 0:
                         time.sleep(delay)
                     if name != info.topic:
-                        self.pub_tf.publish(_tf_message(msg.transforms, shift))
+                        self.pub_tf.publish(_tf_message(msg.transforms, now()))
                         continue
                     stamp = stamp_ns(msg.header)
                     out = cloud_from_serialized(msg, stamp, str(msg.header.frame_id))
