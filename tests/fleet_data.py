@@ -3,6 +3,7 @@ poses, and a real KITTI drive with a stop (its last scan repeated with sensor no
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -62,3 +63,14 @@ def kitti_with_a_stop(src: Path, dst: Path, repeats: int) -> Path:
     (dst / "poses.txt").write_text("\n".join(poses) + "\n")
     (dst / "calib.txt").write_text((src / "calib.txt").read_text())
     return dst
+
+
+def wait_for_steps(run: Path, steps: int, timeout: float = 120.0) -> bool:
+    """Wait until a pretraining run folder's metrics.csv holds ``steps`` rows; False after ``timeout`` s."""
+    deadline = time.time() + timeout
+    csv = Path(run) / "metrics.csv"
+    while time.time() < deadline:
+        if csv.exists() and len(csv.read_text().splitlines()) > steps:
+            return True
+        time.sleep(0.2)
+    return False

@@ -29,7 +29,7 @@ from occmae_core.sources.writer import BagWriter
 from occmae_core.train.corpus import Sampling, build_corpus
 from occmae_core.train.dataset import FrameStream, steps_per_epoch
 from occmae_core.train.loop import PretrainOptions, pretrain
-from tests.fleet_data import driving, kitti_with_a_stop, write_bag
+from tests.fleet_data import driving, kitti_with_a_stop, wait_for_steps, write_bag
 
 BIN = Path(sys.executable).parent
 @pytest.fixture(scope="module")
@@ -284,10 +284,7 @@ def test_signals_to_a_data_loader_worker_stop_the_run_like_one_to_the_trainer(fl
                              "--batch-size", "1", "--workers", "2", "--index-cache", str(tmp_path / "c.json")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
-    deadline = time.time() + 120
-    while time.time() < deadline and not ((out / "metrics.csv").exists()
-                                          and len((out / "metrics.csv").read_text().splitlines()) >= 3):
-        time.sleep(0.2)
+    wait_for_steps(out, 2)
     children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
     workers = [int(c) for c in children if "occmae" in Path(f"/proc/{c}/cmdline").read_text()]
     assert len(workers) >= 2, children

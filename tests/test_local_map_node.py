@@ -24,6 +24,7 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from occmae_core.pointcloud2 import decode  # noqa: E402
 from occmae_ros import messages  # noqa: E402
 from occmae_ros.live_run import stop_process  # noqa: E402
+from tests.ros_helpers import wait  # noqa: E402
 
 BIN = os.path.dirname(sys.executable)
 LATCHED = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
@@ -80,15 +81,6 @@ class Client:
     def close(self):
         self.executor.shutdown()
         self.node.destroy_node()
-
-
-def wait(pred, timeout=30.0) -> bool:
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def lidar_cloud(stamp_ns: int, xyz: np.ndarray) -> PointCloud2:

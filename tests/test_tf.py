@@ -27,6 +27,7 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from occmae_core.pointcloud2 import decode  # noqa: E402
 from occmae_ros import messages  # noqa: E402
 from occmae_ros.live_run import stop_process  # noqa: E402
+from tests.ros_helpers import wait  # noqa: E402
 
 BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,15 +43,6 @@ def ros():
     rclpy.init()
     yield
     rclpy.shutdown()
-
-
-def wait(pred, timeout=30.0) -> bool:
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return False
 
 
 def test_the_built_tf2_msgs_is_jazzys_type(ros):
@@ -178,6 +170,14 @@ def test_a_moving_mount_on_tf_puts_every_return_where_it_lies_and_a_gap_drops_th
         moved = ((wall - lidar[:3, 3]) @ lidar[:3, :3]) @ stale[:3, :3].T + stale[:3, 3]
         assert np.linalg.norm(moved - wall, axis=1).min() > 2.0
 
+        # a transform that is no transform (a zero quaternion, a NaN) is rejected and named; the node goes on
+        bad = transform("odom", "base_link", START_NS + 3_000_000_000, base_in_odom(2.0))
+        bad.transform.rotation.x = bad.transform.rotation.y = bad.transform.rotation.z = bad.transform.rotation.w = 0.0
+        nan = transform("base_link", "lidar", START_NS + 3_000_000_000, lidar_in_base(2.0))
+        nan.transform.translation.x = float("nan")
+        client.pub_tf.publish(tf2_msgs.TFMessage(transforms=[bad, nan]))
+        assert wait(lambda: client.diag_values().get("rejected") == "2", 15), client.diag_values()
+        assert "rejected transform 'base_link' -> 'lidar' on /tf" in client.diag_values()["message"]
         # a gap: /tf stops at 2.1 s, a cloud at 4.0 s waits transform_timeout, then is dropped and named
         client.send_cloud(4.0, np.array([[5.0, 1.0, 0.0]]))
         assert wait(lambda: client.diag_values().get("dropped_without_pose") == "1", 15), client.diag_values()
@@ -189,6 +189,27 @@ def test_a_moving_mount_on_tf_puts_every_return_where_it_lies_and_a_gap_drops_th
         client.close()
         out = stop_process(proc)
     assert "Traceback" not in out, out[-3000:]
+
+
+def test_a_lookup_from_a_frame_below_the_root_goes_through_their_common_root():
+    from occmae_core.sources.poses import PoseBuffer, PoseLookupError, matrix_to_quat
+
+    buf = PoseBuffer()
+    map_odom = yaw_matrix(0.7, [100.0, -40.0, 0.0])  # localization: odom in map
+    for t in (0.0, 1.0):
+        stamp = START_NS + int(t * 1e9)
+        for parent, child, m in (("map", "odom", map_odom), ("odom", "base_link", base_in_odom(t)),
+                                 ("base_link", "lidar", lidar_in_base(t))):
+            buf.add(parent, child, stamp, m[:3, 3], matrix_to_quat(m[:3, :3]))
+    t = 0.5
+    want = base_in_odom(t) @ lidar_in_base(t)  # lidar in odom; interpolation of each edge is exact here:
+    got = buf.relative("odom", "lidar", START_NS + int(t * 1e9))  # constant rates, halfway in yaw and position
+    np.testing.assert_allclose(got[:3, 3], want[:3, 3], atol=0.02)  # (the turning base's path is an arc)
+    np.testing.assert_allclose(got[:3, :3], want[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(buf.relative("map", "lidar", START_NS + int(t * 1e9)), map_odom @ got, atol=1e-9)
+    buf.add("world", "other", START_NS, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    with pytest.raises(PoseLookupError, match="in no common tree"):
+        buf.relative("other", "lidar", START_NS)
 
 
 def test_the_planner_grid_height_band_at_its_edges_in_metres():

@@ -21,6 +21,7 @@ from occmae_core.checkpoint import CheckpointError, load_checkpoint, load_model,
 from occmae_core.config import preset
 from occmae_core.train.dataset import FrameStream, shard_sizes, steps_per_epoch
 from occmae_core.train.loop import PretrainOptions, pretrain
+from tests.fleet_data import wait_for_steps
 
 OCCMAE = [str(Path(sys.executable).with_name("occmae"))]
 
@@ -215,10 +216,7 @@ def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_u
                                       "--batch-size", "1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
-    deadline = time.time() + 120
-    while time.time() < deadline and not ((out / "metrics.csv").exists()
-                                          and len((out / "metrics.csv").read_text().splitlines()) >= 3):
-        time.sleep(0.2)
+    wait_for_steps(out, 2)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 75, stderr[-2000:]  # told from a finished run (0) and from bad input (2)
