@@ -660,8 +660,9 @@ MUTATIONS = [
     M("stop: ranks do not agree on a signal", "occmae_core/train/loop.py",
       "dist.all_reduce(t, op=dist.ReduceOp.MAX)", "pass",
       ("tests/test_fleet.py::test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resume_matches",)),
-    M("stop: every rank saves", "occmae_core/train/loop.py",
-      "        nonlocal index_written\n        if rank != 0:\n            return", "        nonlocal index_written",
+    M("stop: every rank reports the save", "occmae_core/train/loop.py",
+      "            dist.barrier()  # no rank leaves before rank 0's checkpoint is whole\n        if rank == 0:",
+      "            dist.barrier()  # no rank leaves before rank 0's checkpoint is whole\n        if True:",
       ("tests/test_fleet.py::test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resume_matches",)),
     M("stop: a worker's signal not passed on", "occmae_core/train/loop.py",
       "            os.kill(parent, signum)", "            pass",
@@ -743,7 +744,9 @@ def copy_tree(dst: Path) -> None:
 def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[int, float]:
     # the native kernels' builds of the mutants go to the scratch copy, not to the user's cache
     env = dict(os.environ, PYTHONPATH=str(copy), OCCMAE_CACHE=str(copy / ".occmae-cache"),
-               OCCMAE_REALDATA=os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
+               OCCMAE_REALDATA=os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")),
+               OCCMAE_ROS2CLI_WHEELS=os.environ.get("OCCMAE_ROS2CLI_WHEELS",
+                                                    str(ROOT.parent / "shared" / "wheels" / "ros2cli")))
     t0 = time.time()
     try:
         rc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],

@@ -211,9 +211,9 @@ def test_every_epoch_shuffles_the_whole_corpus_across_shards():
     assert np.mean([len({s for s, _ in b}) == 1 for b in batches]) < 0.5
     first_bags = [s for s, _ in stream.plan(0, 0, 1)[0][:200]]
     assert len(set(first_bags)) > 30 and max(first_bags) > 500  # after 200 frames, far into the corpus
-    order0 = list(dict.fromkeys(s for s, _ in stream.plan(0, 0, 1)[0]))
-    order1 = list(dict.fromkeys(s for s, _ in stream.plan(1, 0, 1)[0]))
-    assert order0 != order1  # a new order every epoch
+    order0 = list(dict.fromkeys(stream.epoch_order(0)[0].tolist()))
+    order1 = list(dict.fromkeys(stream.epoch_order(1)[0].tolist()))
+    assert order0 != order1 and sorted(order0) == sorted(order1)  # a new order of the bags every epoch
 
     # one long bag among short ones does not fill consecutive batches by itself
     stream = FrameStream(build_corpus(_fake([2000] + [5] * 200)), cfg, shuffle_buffer=16)
