@@ -271,6 +271,11 @@ class LocalMapNode(Node):
         if self.pose_source == "tf":
             if not len(self.poses):
                 raise PoseLookupError("no transform received yet on /tf or /tf_static")
+            if not self.map_frame and not self.poses.moves(frame):
+                # only /tf_static reaches it so far: its root is the robot's base, not a fixed frame
+                raise PoseLookupError(f"frame {frame!r} is reached by static transforms only (its tree's root is "
+                                      f"{self.poses.root(frame)!r}); waiting for /tf to place it in a fixed frame "
+                                      "(or set map_frame)")
             target = self.map_frame or self.poses.root(frame)
             pose = self.poses.relative(target, frame, stamp)
             self.map_frame = target  # the default, the root of the cloud's tree, holds from the first cloud on

@@ -210,6 +210,12 @@ def test_a_lookup_from_a_frame_below_the_root_goes_through_their_common_root():
     buf.add("world", "other", START_NS, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
     with pytest.raises(PoseLookupError, match="in no common tree"):
         buf.relative("other", "lidar", START_NS)
+    # a mount known only from /tf_static is part of the robot: no fixed frame places it yet
+    static = PoseBuffer()
+    static.add("base_link", "velodyne", START_NS, [0.27, 0.0, 1.73], [0.0, 0.0, 0.0, 1.0], static=True)
+    assert not static.moves("velodyne") and static.root("velodyne") == "base_link"
+    static.add("map", "base_link", START_NS, [5.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])
+    assert static.moves("velodyne") and static.root("velodyne") == "map" and buf.moves("lidar")
 
 
 def test_the_planner_grid_height_band_at_its_edges_in_metres():
@@ -395,3 +401,30 @@ def test_the_sample_with_map_fills_the_local_map_from_the_bags_tf(tmp_path):
     assert s["frames_answered"] >= 3 and int(m["fused"]) >= min(3, s["frames_answered"]), (m, s["frames_answered"])
     assert s["local_map_voxels"] > 1000 and s["local_map_grid_known_cells"] > 1000, s
     assert "local map: " in res.stdout and "clouds fused in frame 'map'" in res.stdout, res.stdout
+
+
+def test_a_map_frame_by_default_waits_for_a_moving_transform(ros):
+    """The mount arrives first (/tf_static is latched, /tf is not): a cloud then reaches only base_link, which is
+    no fixed frame. It waits for /tf and is fused in the tree's real root, map."""
+    proc = subprocess.Popen([str(BIN / "local_map_node"), "--ros-args", "-p", "publish_rate:=10.0",
+                             "-p", "transform_timeout:=3.0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    client = Client()
+    try:
+        assert wait(lambda: client.diag_values(), 60), stop_process(proc)[-3000:]
+        client.pub_static.publish(tf2_msgs.TFMessage(transforms=[transform("base_link", "lidar", START_NS,
+                                                                           lidar_in_base(0.0))]))
+        time.sleep(0.5)
+        client.send_cloud(1.0, np.array([[6.2, 1.4, -0.5]]))
+        time.sleep(1.0)  # within transform_timeout: waiting, not fused in base_link
+        assert client.diag_values().get("fused") == "0" and not client.maps, client.diag_values()
+        for t in (0.9, 1.0, 1.1):
+            client.pub_tf.publish(tf2_msgs.TFMessage(transforms=[
+                transform("map", "base_link", START_NS + int(t * 1e9), base_in_odom(t))]))
+        assert wait(lambda: client.maps and client.maps[-1].width > 0, 15), client.diag_values()
+        assert client.maps[-1].header.frame_id == "map"
+        assert wait(lambda: client.diag_values().get("fused") == "1", 5), client.diag_values()
+    finally:
+        client.close()
+        out = stop_process(proc)
+    assert "Traceback" not in out, out[-3000:]

@@ -184,6 +184,17 @@ class PoseBuffer:
                                   f"{root!r}, {target!r} {where})")
         return np.linalg.solve(self.lookup(target, stamp), pose)
 
+    def moves(self, frame: str) -> bool:
+        """Whether the chain from ``frame`` up to its root holds a dynamic transform (a frame that only static
+        transforms reach is part of the robot, not placed in the world yet)."""
+        frame, seen = frame.lstrip("/"), set()
+        while frame in self._edges and frame not in seen:
+            seen.add(frame)
+            if not self._edges[frame].static:
+                return True
+            frame = self._edges[frame].parents[-1]
+        return False
+
     def forget_before(self, stamp: int) -> None:
         """Drop the dynamic samples older than ``stamp`` ns, keeping each frame's newest sample before it (so
         that lookups from ``stamp`` on interpolate as before): a live buffer's memory stays bounded."""
