@@ -138,13 +138,21 @@ class Client:
         self.node.destroy_node()
 
 
-def test_a_moving_mount_on_tf_puts_every_return_where_it_lies_and_a_gap_drops_the_cloud(ros):
+def map_node(transform_timeout: float) -> tuple[subprocess.Popen, Client]:
+    """local_map_node on its defaults (poses from TF) in its own process, and a client once the node is up."""
     proc = subprocess.Popen([str(BIN / "local_map_node"), "--ros-args", "-p", "publish_rate:=10.0",
-                             "-p", "transform_timeout:=0.3"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+                             "-p", f"transform_timeout:={transform_timeout}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     client = Client()
+    if not wait(lambda: client.diag_values(), 60):
+        client.close()
+        pytest.fail(stop_process(proc)[-3000:])
+    return proc, client
+
+
+def test_a_moving_mount_on_tf_puts_every_return_where_it_lies_and_a_gap_drops_the_cloud(ros):
+    proc, client = map_node(0.3)
     try:
-        assert wait(lambda: client.diag_values(), 60), stop_process(proc)[-3000:]
         client.pub_static.publish(tf2_msgs.TFMessage(transforms=[transform("base_link", "base_footprint", START_NS,
                                                                            FOOTPRINT)]))
         wall = wall_in_odom()
@@ -406,12 +414,8 @@ def test_the_sample_with_map_fills_the_local_map_from_the_bags_tf(tmp_path):
 def test_a_map_frame_by_default_waits_for_a_moving_transform(ros):
     """The mount arrives first (/tf_static is latched, /tf is not): a cloud then reaches only base_link, which is
     no fixed frame. It waits for /tf and is fused in the tree's real root, map."""
-    proc = subprocess.Popen([str(BIN / "local_map_node"), "--ros-args", "-p", "publish_rate:=10.0",
-                             "-p", "transform_timeout:=3.0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
-    client = Client()
+    proc, client = map_node(3.0)
     try:
-        assert wait(lambda: client.diag_values(), 60), stop_process(proc)[-3000:]
         client.pub_static.publish(tf2_msgs.TFMessage(transforms=[transform("base_link", "lidar", START_NS,
                                                                            lidar_in_base(0.0))]))
         time.sleep(0.5)
