@@ -3,7 +3,8 @@
 For installs without ``ros2 bag play``. Parameters: ``bag`` (path), ``topic`` (cloud topic in the bag; default:
 the only one), ``rate`` (1.0 = recorded speed), ``loop``, ``output_topic`` (default ``points``), ``qos``
 (reliable or sensor_data), ``restamp`` (stamp each cloud and each transform with the time it is published,
-so that both follow the recorded log times). The bag's ``/tf`` messages go out on ``/tf`` in their recorded order among the clouds, its
+so that both follow the recorded log times), ``min_subscribers`` (wait for that many subscribers of the clouds
+before playing, at most 60 s; default 1). The bag's ``/tf`` messages go out on ``/tf`` in their recorded order among the clouds, its
 ``/tf_static`` transforms once on ``/tf_static``, latched (TRANSIENT_LOCAL), as tf2's static broadcaster sends
 them: what ``local_map_node`` and every tf2 listener read. Where the bag has /tf or Odometry, the cloud frame's
 pose in the root of its tree also goes out as geometry_msgs/PoseStamped on ``~/pose`` and as nav_msgs/Odometry
@@ -79,6 +80,7 @@ class BagPlayer(Node):
         self.declare_parameter("output_topic", "points")
         self.declare_parameter("qos", "reliable")
         self.declare_parameter("restamp", False)
+        self.declare_parameter("min_subscribers", 1)
         self.path = str(self.get_parameter("bag").value)
         if not self.path:
             raise ValueError("set the bag parameter: --ros-args -p bag:=PATH")
@@ -99,9 +101,12 @@ class BagPlayer(Node):
         self.published = 0
 
     def wait_for_subscribers(self, timeout: float = 5.0) -> int:
-        """Wait (at most ``timeout`` s) until someone subscribes to the clouds and the subscriber counts of every
-        topic it sends (clouds, transforms, poses) have held still for half a second, so that the first messages
-        are not lost to discovery; returns the clouds' subscriber count."""
+        """Wait (at most ``timeout`` s, or 60 s when ``min_subscribers`` is above 1) until ``min_subscribers``
+        subscribe to the clouds and the subscriber counts of every topic it sends (clouds, transforms, poses) have
+        held still for half a second, so that the first messages are not lost to discovery; returns the clouds'
+        subscriber count."""
+        want = max(1, int(self.get_parameter("min_subscribers").value))
+        timeout = max(timeout, 60.0) if want > 1 else timeout
         pubs = [p for p in (self.pub, self.pub_tf, self.pub_tf_static, self.pub_odometry, self.pub_pose) if p]
         end = time.monotonic() + timeout
         counts, since = None, time.monotonic()
@@ -109,7 +114,7 @@ class BagPlayer(Node):
             now = [p.get_subscription_count() for p in pubs]
             if now != counts:
                 counts, since = now, time.monotonic()
-            elif now[0] > 0 and time.monotonic() - since >= 0.5:
+            elif now[0] >= want and time.monotonic() - since >= 0.5:
                 break
             time.sleep(0.05)
         return self.pub.get_subscription_count()

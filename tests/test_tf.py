@@ -376,7 +376,8 @@ def test_a_drive_gives_the_same_map_by_tf_as_by_odometry(ros, drive_bag):
         # skipping different ones on a loaded machine would make their maps differ for a reason other than poses)
         rate = 0.2 if clouds > 10 else 0.1  # the real drives' 120k-point clouds: one a second
         player = subprocess.run([str(BIN / "bag_player"), "--ros-args", "-p", f"bag:={sample}", "-p", f"rate:={rate}",
-                                 "-p", "output_topic:=/points"], capture_output=True, text=True, timeout=300, env=env)
+                                 "-p", "output_topic:=/points", "-p", "min_subscribers:=3"],  # the three nodes
+                                capture_output=True, text=True, timeout=300, env=env)
         assert player.returncode == 0, player.stderr[-2000:]
         assert wait(lambda: fused.get("map_tf") == fused.get("map_odom") == str(len(answers)), 30), (details, len(answers))
         assert len(answers) >= clouds // 2, (len(answers), clouds)
