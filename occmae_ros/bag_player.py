@@ -18,7 +18,7 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
-from rclpy.qos import QoSDurabilityPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
 from sensor_msgs.msg import PointCloud2
 
 from occmae_core.sources import Bag
@@ -27,12 +27,7 @@ from occmae_core.sources.poses import PoseLookupError, read_poses
 from occmae_ros.dds_profile import apply_or_exit
 from occmae_ros.messages import cloud_from_serialized, header_of
 from occmae_ros.occupancy_node import _shut_down_by_signal
-
-
-#: /tf as tf2's broadcaster sends it; /tf_static latched, one message holding every static transform
-TF_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE)
-TF_STATIC_QOS = QoSProfile(depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
-                           durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+from occmae_ros.qos import TF_QOS, TF_STATIC_QOS
 
 
 def _tf_message(transforms, stamp: int | None = None):
@@ -155,6 +150,8 @@ class BagPlayer(Node):
                     self.published += 1
                     if not rclpy.ok():
                         break
+            # a reliable cloud still on its way (a multi-MB one in fragments) is lost if the player leaves now
+            self.pub.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
             self.get_logger().info(f"played {info.count} clouds of {info.topic} from {self.path}")
             if not self.get_parameter("loop").value:
                 break

@@ -17,9 +17,10 @@ Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz
 ``~/local_map_grid`` (nav_msgs/OccupancyGrid of the height band: 100 occupied, 0 free, -1 unknown, nav2's trinary
 costmap values); ``/diagnostics`` once a second.
 
-It is a node of its own, in its own process, one thread and a lower priority (``nice``), so that fusing (about
-15 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3) gives way to the occupancy node when the cores are
-busy; it fuses the newest cloud and skips the ones it had no time for.
+It is a node of its own, in its own process, one thread and a lower priority (``nice``, 19: below the occupancy
+node's model threads at 10), so that fusing (about 15 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3)
+gives way to the occupancy node when the cores are busy; its middleware threads keep their priority, so the
+driver's clouds are still taken as they come. It fuses the newest cloud and skips the ones it had no time for.
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import OccupancyGrid, Odometry
 from rclpy.node import Node
-from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSDurabilityPolicy, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 
 from occmae_core.checkpoint import checkpoint_config, load_checkpoint
@@ -45,6 +46,7 @@ from occmae_core.sources.poses import PoseBuffer, PoseLookupError, pose_matrix
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
 from occmae_ros.occupancy_node import _describe, _shut_down_by_signal, default_checkpoint
+from occmae_ros.qos import TF_LISTENER_QOS, TF_STATIC_QOS, when_published
 
 #: the last map for late subscribers
 MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE,
@@ -53,21 +55,18 @@ MAP_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=Qo
 INPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1, reliability=QoSReliabilityPolicy.RELIABLE)
 FIELDS = ("x", "y", "z", "probability", "observed")
 #: the LiDAR's clouds, kept until the occupancy node's answer of the same stamp comes (it takes about a period):
-#: best effort, which any driver's publisher matches
-RETURNS_QOS = qos_profile_sensor_data
-#: raw clouds held for pairing, newest last
+#: with the driver's own reliability (BEST_AVAILABLE, taken once the driver publishes)
+RETURNS_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=5,
+                         reliability=QoSReliabilityPolicy.BEST_AVAILABLE,
+                         durability=QoSDurabilityPolicy.BEST_AVAILABLE)
+#: raw clouds held for pairing whose answers have not come, newest last (those of waiting answers stay as well)
 RETURNS_HELD = 5
-#: /tf as tf2's listener takes it (depth 100, reliable) and /tf_static latched (transient local)
-TF_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE)
-TF_STATIC_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE,
-                           durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
 #: how much history of each moving frame the node keeps (tf2's default cache time)
 TF_CACHE_NS = 10_000_000_000
 #: every parameter the node declares, in declaration order
 PARAMETER_NAMES = ("checkpoint", "pose_source", "map_frame", "size_xy", "size_z", "z_below", "hit", "completion",
                    "crossed_completion", "miss", "clamp_min", "clamp_max", "decay", "threshold", "bev_z_min",
                    "bev_z_max", "publish_rate", "transform_timeout", "sensor_in_base", "num_threads", "nice")
-
 
 def euler_pose(xyz_rpy: list[float]) -> np.ndarray:
     """(4, 4) from x, y, z (m) and roll, pitch, yaw (rad; R = Rz(yaw) Ry(pitch) Rx(roll), as tf2's setRPY)."""
@@ -110,8 +109,9 @@ class LocalMapNode(Node):
         p("sensor_in_base", [0.0] * 6, _describe("with pose_source odometry: x y z roll pitch yaw of the cloud frame "
                                                  "in the odometry's child frame, when they differ (m, rad)"))
         p("num_threads", 1, _describe("torch CPU threads", 1, 256, integer=True))
-        p("nice", 10, _describe("added to the process's niceness at start: the occupancy node comes first when "
-                                "the cores are busy", 0, 19, integer=True))
+        p("nice", 19, _describe("added to the niceness of the node's thread at start (the middleware's threads, "
+                                "started before, keep theirs): the occupancy node's model, at its compute_nice "
+                                "of 10, comes first when the cores are busy", 0, 19, integer=True))
         g = lambda n: self.get_parameter(n).value
         torch.set_num_threads(int(g("num_threads")))
         if int(g("nice")):
@@ -138,6 +138,8 @@ class LocalMapNode(Node):
         self.dropped_without = {"pose": 0, "returns": 0}  # answers dropped after transform_timeout, by what lacked
         self.last_problem = ""
         self.fuse_ms: deque[float] = deque(maxlen=100)
+        self.returns_received = 0
+        self.returns_age_ms: deque[float] = deque(maxlen=100)  # from a LiDAR cloud's stamp to its callback here
         self._changed = False
         self.pub_map = self.create_publisher(PointCloud2, "~/local_map", MAP_QOS)
         self.pub_grid = self.create_publisher(OccupancyGrid, "~/local_map_grid", MAP_QOS)
@@ -150,13 +152,14 @@ class LocalMapNode(Node):
                 raise RuntimeError("pose_source tf needs the tf2_msgs message type, which does not import here: "
                                    "scripts/bootstrap.sh builds it into .venv (a full ROS 2 install has it); or "
                                    "set -p pose_source:=odometry") from exc
-            self.create_subscription(TFMessage, "/tf", lambda m: self._on_tf(m, False), TF_QOS)
+            self.create_subscription(TFMessage, "/tf", lambda m: self._on_tf(m, False), TF_LISTENER_QOS)
             self.create_subscription(TFMessage, "/tf_static", lambda m: self._on_tf(m, True), TF_STATIC_QOS)
         else:
             self.create_subscription(Odometry, "odometry", self._on_odometry, QoSProfile(depth=100))
         # serialized (raw=True), parsed without a copy: rclpy's deserializing of a 6.6 MB Ouster cloud into a
         # message takes 2.4 ms, parsing it 0.04 ms (a 2-core AMD Zen 3)
-        self.create_subscription(PointCloud2, "points", self._on_points, RETURNS_QOS, raw=True)
+        when_published(self, "points", lambda: self.create_subscription(PointCloud2, "points", self._on_points,
+                                                                        RETURNS_QOS, raw=True))
         self.create_subscription(PointCloud2, "/occupancy_node/occupancy", self._on_occupancy, INPUT_QOS, raw=True)
         self.create_timer(1.0 / float(g("publish_rate")), self._publish_map)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -205,9 +208,16 @@ class LocalMapNode(Node):
             self.rejected += 1
             self._problem(f"rejected cloud on {self.resolve_topic_name('points')}: {exc}")
             return
+        self.returns_received += 1
+        self.returns_age_ms.append((time.time_ns() - msg.header.stamp) / 1e6)
         self.clouds[(msg.header.stamp, msg.header.frame_id.lstrip("/"))] = msg
-        while len(self.clouds) > RETURNS_HELD:
-            del self.clouds[next(iter(self.clouds))]
+        # the oldest go beyond RETURNS_HELD, but not one whose answer waits (for its pose, or in line behind
+        # another answer): a cloud sent in 64 KB fragments (a driver on Fast DDS's defaults) can come hundreds of
+        # ms late, and the answers behind it would otherwise outwait their own clouds here, one after another
+        answered = {(stamp, frame) for stamp, frame, _, _ in self.pending}
+        unanswered = [k for k in self.clouds if k not in answered]
+        for key in unanswered[:max(0, len(unanswered) - RETURNS_HELD)]:
+            del self.clouds[key]
         self._fuse_pending()
 
     def _on_occupancy(self, raw: bytes) -> None:
@@ -226,8 +236,9 @@ class LocalMapNode(Node):
         self._fuse_pending()
 
     def _fuse_pending(self) -> None:
-        """Fuse the waiting clouds in order while their poses and returns are there; drop the oldest once it
-        waited longer than ``transform_timeout``."""
+        """Fuse the waiting answers in order while their poses and returns are there; drop the oldest once it
+        waited longer than ``transform_timeout``. In order, so that two map nodes given the same answers build the
+        same map whatever the timing; the clouds of the answers that wait stay held meanwhile (``_on_points``)."""
         while self.pending:
             stamp, frame, completions, arrived = self.pending[0]
             raw, missing = self.clouds.get((stamp, frame)), ""
@@ -251,6 +262,7 @@ class LocalMapNode(Node):
                 self._problem(f"{problem}; the cloud is dropped and the map left as it was")
                 continue
             self.pending.popleft()
+            del self.clouds[(stamp, frame)]
             try:
                 # the buffer itself where x, y, z lead each point (no copy of a multi-MB cloud), else decoded
                 returns = xyz_rows(raw)
@@ -303,7 +315,11 @@ class LocalMapNode(Node):
     def _publish_diagnostics(self) -> None:
         times = sorted(self.fuse_ms)
         level = DiagnosticStatus.WARN if self.last_problem else DiagnosticStatus.OK
-        values = {"fused": self.fused, "dropped_without_pose": self.dropped_without["pose"],
+        ages = sorted(self.returns_age_ms)
+        values = {"fused": self.fused, "returns_received": self.returns_received,
+                  "returns_age_ms_p50": f"{ages[len(ages) // 2]:.1f}" if ages else "",
+                  "returns_age_ms_p99": f"{ages[int(0.99 * len(ages))]:.1f}" if ages else "",
+                  "dropped_without_pose": self.dropped_without["pose"],
                   "dropped_without_returns": self.dropped_without["returns"], "rejected": self.rejected,
                   "waiting": len(self.pending), "fuse_time_ms_p50": f"{times[len(times) // 2]:.1f}" if times else "",
                   "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
