@@ -12,6 +12,7 @@ rejected with one warning that names the problem; the node goes on with the next
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -39,6 +40,7 @@ from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
 from occmae_ros.dds_profile import apply_or_exit
+from occmae_ros.qos import when_published
 
 INPUT_QOS = {
     "best_available": qos_profile_best_available,
@@ -55,7 +57,7 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "model_range",
                    "keep_pace", "bev_z_min",
                    "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
-                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "encoder",
+                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "compute_nice", "encoder",
                    "threshold", "carve_beyond")
 
 
@@ -100,6 +102,9 @@ class OccupancyNode(Node):
         p("max_markers", 20000, _describe("voxels in ~/occupancy_markers at most", 1, 1_000_000, integer=True))
         p("input_qos", "best_available", _describe("best_available, sensor_data, reliable or system_default"))
         p("num_threads", 2, _describe("torch CPU threads", 1, 256, integer=True))
+        p("compute_nice", 10, _describe("added to the niceness of the model's threads (not the middleware's): "
+                                        "the receive threads take a core as soon as a cloud's fragments arrive; "
+                                        "0: off", 0, 19, integer=True))
         p("encoder", "auto", _describe("encoder implementation: auto, spconv, float32 or bfloat16 (auto: the "
                                        "fast CPU path, native kernels where they build, bfloat16 where the CPU "
                                        "has it; spconv on CUDA)"))
@@ -145,6 +150,10 @@ class OccupancyNode(Node):
         self.received = self.processed = self.dropped = self.rejected = self.lost_in_transport = 0
         self._last_sequence: int | None = None
         self._times: deque[float] = deque(maxlen=100)
+        self._ages: deque[float] = deque(maxlen=100)  # ms from a cloud's stamp to its callback here
+        self._waits: deque[float] = deque(maxlen=100)  # ms a cloud waited for the worker
+        self._pending_since = 0.0
+        self._publish_ms: deque[float] = deque(maxlen=100)  # ms to build and publish a cloud's outputs
         self._in_stamps: deque[float] = deque(maxlen=50)
         self._out_stamps: deque[float] = deque(maxlen=50)
         self._last_rejection = ""
@@ -181,7 +190,7 @@ class OccupancyNode(Node):
         self.max_markers = int(get("max_markers"))
 
     def _on_params(self, params) -> SetParametersResult:
-        fixed = {"checkpoint", "device", "input_qos", "num_threads", "encoder"}
+        fixed = {"checkpoint", "device", "input_qos", "num_threads", "compute_nice", "encoder"}
         changed = {q.name: q.value for q in params}
         if fixed & set(changed):
             return SetParametersResult(successful=False,
@@ -205,22 +214,17 @@ class OccupancyNode(Node):
 
     # ------------------------------------------------------------------ input
     def _subscribe(self) -> None:
-        """Subscribe to ``points``. BEST_AVAILABLE resolves its policies against the publishers that exist when
-        the subscription is created, and with none it picks the strictest (RELIABLE, TRANSIENT_LOCAL,
-        MANUAL_BY_TOPIC), which no ordinary driver matches; so with best_available the node waits for the first
-        publisher before subscribing."""
-        if self.qos_name == "best_available" and self.count_publishers(self.resolve_topic_name("points")) == 0:
-            if not hasattr(self, "_wait_timer"):
-                self.get_logger().info(f"waiting for a publisher on {self.resolve_topic_name('points')}")
-                self._wait_timer = self.create_timer(0.2, self._subscribe)
-            return
-        if hasattr(self, "_wait_timer"):
-            self.destroy_timer(self._wait_timer)
-            del self._wait_timer
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
-                                            message_lost=self._on_message_lost)
-        self.sub = self.create_subscription(PointCloud2, "points", self._on_cloud, INPUT_QOS[self.qos_name],
-                                            event_callbacks=events, raw=True)
+        """Subscribe to ``points``; with best_available once a publisher exists (:func:`qos.when_published`)."""
+        def subscribe() -> None:
+            events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos,
+                                                message_lost=self._on_message_lost)
+            self.sub = self.create_subscription(PointCloud2, "points", self._on_cloud, INPUT_QOS[self.qos_name],
+                                                event_callbacks=events, raw=True)
+
+        if self.qos_name == "best_available":
+            when_published(self, "points", subscribe)
+        else:
+            subscribe()
 
     def _count_transport_losses(self, info: dict) -> None:
         """Count the clouds the middleware lost before this callback (its subscription queue overflowing while the
@@ -250,12 +254,15 @@ class OccupancyNode(Node):
                 self._last_rejection = str(exc)
             self.get_logger().warning(f"rejected cloud ({_describe_cloud(msg)}): {exc}", throttle_duration_sec=1.0)
             return
+        now = time.monotonic()
+        age_ms = (time.time_ns() - msg.header.stamp) / 1e6  # the stamp's age: the driver's latency plus transport
         with self._lock:
             self.received += 1
-            self._in_stamps.append(time.monotonic())
+            self._in_stamps.append(now)
+            self._ages.append(age_ms)
             if self._pending is not None:
                 self.dropped += 1
-            self._pending = msg
+            self._pending, self._pending_since = msg, now
         self._wake.set()
 
     def _check_layout(self, msg: SerializedCloud) -> None:
@@ -282,6 +289,8 @@ class OccupancyNode(Node):
             with self._lock:
                 msg, self._pending = self._pending, None
                 self._wake.clear()
+                if msg is not None:
+                    self._waits.append((time.monotonic() - self._pending_since) * 1e3)
             if msg is None:
                 continue
             try:
@@ -313,6 +322,7 @@ class OccupancyNode(Node):
         active = {k: on and self._subscribed(k) for k, on in publish.items()}
         res = predictor.process(pts, want_bev_features=active["bev_features"],
                                 want_occupancy=active["occupancy"] or active["grid"] or active["markers"])
+        t1 = time.perf_counter()
         header = messages.header_of(msg.header.stamp, msg.header.frame_id)
         if active["occupancy"]:
             self.pub_occupancy.publish(messages.xyz_cloud(res.occupied_xyz, header, probability=res.probabilities,
@@ -327,7 +337,9 @@ class OccupancyNode(Node):
         if active["markers"]:
             self.pub_markers.publish(messages.cube_markers(res.occupied_xyz, predictor.voxel_size, header,
                                                            self.max_markers))
-        ms = (time.perf_counter() - t0) * 1e3
+        t2 = time.perf_counter()
+        ms = (t2 - t0) * 1e3
+        self._publish_ms.append((t2 - t1) * 1e3)
         self.pub_time.publish(Float32(data=float(ms)))
         self._times.append(ms)
         self.processed += 1
@@ -359,11 +371,17 @@ class OccupancyNode(Node):
     def _publish_diagnostics(self) -> None:
         times = sorted(self._times)
         p50 = times[len(times) // 2] if times else 0.0
+        with self._lock:
+            ages, waits, publish = sorted(self._ages), sorted(self._waits), sorted(self._publish_ms)
+        q = lambda xs, f: f"{xs[min(len(xs) - 1, int(f * len(xs)))]:.1f}" if xs else "nan"  # noqa: E731
         level = DiagnosticStatus.OK
         message = "ok"
         if self.rejected:
             level, message = DiagnosticStatus.WARN, f"last rejection: {self._last_rejection}"
-        values = {"processing_time_ms_p50": f"{p50:.1f}", "input_rate_hz": f"{self._rate(self._in_stamps):.2f}",
+        values = {"processing_time_ms_p50": f"{p50:.1f}", "input_age_ms_p50": q(ages, 0.5),
+                  "input_age_ms_p99": q(ages, 0.99), "wait_ms_p50": q(waits, 0.5), "wait_ms_p99": q(waits, 0.99),
+                  "output_ms_p50": q(publish, 0.5), "output_ms_p99": q(publish, 0.99),
+                  "input_rate_hz": f"{self._rate(self._in_stamps):.2f}",
                   "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
                   "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
                   "lost_in_transport": self.lost_in_transport,
@@ -394,8 +412,50 @@ def _shut_down_by_signal(exc: BaseException) -> bool:
     return isinstance(exc, Exception) and not rclpy.ok()
 
 
+def name_this_thread(name: str) -> None:
+    """Give the calling thread a name the OS shows (``top -H``, ``/proc/PID/task/TID/comm``; 15 bytes at most)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(15, name.encode()[:15], 0, 0, 0)  # 15: PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
+def lower_compute_threads(nice: int, keep: set[int]) -> list[int]:
+    """Add ``nice`` to the niceness of this process's compute threads (the main thread, which runs the model, and
+    torch's OpenMP workers: the threads that carry the process's own name), not to the middleware's threads (Fast
+    DDS names its own ``dds.*``) nor to the threads in ``keep`` (native ids); returns the thread ids changed.
+
+    Linux's niceness is per thread. The middleware's receive threads then take a core as soon as a fragment of
+    a cloud arrives, instead of waiting for the model's threads to yield it: a driver on Fast DDS's defaults
+    sends a 6 MB cloud as about 100 fragments of 64 KB through a 512 KB shared-memory segment, so it can send
+    the next ones only as the node's receive thread takes them."""
+    main = os.getpid()
+    own = _thread_name(main, main)
+    changed = []
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid in keep or (tid != main and _thread_name(main, tid) != own):
+            continue
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+            changed.append(tid)
+        except OSError:  # the thread ended meanwhile
+            pass
+    return changed
+
+
+def _thread_name(pid: int, tid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/task/{tid}/comm") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
+
+
 def _spin(executor) -> None:
     """The executor's loop; a shutdown by signal ends it quietly, whatever callback it was running."""
+    name_this_thread("occmae-exec")
     try:
         executor.spin()
     except BaseException as exc:
@@ -415,6 +475,11 @@ def main(args=None) -> None:
         executor.add_node(node)
         spinner = threading.Thread(target=_spin, args=(executor,), name="occmae-executor", daemon=True)
         spinner.start()
+        nice = int(node.get_parameter("compute_nice").value)
+        if nice:
+            changed = lower_compute_threads(nice, keep={spinner.native_id})
+            node.get_logger().info(f"compute threads at niceness +{nice} ({len(changed)} threads; the executor "
+                                   "and the middleware's stay as they were)")
         node.run_worker()
     except BaseException as exc:
         if not _shut_down_by_signal(exc):
