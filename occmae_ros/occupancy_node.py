@@ -6,7 +6,9 @@ and processes it. Clouds that arrive while the worker is busy replace the waitin
 dropped. (rclpy's own deserialization of a 5.8 MB cloud copies its data into a Python array on the executor
 thread, competing with the model for the two cores: measured in ``benchmarks/bench_pipeline.py``.) The worker runs on the main thread and
 the executor on a second one: spconv and torch run this model about 1.8 times slower from a secondary Python
-thread on these CPUs (130 ms against 250 ms per 64-beam scan, measured), and the executor only waits. A cloud that cannot be decoded is
+thread on these CPUs (130 ms against 250 ms per 64-beam scan, measured), and the executor only waits. The model's
+threads (the main thread and torch's workers) run at a lower priority (``compute_nice``) than the executor and the
+middleware's receive threads, which then put a fragmented cloud together as it arrives. A cloud that cannot be decoded is
 rejected with one warning that names the problem; the node goes on with the next one.
 """
 from __future__ import annotations
@@ -55,10 +57,9 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 
 #: Every parameter the node declares, in declaration order.
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "model_range",
-                   "keep_pace", "bev_z_min",
-                   "bev_z_max", "keep_input", "publish_occupancy", "publish_grid", "publish_features",
-                   "publish_bev_features", "publish_markers", "max_markers", "input_qos", "num_threads", "compute_nice", "encoder",
-                   "threshold", "carve_beyond")
+                   "keep_pace", "bev_z_min", "bev_z_max", "keep_input", "publish_occupancy", "publish_grid",
+                   "publish_features", "publish_bev_features", "publish_markers", "max_markers", "input_qos",
+                   "num_threads", "compute_nice", "encoder", "threshold", "carve_beyond")
 
 
 def default_checkpoint() -> str:
@@ -153,7 +154,7 @@ class OccupancyNode(Node):
         self._ages: deque[float] = deque(maxlen=100)  # ms from a cloud's stamp to its callback here
         self._waits: deque[float] = deque(maxlen=100)  # ms a cloud waited for the worker
         self._pending_since = 0.0
-        self._publish_ms: deque[float] = deque(maxlen=100)  # ms to build and publish a cloud's outputs
+        self._output_ms: deque[float] = deque(maxlen=100)  # ms to build and publish a cloud's outputs
         self._in_stamps: deque[float] = deque(maxlen=50)
         self._out_stamps: deque[float] = deque(maxlen=50)
         self._last_rejection = ""
@@ -339,7 +340,7 @@ class OccupancyNode(Node):
                                                            self.max_markers))
         t2 = time.perf_counter()
         ms = (t2 - t0) * 1e3
-        self._publish_ms.append((t2 - t1) * 1e3)
+        self._output_ms.append((t2 - t1) * 1e3)
         self.pub_time.publish(Float32(data=float(ms)))
         self._times.append(ms)
         self.processed += 1
@@ -372,7 +373,7 @@ class OccupancyNode(Node):
         times = sorted(self._times)
         p50 = times[len(times) // 2] if times else 0.0
         with self._lock:
-            ages, waits, publish = sorted(self._ages), sorted(self._waits), sorted(self._publish_ms)
+            ages, waits, output = sorted(self._ages), sorted(self._waits), sorted(self._output_ms)
         q = lambda xs, f: f"{xs[min(len(xs) - 1, int(f * len(xs)))]:.1f}" if xs else "nan"  # noqa: E731
         level = DiagnosticStatus.OK
         message = "ok"
@@ -380,7 +381,7 @@ class OccupancyNode(Node):
             level, message = DiagnosticStatus.WARN, f"last rejection: {self._last_rejection}"
         values = {"processing_time_ms_p50": f"{p50:.1f}", "input_age_ms_p50": q(ages, 0.5),
                   "input_age_ms_p99": q(ages, 0.99), "wait_ms_p50": q(waits, 0.5), "wait_ms_p99": q(waits, 0.99),
-                  "output_ms_p50": q(publish, 0.5), "output_ms_p99": q(publish, 0.99),
+                  "output_ms_p50": q(output, 0.5), "output_ms_p99": q(output, 0.99),
                   "input_rate_hz": f"{self._rate(self._in_stamps):.2f}",
                   "output_rate_hz": f"{self._rate(self._out_stamps):.2f}", "received": self.received,
                   "processed": self.processed, "dropped": self.dropped, "rejected": self.rejected,
