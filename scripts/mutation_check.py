@@ -735,8 +735,27 @@ MUTATIONS = [
       "zc = self.lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2] - self.sensor_xyz[2]",
       "zc = self.lower[2] + (np.arange(nz) + 0.5) * self.voxel_size[2]",
       ("tests/test_tf.py::test_the_planner_grid_height_band_at_its_edges_in_metres",)),
+    # --- under load: priorities, the map's QoS and hold, the pace benchmark's accounting
+    M("load: every thread lowered, the middleware's too", "occmae_ros/occupancy_node.py",
+      "if tid in keep or (tid != main and _thread_name(main, tid) != own):", "if tid in keep:",
+      ("tests/test_under_load.py::test_only_the_compute_threads_are_lowered",)),
+    M("load: the niceness subtracted", "occmae_ros/occupancy_node.py",
+      "min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice)", "max(0, os.getpriority(os.PRIO_PROCESS, tid) - nice)",
+      ("tests/test_under_load.py::test_only_the_compute_threads_are_lowered",)),
+    M("load: waiting answers' clouds leave the hold", "occmae_ros/local_map_node.py",
+      "unanswered = [k for k in self.clouds if k not in answered]", "unanswered = list(self.clouds)",
+      ("tests/test_under_load.py::test_answers_waiting_in_line_keep_their_clouds",)),
+    M("load: the LiDAR's clouds best effort", "occmae_ros/local_map_node.py",
+      "reliability=QoSReliabilityPolicy.BEST_AVAILABLE,", "reliability=QoSReliabilityPolicy.BEST_EFFORT,",
+      ("tests/test_under_load.py::test_the_map_takes_clouds_with_the_drivers_reliability_and_tf_from_any_broadcaster",)),
+    M("load: /tf taken reliable", "occmae_ros/qos.py",
+      "TF_LISTENER_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.BEST_EFFORT)",
+      "TF_LISTENER_QOS = QoSProfile(depth=100, reliability=QoSReliabilityPolicy.RELIABLE)",
+      ("tests/test_under_load.py::test_the_map_takes_clouds_with_the_drivers_reliability_and_tf_from_any_broadcaster",)),
+    M("load: the driver miscounts what it sent", "benchmarks/bench_pace.py",
+      "print(json.dumps({\"sent\": sent,", "print(json.dumps({\"sent\": sent + 1,",
+      ("tests/test_under_load.py::test_the_long_run_benchmark_accounts_for_every_cloud",)),
 ]
-
 
 def copy_tree(dst: Path) -> None:
     ignore = shutil.ignore_patterns(".venv", ".git", "out", "__pycache__", ".pytest_cache", ".hypothesis", "build",

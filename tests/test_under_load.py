@@ -1,0 +1,209 @@
+"""What keeps the nodes at the sensor's pace when the cores are busy and the driver sends in fragments: the
+occupancy node lowers its model's threads only, local_map_node pairs each answer with its cloud whatever the order
+they come in, takes the driver's clouds with the driver's reliability and /tf best effort; and the benchmark that
+measures it accounts for every cloud (real rclpy processes, real KITTI scans)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.qos import QoSProfile, QoSReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+
+from occmae_ros import messages  # noqa: E402
+from occmae_ros.live_run import stop_process  # noqa: E402
+from tests.ros_helpers import wait  # noqa: E402
+from tests.test_local_map_node import START_NS, Client, lidar_cloud, occupancy_cloud  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+BIN = os.path.dirname(sys.executable)
+REALDATA = Path(os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "realdata")))
+RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
+
+
+def test_only_the_compute_threads_are_lowered():
+    """The main thread and torch's OpenMP workers gain the niceness; a middleware thread (named dds.*) and the
+    executor's thread keep theirs."""
+    script = textwrap.dedent("""
+        import json, os, threading, torch
+        from occmae_ros.occupancy_node import lower_compute_threads, name_this_thread
+        torch.set_num_threads(2)
+        torch.ones(512, 512) @ torch.ones(512, 512)  # starts the OpenMP workers
+        go = threading.Event()
+        def named(name):
+            name_this_thread(name)
+            go.wait()
+        dds = threading.Thread(target=named, args=("dds.rcv.7400",)); dds.start()
+        exe = threading.Thread(target=named, args=("python",)); exe.start()
+        import time; time.sleep(0.2)
+        changed = lower_compute_threads(7, keep={exe.native_id})
+        nice = {int(t): os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir("/proc/self/task")}
+        print(json.dumps({"main": os.getpid(), "dds": dds.native_id, "exe": exe.native_id, "changed": changed,
+                          "nice": nice, "before": os.getpriority(os.PRIO_PROCESS, exe.native_id)}))
+        go.set()
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    nice = {int(k): v for k, v in r["nice"].items()}
+    base = r["before"]  # the executor's, untouched: what every thread started with
+    assert nice[r["main"]] == base + 7
+    assert nice[r["dds"]] == base and nice[r["exe"]] == base
+    omp = [t for t in nice if t not in (r["main"], r["dds"], r["exe"])]
+    assert omp, "torch started no worker thread"
+    assert all(nice[t] == base + 7 for t in omp), nice
+    assert sorted(r["changed"]) == sorted([r["main"], *omp])
+
+
+@pytest.fixture(scope="module")
+def ros():
+    rclpy.init()
+    yield
+    rclpy.shutdown()
+
+
+def odometry(stamp_ns: int) -> Odometry:
+    msg = Odometry(header=messages.header_of(stamp_ns, "odom"), child_frame_id="lidar")
+    msg.pose.pose.position.x = 2.0
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def map_node(timeout_s: float) -> subprocess.Popen:
+    return subprocess.Popen([os.path.join(BIN, "local_map_node"), "--ros-args", "-r", "odometry:=/odometry",
+                             "-p", "pose_source:=odometry", "-p", f"transform_timeout:={timeout_s}",
+                             "-p", "publish_rate:=10.0"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_answers_waiting_in_line_keep_their_clouds(ros):
+    """The map fuses in order (two map nodes given the same answers build the same map). An answer whose cloud
+    never comes (S0) holds the answers behind it until it gives up: their clouds must stay held meanwhile, beyond
+    the hold of five, so that all seven are fused then; and an answer waiting for its pose keeps its cloud while
+    newer clouds come."""
+    proc = map_node(timeout_s=3.0)
+    client = Client()
+    pub_odom = client.node.create_publisher(Odometry, "/odometry", RELIABLE)
+    try:
+        assert wait(lambda: client.diag_values() and client.pub_points.get_subscription_count() >= 1
+                    and client.pub_occ.get_subscription_count() >= 1, 60), stop_process(proc)[-3000:]
+        point = np.array([[6.0, -1.5, 0.2]])
+        step = 100_000_000
+        pub_odom.publish(odometry(START_NS - 10 * step))
+        pub_odom.publish(odometry(START_NS + 20 * step))
+        # a first pair, so that the first fusion's one-off costs (the native kernels' first load) lie behind
+        client.pub_points.publish(lidar_cloud(START_NS - 5 * step, point))
+        client.pub_occ.publish(occupancy_cloud(START_NS - 5 * step, point, np.array([True])))
+        assert wait(lambda: client.diag_values().get("fused") == "1", 30), str(client.diag_values())
+        # S0: an answer without its cloud; then S1..S7, each cloud and its answer
+        client.pub_occ.publish(occupancy_cloud(START_NS, point, np.array([True])))
+        assert wait(lambda: client.diag_values().get("waiting") == "1", 2.5), str(client.diag_values())
+        for k in range(1, 8):  # at a sensor's pace (the map takes the newest answer only); all before S0 gives up
+            client.pub_points.publish(lidar_cloud(START_NS + k * step, point))
+            client.pub_occ.publish(occupancy_cloud(START_NS + k * step, point, np.array([True])))
+            time.sleep(0.2)
+        assert client.diag_values().get("fused") == "1", str(client.diag_values())  # all seven wait behind S0
+        assert wait(lambda: client.diag_values().get("dropped_without_returns") == "1", 10), \
+            str(client.diag_values())
+        assert wait(lambda: client.diag_values().get("fused") == "8", 5), str(client.diag_values())
+
+        # S30: its cloud and answer come before any pose covers it; six newer clouds come meanwhile
+        late = START_NS + 30 * step
+        client.pub_points.publish(lidar_cloud(late, point))
+        client.pub_occ.publish(occupancy_cloud(late, point, np.array([True])))
+        for k in range(31, 37):
+            client.pub_points.publish(lidar_cloud(START_NS + k * step, point))
+            time.sleep(0.05)
+        pub_odom.publish(odometry(START_NS + 40 * step))  # now S30 has a pose: its cloud must still be there
+        assert wait(lambda: client.diag_values().get("fused") == "9", 10), str(client.diag_values())
+        assert client.diag_values()["dropped_without_returns"] == "1"
+    finally:
+        client.close()
+        out = stop_process(proc)
+    assert "Traceback" not in out, out[-3000:]
+
+
+def test_the_map_takes_clouds_with_the_drivers_reliability_and_tf_from_any_broadcaster(ros):
+    """A RELIABLE driver's clouds are taken RELIABLE (a best-effort reader loses every multi-MB cloud with one
+    lost fragment), a BEST_EFFORT driver's best effort; /tf is taken best effort, so a best-effort broadcaster
+    places clouds too."""
+    from rclpy.qos import qos_profile_sensor_data
+    from tf2_msgs.msg import TFMessage
+
+    from tests.test_tf import transform, yaw_matrix
+
+    node = rclpy.create_node(f"under_load_{os.getpid()}")
+    reliable = node.create_publisher(PointCloud2, "/points_reliable", RELIABLE)
+    best_effort = node.create_publisher(PointCloud2, "/points_best_effort", qos_profile_sensor_data)
+    tf = node.create_publisher(TFMessage, "/tf", qos_profile_sensor_data)
+    procs = [subprocess.Popen([os.path.join(BIN, "local_map_node"), "--ros-args", "-r", f"points:={topic}",
+                               "-r", f"__node:=map_{k}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for k, topic in enumerate(("/points_reliable", "/points_best_effort"))]
+    try:
+        def reader(topic: str):
+            infos = [i for i in node.get_subscriptions_info_by_topic(topic) if i.node_name.startswith("map_")]
+            return infos[0].qos_profile.reliability if infos else None
+
+        assert wait(lambda: reader("/points_reliable") and reader("/points_best_effort"), 60), \
+            [stop_process(p)[-2000:] for p in procs]
+        assert reader("/points_reliable") == QoSReliabilityPolicy.RELIABLE
+        assert reader("/points_best_effort") == QoSReliabilityPolicy.BEST_EFFORT
+        tf_readers = [i for i in node.get_subscriptions_info_by_topic("/tf") if i.node_name.startswith("map_")]
+        assert tf_readers and all(i.qos_profile.reliability == QoSReliabilityPolicy.BEST_EFFORT for i in tf_readers)
+        # the best-effort broadcaster's transform places a cloud: the map node fuses it
+        client = Client()
+        try:
+            assert wait(lambda: tf.get_subscription_count() >= 2 and client.pub_occ.get_subscription_count() >= 2, 30)
+            for k in range(3):
+                tf.publish(TFMessage(transforms=[transform("odom", "lidar", START_NS + k * 50_000_000,
+                                                           yaw_matrix(0.0, [1.0, 0.0, 0.0]))]))
+            point = np.array([[5.0, 1.0, 0.0]])
+            cloud = lidar_cloud(START_NS + 50_000_000, point)
+            assert wait(lambda: reliable.get_subscription_count() >= 1, 30)
+            reliable.publish(cloud)
+            client.pub_occ.publish(occupancy_cloud(START_NS + 50_000_000, point, np.array([True])))
+
+            def fused(name: str) -> str | None:
+                for msg in reversed(client.diag):
+                    for st in msg.status:
+                        if st.name == "occmae: local_map_node" and st.hardware_id.endswith(name):
+                            return {kv.key: kv.value for kv in st.values}.get("fused")
+                return None
+
+            assert wait(lambda: fused("map_0") == "1", 15), client.diag_values()
+        finally:
+            client.close()
+    finally:
+        node.destroy_node()
+        outs = [stop_process(p) for p in procs]
+    assert all("Traceback" not in o for o in outs), outs
+
+
+@pytest.mark.skipif(not (REALDATA / "kitti_sequence").is_dir(),
+                    reason=f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
+def test_the_long_run_benchmark_accounts_for_every_cloud(tmp_path):
+    """bench_pace.py --minutes on its heaviest setup (the map and a consumer beside the node, the driver on Fast
+    DDS's defaults): every cloud sent is answered, dropped or lost; the picture is written; the table names the
+    processor and the transports."""
+    png, out_json = tmp_path / "hour.png", tmp_path / "runs.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_pace.py"), "--minutes", "0.5", "--drivers",
+                          "defaults", "--setups", "all", "--png", str(png), "--json", str(out_json)],
+                         capture_output=True, text=True, timeout=400, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    r = json.loads(out_json.read_text())[0]
+    assert r["sent"] >= 250 and r["unaccounted"] == 0, r
+    assert r["answered"] + r["dropped"] + r["lost_in_transport"] + r["rejected"] == r["sent"]
+    assert r["answered"] > 0.5 * r["sent"] and r["consumer"]["features"] > 0.5 * r["sent"], r
+    assert r["fused"] > 0 and r["consumer"]["bev_features"] > 0
+    assert np.isfinite(r["input_age_p50"]) and r["input_age_p50"] < r["p50"]  # part of the end-to-end time
+    assert png.stat().st_size > 10_000
+    assert "processor:" in run.stdout and "Fast DDS's defaults" in run.stdout and "accounted: sent" in run.stdout
