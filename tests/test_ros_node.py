@@ -107,7 +107,9 @@ def start_node(*params: str) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def node(ros):
-    proc = start_node("threshold:=0.3")
+    # compute_nice 0: the keep_pace test times the node, and at its default niceness (+10) the model yields to
+    # whatever else the machine runs at normal priority (the other test worker)
+    proc = start_node("threshold:=0.3", "compute_nice:=0")
     listener = Listener()
     ok = listener.wait(lambda: listener.count("diag") > 0, timeout=90)
     if not ok:
