@@ -313,15 +313,13 @@ class LocalMapNode(Node):
         self.pub_grid.publish(messages.occupancy_grid(cells, float(self.map.voxel_size[0]), origin, header))
 
     def _publish_diagnostics(self) -> None:
-        times = sorted(self.fuse_ms)
         level = DiagnosticStatus.WARN if self.last_problem else DiagnosticStatus.OK
-        ages = sorted(self.returns_age_ms)
         values = {"fused": self.fused, "returns_received": self.returns_received,
-                  "returns_age_ms_p50": f"{ages[len(ages) // 2]:.1f}" if ages else "",
-                  "returns_age_ms_p99": f"{ages[int(0.99 * len(ages))]:.1f}" if ages else "",
+                  "returns_age_ms_p50": messages.quantile_text(self.returns_age_ms, 0.5, empty=""),
+                  "returns_age_ms_p99": messages.quantile_text(self.returns_age_ms, 0.99, empty=""),
                   "dropped_without_pose": self.dropped_without["pose"],
                   "dropped_without_returns": self.dropped_without["returns"], "rejected": self.rejected,
-                  "waiting": len(self.pending), "fuse_time_ms_p50": f"{times[len(times) // 2]:.1f}" if times else "",
+                  "waiting": len(self.pending), "fuse_time_ms_p50": messages.quantile_text(self.fuse_ms, 0.5, empty=""),
                   "map_bytes": self.map.nbytes, "map_frame": self.map_frame}
         self.pub_diag.publish(messages.diagnostics("occmae: local_map_node", self.get_fully_qualified_name(), level,
                                                    self.last_problem or "ok", values, self.get_clock().now().to_msg()))

@@ -122,6 +122,13 @@ def cube_markers(xyz: np.ndarray, size: tuple[float, float, float], header: Head
     return MarkerArray(markers=[clear, m])
 
 
+def quantile_text(values, q: float, empty: str = "nan") -> str:
+    """The ``q`` quantile (0..1, the nearest rank) of ``values`` as diagnostics text with one decimal; ``empty``
+    when there are none."""
+    xs = sorted(values)
+    return f"{xs[min(len(xs) - 1, int(q * len(xs)))]:.1f}" if xs else empty
+
+
 def diagnostics(name: str, hardware_id: str, level: bytes, message: str, values: dict[str, Any], stamp: Time
                 ) -> DiagnosticArray:
     status = DiagnosticStatus(level=level, name=name, message=message, hardware_id=hardware_id,

@@ -373,8 +373,8 @@ class OccupancyNode(Node):
         times = sorted(self._times)
         p50 = times[len(times) // 2] if times else 0.0
         with self._lock:
-            ages, waits, output = sorted(self._ages), sorted(self._waits), sorted(self._output_ms)
-        q = lambda xs, f: f"{xs[min(len(xs) - 1, int(f * len(xs)))]:.1f}" if xs else "nan"  # noqa: E731
+            ages, waits, output = list(self._ages), list(self._waits), list(self._output_ms)
+        q = messages.quantile_text
         level = DiagnosticStatus.OK
         message = "ok"
         if self.rejected:
