@@ -14,11 +14,12 @@ import numpy as np
 from tqdm import tqdm
 
 from occmae_core.pointcloud2 import encode
+from occmae_core.simulate.drive import Drive, fleet_drive
 from occmae_core.simulate.lidar import SENSORS, LidarModel
 from occmae_core.simulate.scene import Label, StreetScene
 
-__all__ = ["Label", "LidarModel", "SENSORS", "SIM_DTYPE", "SimulatedFrame", "Simulation", "StreetScene",
-           "simulation_of", "write_simulated_bag"]
+__all__ = ["Drive", "Label", "LidarModel", "SENSORS", "SIM_DTYPE", "SimulatedFrame", "Simulation", "StreetScene",
+           "simulation_of", "street_length_for", "write_simulated_bag", "write_simulated_fleet"]
 
 #: Velodyne ROS 2 driver layout (x, y, z, intensity f4; ring u2 @16; time f4 @18) plus ``label`` u2 @22.
 SIM_DTYPE = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time", "label"],
@@ -43,7 +44,8 @@ def simulation_of(path: str | Path) -> "Simulation | None":
     if not spec:
         return None
     spec = json.loads(spec)
-    return Simulation(spec["sensor"], int(spec["seed"]))
+    return Simulation(spec["sensor"], int(spec["seed"]), float(spec.get("street_length_m", 600.0)),
+                      Drive(**spec["drive"]) if spec.get("drive") else None)
 
 
 @dataclass
@@ -64,16 +66,19 @@ class Simulation:
     Args:
         sensor: a key of :data:`~occmae_core.simulate.lidar.SENSORS` (vlp16, hdl32, hdl64, os1-128).
         seed: the scene, the drive and the noise all follow from it.
-        street_length_m: the street's length from x = -150 m (the ego drives at 6-10 m/s: 600 m last about a
-            minute; a long drive needs a longer street).
+        street_length_m: the street's length from x = -150 m (at the scene's own 6-10 m/s, 600 m last about a
+            minute; a long or fast drive needs a longer street: :func:`street_length_for`).
+        drive: how the ego moves (:class:`~occmae_core.simulate.drive.Drive`; default the scene's own speed,
+            no stop).
     """
 
-    def __init__(self, sensor: str, seed: int = 0, street_length_m: float = 600.0):
+    def __init__(self, sensor: str, seed: int = 0, street_length_m: float = 600.0, drive: Drive | None = None):
         if sensor not in SENSORS:
             raise ValueError(f"unknown sensor {sensor!r}; choose one of {sorted(SENSORS)}")
         self.sensor = SENSORS[sensor]
         self.seed = seed
-        self.scene = StreetScene(seed, street_length_m)
+        self.street_length_m = street_length_m
+        self.scene = StreetScene(seed, street_length_m, drive)
         self._dirs = self.sensor.ray_directions()
 
     def time_s(self, index: int) -> float:
@@ -140,17 +145,31 @@ class Simulation:
         return np.stack([z, y, x], axis=1).astype(np.int32)
 
 
+def street_length_for(sensor: str, frames: int, drive: Drive | None, seed: int = 0) -> float:
+    """Metres of street (from x = -150) that ``frames`` sweeps of ``drive`` need: the drive plus the sensor's range
+    ahead, at least the default 600 m."""
+    scene_speed = StreetScene(seed, 1.0).ego_speed
+    far = (drive or Drive()).farthest_m(frames * FRAME_PERIOD_NS / 1e9, scene_speed)
+    return max(600.0, 150.0 + far + SENSORS[sensor].max_range_m + 50.0)
+
+
 def write_simulated_bag(path: str | Path, sensor: str, frames: int, seed: int = 0, topic: str | None = None,
-                        progress: bool = True) -> Path:
+                        progress: bool = True, drive: Drive | None = None) -> Path:
     """Write ``frames`` sweeps as a rosbag2 MCAP: PointCloud2 on ``topic`` (default: the sensor driver's), the ego
-    pose on ``/tf`` (map -> base_link) and the sensor mount on ``/tf_static`` (base_link -> sensor frame)."""
+    pose on ``/tf`` (map -> base_link) and the sensor mount on ``/tf_static`` (base_link -> sensor frame).
+    ``drive``: the ego's motion (default: the scene's own speed, no stop). The bag's metadata names the sensor,
+    seed, street and drive (:func:`simulation_of` rebuilds the scene from it)."""
     from occmae_core.sources.writer import BagWriter
 
-    sim = Simulation(sensor, seed)
+    length = street_length_for(sensor, frames, drive, seed)
+    sim = Simulation(sensor, seed, length, drive)
     topic = topic or sim.sensor.topic
     ident = np.array([0.0, 0.0, 0.0, 1.0])
+    spec = {"sensor": sensor, "seed": seed, "frames": frames, "street_length_m": length}
+    if drive is not None:
+        spec["drive"] = drive.to_dict()
     with BagWriter(path) as writer:
-        writer.set_custom_data(SIMULATION_KEY, json.dumps({"sensor": sensor, "seed": seed, "frames": frames}))
+        writer.set_custom_data(SIMULATION_KEY, json.dumps(spec))
         writer.write_transforms("/tf_static", START_NS, [
             (BASE_FRAME, sim.sensor.frame_id, np.array([0.0, 0.0, sim.sensor.mount_height_m]), ident)])
         for i in tqdm(range(frames), desc=f"simulate {sensor}", unit="frame", disable=not progress):
@@ -158,3 +177,49 @@ def write_simulated_bag(path: str | Path, sensor: str, frames: int, seed: int = 
             writer.write_transforms("/tf", f.stamp_ns, [(FIXED_FRAME, BASE_FRAME, f.base_pose[:3, 3], ident)])
             writer.write_cloud(topic, encode(f.points), f.stamp_ns, sim.sensor.frame_id)
     return Path(path)
+
+
+def write_simulated_fleet(folder: str | Path, drives: int, frames: int, seed: int = 0, progress: bool = True,
+                          workers: int = 1) -> list[Path]:
+    """``drives`` simulated drives of ``frames`` sweeps each under ``folder`` (one bag per drive,
+    ``drive_NNNNN_<sensor>_<kind>``), a fleet's spread drawn from ``seed``: the four sensors in turn, a new street
+    per drive, speeds from parked to motorway and a share of stops (:data:`~occmae_core.simulate.drive.FLEET_MIX`).
+    Resumable: a drive whose bag is complete (its metadata.yaml written) is kept, an unfinished one rewritten; the
+    same ``seed`` gives the same drives, however many ``workers`` processes write them. Returns the bag folders in
+    order; ``folder/fleet.json`` lists them with their sensor, seed and drive."""
+
+    root = Path(folder)
+    root.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([seed, 0x51F1EE7])
+    sensors = sorted(SENSORS)
+    plan = []
+    for k in range(drives):
+        kind, drive = fleet_drive(rng, frames * FRAME_PERIOD_NS / 1e9)
+        sensor = sensors[k % len(sensors)]
+        plan.append({"bag": f"drive_{k:05d}_{sensor}_{kind}", "sensor": sensor, "seed": seed * 100_003 + k,
+                     "kind": kind, "drive": drive.to_dict()})
+    todo = [(str(root / item["bag"]), item, frames) for item in plan
+            if not (root / item["bag"] / "metadata.yaml").is_file()]  # rosbags writes metadata.yaml last
+    bar = tqdm(total=len(plan), initial=len(plan) - len(todo), desc="simulate fleet", unit="drive",
+               disable=not progress)
+    if workers <= 1 or len(todo) <= 1:
+        for job in todo:
+            _write_fleet_drive(job)
+            bar.update(1)
+    else:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(todo))) as pool:
+            for _ in pool.imap_unordered(_write_fleet_drive, todo):
+                bar.update(1)
+    bar.close()
+    (root / "fleet.json").write_text(json.dumps({"seed": seed, "frames": frames, "drives": plan}, indent=1))
+    return [root / item["bag"] for item in plan]
+
+
+def _write_fleet_drive(job: tuple) -> None:
+    import shutil
+
+    path, item, frames = job
+    shutil.rmtree(path, ignore_errors=True)  # a bag cut short last time
+    write_simulated_bag(path, item["sensor"], frames, item["seed"], progress=False, drive=Drive(**item["drive"]))

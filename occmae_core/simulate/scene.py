@@ -14,6 +14,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from occmae_core.simulate.drive import Drive
+
 
 class Label(IntEnum):
     """Per-point class of the simulated ``label`` field (0 is never written: every return hits something)."""
@@ -63,19 +65,24 @@ class StreetScene:
     Args:
         seed: random seed; the same seed gives the same scene.
         length_m: street length (make it cover the drive plus the sensor range at both ends).
+        drive: how the ego moves (default: straight on at the scene's own speed, 6-10 m/s); the street itself
+            is the same for every drive of one seed.
     """
 
     road_half_width = 5.0
     sidewalk_width = 4.0
     curb_height = 0.15
 
-    def __init__(self, seed: int, length_m: float = 600.0):
+    def __init__(self, seed: int, length_m: float = 600.0, drive: Drive | None = None):
         rng = np.random.default_rng(seed)
         self.seed = seed
+        self.drive = drive or Drive()
         self.x0, self.x1 = -150.0, -150.0 + length_m
         self.slope = float(rng.uniform(-0.03, 0.03))
         self.ego_lane_y = -1.75
-        self.ego_speed = float(rng.uniform(6.0, 10.0))
+        self.ego_speed = float(rng.uniform(6.0, 10.0))  # drawn whatever the drive: the rest of the street follows
+        if self.drive.speed_mps is not None:
+            self.ego_speed = self.drive.speed_mps  # the cruise speed; the cars ahead in the ego lane keep it
         boxes, cyls, sphs = [], [], []
         self._moving: list[tuple[str, int, np.ndarray]] = []  # (kind, index, velocity xy)
         edge = self.road_half_width + self.sidewalk_width
@@ -161,7 +168,7 @@ class StreetScene:
 
     def ego_position(self, t: float) -> np.ndarray:
         """(3,) position of the ego vehicle's base (on the road) at time ``t`` seconds."""
-        x = self.ego_speed * t
+        x = self.drive.distance_m(t, self.ego_speed)
         return np.array([x, self.ego_lane_y, float(self.ground_z(x, self.ego_lane_y))])
 
     def primitives(self, t: float) -> Primitives:
