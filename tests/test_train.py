@@ -146,7 +146,7 @@ def test_resume_continues_exactly(small_bag, tmp_path):
                                max_steps=steps, progress=False, resume=resume, device="cpu")
     cfg = preset("realtime")
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # spconv's CPU kernels are not bitwise deterministic on several threads
+    torch.set_num_threads(2)  # deterministic kernels (loop.deterministic_algorithms): thread order does not matter
     pretrain(cfg, opts(tmp_path / "straight", 5))
     pretrain(cfg, opts(tmp_path / "split", 2))
     first = load_checkpoint(tmp_path / "split" / "last.pth")
@@ -211,11 +211,11 @@ def test_checkpoints_written_before_the_shortcut_load_as_they_were_built(tmp_pat
 
 def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_uninterrupted_run(small_bag, tmp_path):
     out = tmp_path / "run"
-    # one thread: spconv's CPU kernels are bitwise deterministic only there, and the resumed run is compared
+    # two threads: the run's deterministic kernels make the resumed run comparable whatever the threads' order
     proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",
                                       "--batch-size", "1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+                            env={**os.environ, "OMP_NUM_THREADS": "2"})
     wait_for_steps(out, 2)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
@@ -230,7 +230,7 @@ def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_u
         return PretrainOptions(sources=[str(small_bag)], out_dir=folder, epochs=50, batch_size=1, resume=resume,
                                max_steps=stopped + 2, progress=False, device="cpu")
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(2)
     try:
         pretrain(preset("realtime"), opts(out, True))
         pretrain(preset("realtime"), opts(tmp_path / "straight", False))
@@ -655,3 +655,22 @@ def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
     assert re.search(r"skipped \d step\(s\) with a non-finite loss", res.stdout), res.stdout[-2000:] + res.stderr[-2000:]
     # the skipping run reads every frame (the corpus is shuffled: the stopping run may end before the NaN one)
     assert "000002.bin[2]: 1 points with a non-finite intensity dropped" in res.stderr
+
+
+def test_two_runs_of_one_seed_on_two_threads_train_the_same_weights(tmp_path):
+    """The backward of indexing sums in thread order on the CPU unless the run's kernels are deterministic; it
+    shows on full 64-beam sweeps (a VLP-16's are too small for torch to split the sum over threads)."""
+    from occmae_core.simulate import write_simulated_bag
+
+    bag = write_simulated_bag(tmp_path / "hdl64", "hdl64", 6, seed=8, progress=False)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        for run in ("a", "b"):
+            pretrain(preset("realtime"), PretrainOptions(sources=[str(bag)], out_dir=tmp_path / run, batch_size=2,
+                                                         epochs=1, progress=False, device="cpu"))
+    finally:
+        torch.set_num_threads(threads)
+    a, b = params(tmp_path / "a" / "final.pth"), params(tmp_path / "b" / "final.pth")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.are_deterministic_algorithms_enabled()  # the caller's setting is back

@@ -18,10 +18,11 @@ import logging
 import os
 import signal
 import time
+import contextlib
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 import torch.distributed as dist
@@ -96,14 +97,14 @@ def _seed_of(*parts: int) -> int:
     return h
 
 
-class _Stop:
+class StopOnSignal:
     """Records SIGINT / SIGTERM so that the loop can save a checkpoint and exit between steps."""
 
     def __init__(self) -> None:
         self.signal: int | None = None
         self._old: dict[int, Any] = {}
 
-    def __enter__(self) -> "_Stop":
+    def __enter__(self) -> "StopOnSignal":
         for s in (signal.SIGINT, signal.SIGTERM):
             try:
                 self._old[s] = signal.signal(s, self._handle)
@@ -117,6 +118,21 @@ class _Stop:
     def __exit__(self, *exc: object) -> None:
         for s, h in self._old.items():
             signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def deterministic_algorithms() -> Iterator[None]:
+    """Torch's deterministic kernels for the length of a training run (the caller's setting restored after). On
+    the CPU the backward of indexing (the shortcut's per-band weights) otherwise sums in whatever order the
+    threads finish: two runs of one seed differed in the third step's gradient norm's 8th digit and by up to 5.6
+    in a weight after 40 steps. Ops without a deterministic kernel warn instead of failing."""
+    enabled = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(enabled, warn_only=warn_only)
 
 
 def make_optimizer(model: torch.nn.Module, config: OccMAEConfig, total_steps: int):
@@ -228,7 +244,7 @@ def pretrain(config: OccMAEConfig, opts: PretrainOptions) -> Path:
     stopped: int | None = None
     finished = False
     skipped: list[str] = []
-    with _Stop() as stop:
+    with StopOnSignal() as stop, deterministic_algorithms():
         loaders = [_loader(FrameStream(corpus, config, opts.topic, rank * opts.accumulate + a, shards,
                                        opts.shuffle_buffer, opts.seed, start_epoch, opts.augment, batch_size=batch,
                                        start_step=start_step, interleave=opts.interleave,
