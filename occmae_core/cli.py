@@ -5,6 +5,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from typing import Sequence
 
@@ -32,9 +33,22 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from occmae_core.simulate import write_simulated_bag
+    from occmae_core.simulate import Drive, write_simulated_bag, write_simulated_fleet
 
-    path = write_simulated_bag(args.out, args.sensor, args.frames, args.seed, args.topic)
+    if args.frames < 1:
+        raise ValueError(f"--frames {args.frames}: at least one sweep")
+    if args.drives is not None:
+        if args.drives < 1:
+            raise ValueError(f"--drives {args.drives}: at least one drive")
+        paths = write_simulated_fleet(args.out, args.drives, args.frames, args.seed, workers=args.workers)
+        print(f"{len(paths)} drives of {args.frames} frames in {args.out} (listed in {args.out}/fleet.json)")
+        return 0
+    if os.path.exists(args.out):
+        raise ValueError(f"--out {args.out}: already exists (a simulated bag is written to a new folder)")
+    drive = None
+    if args.speed is not None or args.stop_at is not None:
+        drive = Drive(args.speed, args.stop_at, args.stop_for)
+    path = write_simulated_bag(args.out, args.sensor, args.frames, args.seed, args.topic, drive=drive)
     print(f"wrote {args.frames} {args.sensor} frames to {path}")
     return 0
 
@@ -177,11 +191,22 @@ def write_json(path: str, results: dict, metadata: dict) -> None:
 
 
 def _train_online(args: argparse.Namespace) -> int:
+    from occmae_core.sources.dedup import DedupParams
+    from occmae_core.train.loop import EXIT_INTERRUPTED, TrainingInterrupted
     from occmae_core.train.online import train_online
 
-    path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window, args.min_sweeps,
-                        args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad, target=args.target,
-                        carve_beyond=args.carve_beyond)
+    for name in ("workers", "calibration_frames"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: at least 1")
+    dedup = DedupParams(enabled=not args.no_dedup, distance_m=args.dedup_distance, angle_deg=args.dedup_angle)
+    try:
+        path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window,
+                            args.min_sweeps, args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad,
+                            target=args.target, carve_beyond=args.carve_beyond, dedup=dedup, workers=args.workers,
+                            calibration_frames=args.calibration_frames, checkpoint_every=args.checkpoint_every,
+                            resume=args.resume)
+    except TrainingInterrupted:
+        return EXIT_INTERRUPTED
     print(f"checkpoint: {path}")
     return 0
 
@@ -267,7 +292,20 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--frames", type=int, default=10, help="sweeps to write, at 10 Hz")
     q.add_argument("--seed", type=int, default=0, help="seed of the scene and the sensor noise")
     q.add_argument("--topic", help="PointCloud2 topic (default: the sensor driver's, e.g. /velodyne_points)")
-    q.add_argument("--out", required=True, help="bag folder to create (must not exist)")
+    q.add_argument("--speed", type=float, help="cruise speed of the ego in m/s, 0 (parked) to 33 (motorway) "
+                   "(default: the scene's own, 6-10 m/s)")
+    q.add_argument("--stop-at", type=float, help="seconds into the drive at which the ego stands still (braking "
+                   "at 2.5 m/s^2 before, pulling away at 2 m/s^2 after)")
+    q.add_argument("--stop-for", type=float, default=2.0, help="seconds the ego stands at --stop-at")
+    q.add_argument("--drives", type=int, help="write this many drives under --out instead, one bag each: a fleet's "
+                   "spread from --seed (the four sensors in turn, a new street each, 12 %% parked, 13 %% crawling "
+                   "at 0.5-3 m/s, 40 %% urban at 5-14 m/s, 35 %% motorway at 20-33 m/s, 30 %% of the moving ones "
+                   "stopping once for 1-3 s); resumable: complete bags are kept; --sensor, --speed, --stop-* "
+                   "and --topic do not apply")
+    q.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="with --drives: processes writing "
+                   "drives at once (default: the cores)")
+    q.add_argument("--out", required=True, help="bag folder to create (must not exist); with --drives, the folder "
+                   "of the drives (created or continued)")
     q.set_defaults(func=_simulate)
 
     from occmae_core.config import PRESETS
@@ -338,7 +376,10 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Second stage after pretrain: the encoder stays frozen; the decoder learns the "
                        "whole sweep -> multi-sweep occupancy of drives with poses, cross-entropy "
                        "over known voxels; the node's threshold is then set IoU-optimal on these drives. Writes "
-                       "--out/online.pth.", formatter_class=fmt)
+                       "--out/online.pth, and on the way --out/samples/ (each kept frame's points and truth, built "
+                       "once) and --out/last_online.pth (the run's state). Exit status: 0 finished, 2 bad input, 75 "
+                       "interrupted by SIGINT or SIGTERM (the state saved: continue with --resume).",
+                       formatter_class=fmt)
     q.add_argument("checkpoint", help="a pretrained occmae checkpoint (.pth)")
     q.add_argument("sources", nargs="+", help="drives with poses: " + sources_help)
     q.add_argument("--topic", help=topic_help)
@@ -362,6 +403,21 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")
+    q.add_argument("--no-dedup", action="store_true", help="train on every frame, near-duplicates too (by default "
+                   "a frame is left out when the sensor moved less than --dedup-distance and turned less than "
+                   "--dedup-angle since the last kept one; every frame still counts for the truth)")
+    q.add_argument("--dedup-distance", type=float, default=0.2, help="metres the sensor must move for a frame to "
+                   "count as new")
+    q.add_argument("--dedup-angle", type=float, default=2.0, help="degrees the sensor must turn for a frame to "
+                   "count as new")
+    q.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes building the ground truth, "
+                   "one drive each (default: the cores)")
+    q.add_argument("--calibration-frames", type=int, default=400, help="frames (drawn with --seed) on which the "
+                   "threshold and the carving range are chosen; all of them when there are fewer")
+    q.add_argument("--checkpoint-every", type=int, default=500, help="steps between saves of the run's state to "
+                   "--out/last_online.pth (0: only when stopped and at the end)")
+    q.add_argument("--resume", action="store_true", help="continue from --out/last_online.pth with the same "
+                   "arguments (the finished drives' samples are kept): the same weights as an unbroken run")
     q.set_defaults(func=_train_online)
 
     q = sub.add_parser("eval", help="masked occupancy completion against the untrained model and dilation",
