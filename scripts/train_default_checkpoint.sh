@@ -1,28 +1,49 @@
 #!/usr/bin/env bash
 # Rebuild the node's bundled checkpoint (occmae_ros/checkpoints/realtime_sim.pth) from simulator bags only
-# (licence-clean): four sensors, 20 sweeps each, realtime preset; masked pretraining (4 epochs at batch 2), then
-# the online stage on the same drives (3 epochs, ground truth from +-5 sweeps). About 6 minutes on 2 cores.
+# (licence-clean), at a fleet's scale: 320 simulated drives of 40 sweeps (12,800 sweeps; the four sensors in turn,
+# a new street each, parked to motorway, 30 % of the moving ones stopping once), near-duplicates skipped (about
+# 8,900 sweeps kept), realtime preset; masked pretraining (1 epoch at batch 2), then the online stage on the same
+# drives (1 epoch, ground truth from +-5 sweeps). About 2 hours on 2 cores (AMD EPYC Zen 2): simulation 12 min,
+# pretraining 35 min, ground truth 35 min, online stage 30 min.
+#
 #   scripts/train_default_checkpoint.sh [OUT]   (default OUT: occmae_ros/checkpoints/realtime_sim.pth)
+#
+# Resumable: the work lives in $OCCMAE_WORK (default build/default_checkpoint); stopped at any point (Ctrl-C,
+# SIGTERM, a reboot), the same command continues where it stopped, to the same weights. DRIVES (default 320),
+# FRAMES (sweeps per drive, default 40) and SEED (default 100) set the corpus; each gets its own work folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh
 out=${1:-occmae_ros/checkpoints/realtime_sim.pth}
-work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
-seed=100
-bags=()
-for sensor in vlp16 hdl32 hdl64 os1-128; do
-  .venv/bin/occmae simulate --sensor "$sensor" --frames 20 --seed "$seed" --out "$work/$sensor"
-  bags+=("$work/$sensor")
-  seed=$((seed + 1))
-done
-.venv/bin/occmae pretrain "${bags[@]}" --preset realtime --epochs 4 --batch-size 2 --seed 0 --out "$work/run"
-# --carve-beyond 50: the simulator cannot choose the carving range itself. Over these 80 sweeps, 293 of the
-# completed voxels beyond 50 m that rays crossed are free, 319 occupied (rays graze its flat box walls), too few
-# to decide. On real drives 00, 01 and 03, carving raised IoU beyond 50 m and lowered it at 30-50 m (README,
-# "Carving the sweep's own free space"); 02 and 04 stay held out of that choice.
-.venv/bin/occmae train-online "$work/run/final.pth" "${bags[@]}" --epochs 3 --window 5 --dropout 0 --seed 0 \
-  --carve-beyond 50 --out "$work/online"
+drives=${DRIVES:-320}
+frames=${FRAMES:-40}
+seed=${SEED:-100}
+work=${OCCMAE_WORK:-build/default_checkpoint}/drives_${drives}_seed_${seed}${FRAMES:+_frames_$FRAMES}
+occmae=.venv/bin/occmae
+mkdir -p "$work"
+$occmae simulate --drives "$drives" --frames "$frames" --seed "$seed" --out "$work/fleet"
+pretrain=(--preset realtime --epochs 1 --batch-size 2 --seed 0 --checkpoint-every 200
+          --index-cache "$work/sources.json" --out "$work/run")
+if [[ ! -f $work/run/final.pth ]]; then
+  if [[ -f $work/run/last.pth ]]; then
+    $occmae pretrain "$work/fleet" "${pretrain[@]}" --resume
+  else
+    rm -rf "$work/run"
+    $occmae pretrain "$work/fleet" "${pretrain[@]}"
+  fi
+fi
+# --carve-beyond 50: the simulator cannot choose the carving range itself (rays graze its flat box walls: beyond
+# 50 m about as many completed voxels that rays crossed are free as occupied). On real drives 00, 01 and 03,
+# carving raised IoU beyond 50 m and lowered it at 30-50 m (docs/results.md, "Carving the sweep's own free
+# space"); 02 and 04 stay held out of that choice.
+online=(--epochs 1 --window 5 --dropout 0 --seed 0 --carve-beyond 50 --checkpoint-every 500 --out "$work/online")
+if [[ ! -f $work/online/online.pth ]]; then
+  if [[ -f $work/online/last_online.pth ]]; then
+    $occmae train-online "$work/run/final.pth" "$work/fleet" "${online[@]}" --resume
+  else
+    $occmae train-online "$work/run/final.pth" "$work/fleet" "${online[@]}"
+  fi
+fi
 mkdir -p "$(dirname "$out")"
 cp "$work/online/online.pth" "$out"
-echo "wrote $out"
+echo "wrote $out (work kept in $work)"

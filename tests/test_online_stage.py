@@ -158,3 +158,39 @@ def test_resume_with_other_arguments_or_nothing_to_resume_names_what_differs(dri
     with pytest.raises(ValueError, match=r"written with lr=0\.001, this run has 0\.002"):
         train_online(bundled(), [str(drive_bag)], tmp_path / "run", epochs=1, window=1, lr=2e-3,
                      carve_beyond=np.inf, resume=True, progress=False)
+
+
+def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_trains_the_weights_of_an_unbroken_run(tmp_path):
+    """scripts/train_default_checkpoint.sh itself on a tiny fleet (2 drives of 8 sweeps, motorway and urban): SIGINT to its process
+    group during the masked stage, then the same command again, against one run never stopped."""
+    from tests.conftest import ROOT
+
+    script = str(ROOT / "scripts" / "train_default_checkpoint.sh")
+    env = {**os.environ, "DRIVES": "2", "FRAMES": "8", "SEED": "4", "OMP_NUM_THREADS": "2"}
+    straight = subprocess.run([script, str(tmp_path / "straight.pth")], env={**env, "OCCMAE_WORK": str(tmp_path / "a")},
+                              capture_output=True, text=True, timeout=600)
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    work = tmp_path / "b"
+    cmd = [script, str(tmp_path / "split.pth")]
+    proc = subprocess.Popen(cmd, env={**env, "OCCMAE_WORK": str(work)}, start_new_session=True, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    run = work / "drives_2_seed_4_frames_8" / "run"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and proc.poll() is None:
+        metrics = run / "metrics.csv"
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 3:  # two steps done
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 75, (proc.returncode, stdout[-2000:], stderr[-3000:])
+    assert (run / "last.pth").exists() and not (run / "final.pth").exists()
+    stopped = torch.load(run / "last.pth", weights_only=True)["global_step"]
+    again = subprocess.run(cmd, env={**env, "OCCMAE_WORK": str(work)}, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    # it went on from the step it stopped at (a fresh start would train the same weights too: deterministic)
+    assert 0 < stopped < 8 and f" {stopped}/8 [" in again.stderr and " 0/8 [" not in again.stderr
+    a, b = _weights(tmp_path / "straight.pth"), _weights(tmp_path / "split.pth")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    fleet = json.loads((run.parent / "fleet" / "fleet.json").read_text())["drives"]
+    assert [d["sensor"] for d in fleet] == ["hdl32", "hdl64"] and len({d["seed"] for d in fleet}) == 2
