@@ -40,7 +40,10 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.drives is not None:
         if args.drives < 1:
             raise ValueError(f"--drives {args.drives}: at least one drive")
-        paths = write_simulated_fleet(args.out, args.drives, args.frames, args.seed, workers=args.workers)
+        if args.workers is not None and args.workers < 1:
+            raise ValueError(f"--workers {args.workers}: at least 1")
+        paths = write_simulated_fleet(args.out, args.drives, args.frames, args.seed,
+                                      workers=args.workers or os.cpu_count() or 1)
         print(f"{len(paths)} drives of {args.frames} frames in {args.out} (listed in {args.out}/fleet.json)")
         return 0
     if os.path.exists(args.out):
@@ -196,13 +199,14 @@ def _train_online(args: argparse.Namespace) -> int:
     from occmae_core.train.online import train_online
 
     for name in ("workers", "calibration_frames"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: at least 1")
     dedup = DedupParams(enabled=not args.no_dedup, distance_m=args.dedup_distance, angle_deg=args.dedup_angle)
     try:
         path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window,
                             args.min_sweeps, args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad,
-                            target=args.target, carve_beyond=args.carve_beyond, dedup=dedup, workers=args.workers,
+                            target=args.target, carve_beyond=args.carve_beyond, dedup=dedup,
+                            workers=args.workers or os.cpu_count() or 1,
                             calibration_frames=args.calibration_frames, checkpoint_every=args.checkpoint_every,
                             resume=args.resume)
     except TrainingInterrupted:
@@ -302,8 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "at 0.5-3 m/s, 40 %% urban at 5-14 m/s, 35 %% motorway at 20-33 m/s, 30 %% of the moving ones "
                    "stopping once for 1-3 s); resumable: complete bags are kept; --sensor, --speed, --stop-* "
                    "and --topic do not apply")
-    q.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="with --drives: processes writing "
-                   "drives at once (default: the cores)")
+    q.add_argument("--workers", type=int, help="with --drives: processes writing drives at once (default: the "
+                   "cores)")
     q.add_argument("--out", required=True, help="bag folder to create (must not exist); with --drives, the folder "
                    "of the drives (created or continued)")
     q.set_defaults(func=_simulate)
@@ -410,8 +414,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "count as new")
     q.add_argument("--dedup-angle", type=float, default=2.0, help="degrees the sensor must turn for a frame to "
                    "count as new")
-    q.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes building the ground truth, "
-                   "one drive each (default: the cores)")
+    q.add_argument("--workers", type=int, help="processes building the ground truth, one drive each (default: "
+                   "the cores)")
     q.add_argument("--calibration-frames", type=int, default=400, help="frames (drawn with --seed) on which the "
                    "threshold and the carving range are chosen; all of them when there are fewer")
     q.add_argument("--checkpoint-every", type=int, default=500, help="steps between saves of the run's state to "
