@@ -21,6 +21,22 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
+def thread_names(pid: int) -> dict[int, str]:
+    """{thread id: its name (``comm``; the main thread's is the process's)} of every thread of ``pid`` alive now
+    ({} once it exited)."""
+    out: dict[int, str] = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            out[int(tid)] = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
+        except OSError:  # the thread ended meanwhile
+            continue
+    return out
+
+
 def thread_times(pid: int) -> dict[int, tuple[str, float]]:
     """{thread id: (its name, user + system CPU seconds)} of every thread of ``pid`` alive now ({} once it exited).
     The main thread is named ``main`` (the others inherit the process's name unless they set their own)."""

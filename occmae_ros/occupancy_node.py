@@ -38,6 +38,7 @@ from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
 from occmae_core.pace import PaceKeeper
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
+from occmae_core.proc_stats import thread_names
 from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
@@ -433,10 +434,11 @@ def lower_compute_threads(nice: int, keep: set[int]) -> list[int]:
     sends a 6 MB cloud as about 100 fragments of 64 KB through a 512 KB shared-memory segment, so it can send
     the next ones only as the node's receive thread takes them."""
     main = os.getpid()
-    own = _thread_name(main, main)
+    names = thread_names(main)
+    own = names.get(main, "")
     changed = []
-    for tid in map(int, os.listdir("/proc/self/task")):
-        if tid in keep or (tid != main and _thread_name(main, tid) != own):
+    for tid, name in names.items():
+        if tid in keep or (tid != main and name != own):
             continue
         try:
             os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
@@ -444,14 +446,6 @@ def lower_compute_threads(nice: int, keep: set[int]) -> list[int]:
         except OSError:  # the thread ended meanwhile
             pass
     return changed
-
-
-def _thread_name(pid: int, tid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/task/{tid}/comm") as f:
-            return f.read().strip()
-    except OSError:
-        return ""
 
 
 def _spin(executor) -> None:

@@ -737,7 +737,7 @@ MUTATIONS = [
       ("tests/test_tf.py::test_the_planner_grid_height_band_at_its_edges_in_metres",)),
     # --- under load: priorities, the map's QoS and hold, the pace benchmark's accounting
     M("load: every thread lowered, the middleware's too", "occmae_ros/occupancy_node.py",
-      "if tid in keep or (tid != main and _thread_name(main, tid) != own):", "if tid in keep:",
+      "if tid in keep or (tid != main and name != own):", "if tid in keep:",
       ("tests/test_under_load.py::test_only_the_compute_threads_are_lowered",)),
     M("load: the niceness subtracted", "occmae_ros/occupancy_node.py",
       "min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice)", "max(0, os.getpriority(os.PRIO_PROCESS, tid) - nice)",
