@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, ouster_like, processor, table  # noqa: E402
 
+from occmae_ros.live_run import stop_process  # noqa: E402
+
 TOPIC = "/points"
 HZ = 10.0
 SETUPS = {"alone": (False, False), "map": (True, False), "consumer": (False, True), "all": (True, True)}
@@ -139,16 +141,6 @@ def consume() -> None:
 
 
 # ----------------------------------------------------------------------------------------------- the measurer
-def _interrupt(proc: subprocess.Popen, timeout: float = 20.0) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def _env(transport: str) -> dict[str, str]:
     """This environment with ``transport`` for an occmae process (``default``: Fast DDS's own) or the driver."""
     env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
@@ -250,7 +242,7 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
     finally:
         cpu.stop()
         for p in procs[::-1]:
-            _interrupt(p)
+            stop_process(p, interrupt=True)
         executor.shutdown()
         me.destroy_node()
         rclpy.shutdown()

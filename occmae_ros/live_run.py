@@ -20,17 +20,20 @@ from pathlib import Path
 import numpy as np
 
 
-def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = False) -> str:
-    """SIGTERM ``proc`` (a text-mode Popen with stdout piped), SIGKILL it after ``timeout`` s; its output.
+def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = False, interrupt: bool = False
+                 ) -> str:
+    """SIGTERM ``proc`` (``interrupt``: SIGINT, what a node's user sends with Ctrl-C), SIGKILL it after
+    ``timeout`` s; its output ("" when its stdout is not piped, or it had already exited).
 
     ``group``: SIGINT to ``proc``'s process group instead (a ``ros2 run`` started with ``start_new_session``:
     SIGTERM to the ``ros2`` process alone would leave the node it started running)."""
     import signal
 
-    if group:
-        os.killpg(proc.pid, signal.SIGINT)
-    else:
-        proc.terminate()
+    if proc.poll() is None:
+        if group:
+            os.killpg(proc.pid, signal.SIGINT)
+        else:
+            proc.send_signal(signal.SIGINT if interrupt else signal.SIGTERM)
     try:
         out, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
@@ -39,7 +42,7 @@ def stop_process(proc: subprocess.Popen, timeout: float = 20.0, group: bool = Fa
         else:
             proc.kill()
         out, _ = proc.communicate()
-    return out
+    return out or ""
 
 
 def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | None = None,
