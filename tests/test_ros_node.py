@@ -26,6 +26,7 @@ from std_msgs.msg import Float32MultiArray  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 
 from occmae_ros.live_run import stop_process  # noqa: E402
+from tests.ros_helpers import wait  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -58,12 +59,7 @@ class Listener:
             return len(self.got[key])
 
     def wait(self, pred, timeout=60.0) -> bool:
-        end = time.time() + timeout
-        while time.time() < end:
-            if pred():
-                return True
-            time.sleep(0.05)
-        return False
+        return wait(pred, timeout)
 
     def quiet(self, seconds: float = 2.0, timeout: float = 60.0) -> bool:
         """Wait until no output has arrived for ``seconds`` (late answers of an earlier test, on a loaded machine)."""
