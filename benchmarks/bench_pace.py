@@ -241,15 +241,14 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
         threads = cpu.totals()
     finally:
         cpu.stop()
-        for p in procs[::-1]:
-            stop_process(p, interrupt=True)
+        outputs = {p.pid: stop_process(p, interrupt=True) for p in procs[::-1]}
         executor.shutdown()
         me.destroy_node()
         rclpy.shutdown()
         log.close()
         if map_log is not None:
             map_log.close()
-    consumed = json.loads(consumer.stdout.read().strip().splitlines()[-1]) if consumer else {}
+    consumed = json.loads(outputs[consumer.pid].strip().splitlines()[-1]) if consumer else {}
     with lock:
         lat = np.array([ms for _, ms in answers])
         stamps = np.array([s for s, _ in answers])

@@ -165,7 +165,9 @@ def write_simulated_bag(path: str | Path, sensor: str, frames: int, seed: int = 
     sim = Simulation(sensor, seed, length, drive)
     topic = topic or sim.sensor.topic
     ident = np.array([0.0, 0.0, 0.0, 1.0])
-    spec = {"sensor": sensor, "seed": seed, "frames": frames, "street_length_m": length}
+    spec = {"sensor": sensor, "seed": seed, "frames": frames}  # a default drive's bag as it always was
+    if length != 600.0:
+        spec["street_length_m"] = length
     if drive is not None:
         spec["drive"] = drive.to_dict()
     with BagWriter(path) as writer:
