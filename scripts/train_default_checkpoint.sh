@@ -11,7 +11,8 @@
 #
 # Resumable: the work lives in $OCCMAE_WORK (default build/default_checkpoint); stopped at any point (Ctrl-C,
 # SIGTERM, a reboot), the same command continues where it stopped, to the same weights. DRIVES (default 320),
-# FRAMES (sweeps per drive, default 40) and SEED (default 100) set the corpus; each gets its own work folder.
+# FRAMES (sweeps per drive, default 40) and SEED (default 100) set the corpus, TRAIN_SEED (default 0) the
+# training's initialisation, order and masking; each gets its own work folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/bootstrap.sh
@@ -19,11 +20,12 @@ out=${1:-occmae_ros/checkpoints/realtime_sim.pth}
 drives=${DRIVES:-320}
 frames=${FRAMES:-40}
 seed=${SEED:-100}
-work=${OCCMAE_WORK:-build/default_checkpoint}/drives_${drives}_seed_${seed}${FRAMES:+_frames_$FRAMES}
+train_seed=${TRAIN_SEED:-0}
+work=${OCCMAE_WORK:-build/default_checkpoint}/drives_${drives}_seed_${seed}${FRAMES:+_frames_$FRAMES}${TRAIN_SEED:+_train_$TRAIN_SEED}
 occmae=.venv/bin/occmae
 mkdir -p "$work"
 $occmae simulate --drives "$drives" --frames "$frames" --seed "$seed" --out "$work/fleet"
-pretrain=(--preset realtime --epochs 1 --batch-size 2 --seed 0 --checkpoint-every 200
+pretrain=(--preset realtime --epochs 1 --batch-size 2 --seed "$train_seed" --checkpoint-every 200
           --index-cache "$work/sources.json" --out "$work/run")
 if [[ ! -f $work/run/final.pth ]]; then
   if [[ -f $work/run/last.pth ]]; then
@@ -37,7 +39,7 @@ fi
 # 50 m about as many completed voxels that rays crossed are free as occupied). On real drives 00, 01 and 03,
 # carving raised IoU beyond 50 m and lowered it at 30-50 m (docs/results.md, "Carving the sweep's own free
 # space"); 02 and 04 stay held out of that choice.
-online=(--epochs 1 --window 5 --dropout 0 --seed 0 --carve-beyond 50 --checkpoint-every 500 --out "$work/online")
+online=(--epochs 1 --window 5 --dropout 0 --seed "$train_seed" --carve-beyond 50 --checkpoint-every 500 --out "$work/online")
 if [[ ! -f $work/online/online.pth ]]; then
   if [[ -f $work/online/last_online.pth ]]; then
     $occmae train-online "$work/run/final.pth" "$work/fleet" "${online[@]}" --resume
