@@ -107,31 +107,40 @@ def main() -> None:
 
 
 def plot(runs: dict, drives: list[str], path: str) -> None:
+    """Held-out IoU against sweeps trained, both judges; a seed group (``LABEL#SEED``) as its median with the
+    range of its seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
+    groups: dict[str, list[dict]] = {}
+    for label, run in runs.items():
+        groups.setdefault(label.split("#")[0], []).append(run)
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharex=True)
     for ax, (key, title) in zip(axes, (("iou", "+-5 sweeps, known space"), ("single", "next 5 sweeps"))):
+        pick = (lambda r, d: r["drives"][d]["iou"]) if key == "iou" else (lambda r, d: r["drives"][d]["next5"]["single"])
         for d, marker in zip(drives, "os^v"):
-            pts = sorted((run["sweeps"], run["drives"][d]["iou"] if key == "iou" else run["drives"][d]["next5"]["single"])
-                         for run in runs.values())
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], marker=marker, label=f"output, drive {d}")
+            rows = sorted((float(np.median([r["sweeps"] for r in g])), [pick(r, d) for r in g]) for g in groups.values())
+            x = [r[0] for r in rows]
+            mid = np.array([np.median(v) for _, v in rows])
+            err = np.array([[m - min(v), max(v) - m] for m, (_, v) in zip(mid, rows)]).T
+            line = ax.errorbar(x, mid, yerr=err, marker=marker, capsize=4, label=f"output, drive {d} (median, seeds' range)")
+            color = line[0].get_color()
             base = next(iter(runs.values()))["drives"][d]
-            color = ax.lines[-1].get_color()
             ax.axhline(base["input"] if key == "iou" else base["next5"]["input"], ls="--", lw=1, color=color,
                        label=f"input, drive {d}")
             if key == "iou":
                 ax.axhline(base["input"] + 0.05, ls=":", lw=1, color=color, label=f"target (input + 0.05), {d}")
         ax.set_xscale("log")
-        sweeps = sorted({run["sweeps"] for run in runs.values()})
-        ax.set_xticks(sweeps, [f"{n:,}" for n in sweeps])
+        ticks = sorted({float(np.median([r["sweeps"] for r in g])) for g in groups.values()})
+        ax.set_xticks(ticks, [f"{n:,.0f}" for n in ticks])
         ax.minorticks_off()
         ax.set_xlabel("simulated sweeps trained (both stages, near-duplicates left out)")
         ax.set_ylabel("IoU on held-out KITTI drives")
         ax.set_title(title)
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")
