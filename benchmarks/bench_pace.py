@@ -163,7 +163,8 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
     with_map, with_consumer = SETUPS[setup]
     bindir = Path(sys.executable).parent
     env = _env("")
-    env["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+    # the caller's domain when it has one (a test worker's private one: another worker's nodes must not answer)
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     params = [*node_params] + (["publish_bev_features:=true"] if with_consumer else [])
