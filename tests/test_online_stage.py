@@ -166,7 +166,7 @@ def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_trains_the_weig
     from tests.conftest import ROOT
 
     script = str(ROOT / "scripts" / "train_default_checkpoint.sh")
-    env = {**os.environ, "DRIVES": "2", "FRAMES": "8", "SEED": "4", "OMP_NUM_THREADS": "2"}
+    env = {**os.environ, "DRIVES": "2", "FRAMES": "8", "SEED": "4"}  # one thread: the other test worker is timed
     straight = subprocess.run([script, str(tmp_path / "straight.pth")], env={**env, "OCCMAE_WORK": str(tmp_path / "a")},
                               capture_output=True, text=True, timeout=600)
     assert straight.returncode == 0, straight.stderr[-3000:]
