@@ -21,9 +21,9 @@ def rss_mib(pid: int) -> float:
     return float("nan")
 
 
-def thread_names(pid: int) -> dict[int, str]:
-    """{thread id: its name (``comm``; the main thread's is the process's)} of every thread of ``pid`` alive now
-    ({} once it exited)."""
+def _task_files(pid: int, name: str) -> dict[int, str]:
+    """{thread id: the text of /proc/PID/task/TID/``name``} of every thread of ``pid`` alive now ({} once it
+    exited; a thread that ends meanwhile is left out)."""
     out: dict[int, str] = {}
     try:
         tids = os.listdir(f"/proc/{pid}/task")
@@ -31,10 +31,16 @@ def thread_names(pid: int) -> dict[int, str]:
         return out
     for tid in tids:
         try:
-            out[int(tid)] = Path(f"/proc/{pid}/task/{tid}/comm").read_text().strip()
-        except OSError:  # the thread ended meanwhile
+            out[int(tid)] = Path(f"/proc/{pid}/task/{tid}/{name}").read_text()
+        except OSError:
             continue
     return out
+
+
+def thread_names(pid: int) -> dict[int, str]:
+    """{thread id: its name (``comm``; the main thread's is the process's)} of every thread of ``pid`` alive now
+    ({} once it exited)."""
+    return {tid: text.strip() for tid, text in _task_files(pid, "comm").items()}
 
 
 def thread_times(pid: int) -> dict[int, tuple[str, float]]:
@@ -42,18 +48,10 @@ def thread_times(pid: int) -> dict[int, tuple[str, float]]:
     The main thread is named ``main`` (the others inherit the process's name unless they set their own)."""
     tick = os.sysconf("SC_CLK_TCK")
     out: dict[int, tuple[str, float]] = {}
-    try:
-        tids = os.listdir(f"/proc/{pid}/task")
-    except OSError:
-        return out
-    for tid in tids:
-        try:
-            text = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
-        except OSError:
-            continue
-        name = "main" if int(tid) == pid else text[text.index("(") + 1:text.rindex(")")]
+    for tid, text in _task_files(pid, "stat").items():
+        name = "main" if tid == pid else text[text.index("(") + 1:text.rindex(")")]
         fields = text[text.rindex(")") + 2:].split()  # fields[11], fields[12]: utime, stime (clock ticks)
-        out[int(tid)] = (name, (int(fields[11]) + int(fields[12])) / tick)
+        out[tid] = (name, (int(fields[11]) + int(fields[12])) / tick)
     return out
 
 
