@@ -7,7 +7,7 @@ import logging
 import math
 import os
 import sys
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from occmae_core.errors import CheckpointError
 from occmae_core.pointcloud2 import PointCloudLayoutError
@@ -16,6 +16,9 @@ from occmae_core.sources import BagReadError, PointFileError, SourceError
 #: Errors that mean "this input (or the disk) is bad", reported as one line without a traceback.
 INPUT_ERRORS = (BagReadError, PointFileError, SourceError, PointCloudLayoutError, CheckpointError, OSError,
                 ValueError, FloatingPointError)
+
+if TYPE_CHECKING:
+    from occmae_core.sources.dedup import DedupParams
 
 
 def _info(args: argparse.Namespace) -> int:
@@ -62,7 +65,6 @@ def _pretrain(args: argparse.Namespace) -> int:
     import os
 
     from occmae_core.config import OccMAEConfig, preset
-    from occmae_core.sources.dedup import DedupParams
     from occmae_core.train.corpus import Sampling
     from occmae_core.train.loop import EXIT_INTERRUPTED, PretrainOptions, TrainingInterrupted, pretrain
 
@@ -78,8 +80,7 @@ def _pretrain(args: argparse.Namespace) -> int:
                            shuffle_buffer=args.shuffle_buffer, seed=args.seed, checkpoint_every=args.checkpoint_every,
                            resume=args.resume, device=args.device, augment=not args.no_augment,
                            skip_bad=args.skip_bad,
-                           dedup=DedupParams(not args.no_dedup, args.dedup_distance, args.dedup_angle,
-                                             args.dedup_overlap, args.dedup_cell),
+                           dedup=_dedup_params(args),
                            sampling=Sampling(args.every, args.keep_fraction, args.max_frames),
                            interleave=args.interleave, index_cache=Path(args.index_cache) if args.index_cache else None,
                            index_workers=args.index_workers)
@@ -194,14 +195,13 @@ def write_json(path: str, results: dict, metadata: dict) -> None:
 
 
 def _train_online(args: argparse.Namespace) -> int:
-    from occmae_core.sources.dedup import DedupParams
     from occmae_core.train.loop import EXIT_INTERRUPTED, TrainingInterrupted
     from occmae_core.train.online import train_online
 
     for name in ("workers", "calibration_frames"):
         if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)}: at least 1")
-    dedup = DedupParams(enabled=not args.no_dedup, distance_m=args.dedup_distance, angle_deg=args.dedup_angle)
+    dedup = _dedup_params(args)
     try:
         path = train_online(args.checkpoint, args.sources, args.out, args.epochs, args.lr, args.window,
                             args.min_sweeps, args.dropout, args.seed, args.topic, args.poses, skip_bad=args.skip_bad,
@@ -264,6 +264,39 @@ class _HelpFormatter(argparse.HelpFormatter):
                 or action.default == argparse.SUPPRESS or not action.option_strings):
             return text
         return f"{text} (default: {action.default})"
+
+
+def _dedup_params(args: argparse.Namespace) -> DedupParams:
+    """The :class:`DedupParams` of :func:`_add_dedup_arguments`'s options (the coarse-cell rule's defaults where
+    the command has no such options)."""
+    from occmae_core.sources.dedup import DedupParams
+
+    d = DedupParams()
+    return DedupParams(not args.no_dedup, args.dedup_distance, args.dedup_angle,
+                       getattr(args, "dedup_overlap", d.overlap), getattr(args, "dedup_cell", d.cell_m))
+
+
+def _add_dedup_arguments(q: argparse.ArgumentParser, without_poses: bool) -> None:
+    """The near-duplicate options of ``pretrain`` and ``train-online`` (defaults: :class:`DedupParams`'s);
+    ``without_poses``: also the coarse-cell rule for sources without poses (pretraining reads those)."""
+    from occmae_core.sources.dedup import DedupParams
+
+    d = DedupParams()
+    rule = ("a frame is left out when the sensor moved less than --dedup-distance and turned less than "
+            "--dedup-angle since the last kept one")
+    rule += (", or, in a source without poses, when --dedup-overlap of its occupied coarse cells were occupied in "
+             "the last kept one)" if without_poses else "; every frame still counts for the truth)")
+    q.add_argument("--no-dedup", action="store_true", help=f"train on every frame, near-duplicates too (by default {rule}")
+    q.add_argument("--dedup-distance", type=float, default=d.distance_m, help="metres the sensor must move for a "
+                   "frame to count as new")
+    q.add_argument("--dedup-angle", type=float, default=d.angle_deg, help="degrees the sensor must turn for a "
+                   "frame to count as new")
+    if without_poses:
+        q.add_argument("--dedup-overlap", type=float, default=d.overlap, help="without poses: share (0..1) of a "
+                       "frame's occupied coarse cells, occupied in the last kept frame too, from which it is a "
+                       "duplicate")
+        q.add_argument("--dedup-cell", type=float, default=d.cell_m, help="without poses: edge (m) of the coarse "
+                       "cells")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -350,17 +383,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")
-    q.add_argument("--no-dedup", action="store_true", help="train on every frame, near-duplicates too (by default a "
-                   "frame is skipped when the sensor moved less than --dedup-distance and turned less than "
-                   "--dedup-angle since the last kept one, or, in a source without poses, when --dedup-overlap of "
-                   "its occupied coarse cells were occupied in the last kept one)")
-    q.add_argument("--dedup-distance", type=float, default=0.2, help="metres the sensor must move for a frame to "
-                   "count as new")
-    q.add_argument("--dedup-angle", type=float, default=2.0, help="degrees the sensor must turn for a frame to "
-                   "count as new")
-    q.add_argument("--dedup-overlap", type=float, default=0.9, help="without poses: share (0..1) of a frame's "
-                   "occupied coarse cells, occupied in the last kept frame too, from which it is a duplicate")
-    q.add_argument("--dedup-cell", type=float, default=1.0, help="without poses: edge (m) of the coarse cells")
+    _add_dedup_arguments(q, without_poses=True)
     q.add_argument("--every", type=int, default=1, help="keep every N-th frame of each source (after duplicates "
                    "are skipped)")
     q.add_argument("--keep-fraction", type=float, default=1.0, help="keep each frame with this probability "
@@ -407,13 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--skip-bad", action="store_true", help="damaged bags (cut short, failing CRCs, wrong "
                    "metadata): use the frames still readable and skip bags with none, reporting each (without it a "
                    "damaged bag stops the command before any work, naming the file and what is readable)")
-    q.add_argument("--no-dedup", action="store_true", help="train on every frame, near-duplicates too (by default "
-                   "a frame is left out when the sensor moved less than --dedup-distance and turned less than "
-                   "--dedup-angle since the last kept one; every frame still counts for the truth)")
-    q.add_argument("--dedup-distance", type=float, default=0.2, help="metres the sensor must move for a frame to "
-                   "count as new")
-    q.add_argument("--dedup-angle", type=float, default=2.0, help="degrees the sensor must turn for a frame to "
-                   "count as new")
+    _add_dedup_arguments(q, without_poses=False)
     q.add_argument("--workers", type=int, help="processes building the ground truth, one drive each (default: "
                    "the cores)")
     q.add_argument("--calibration-frames", type=int, default=400, help="frames (drawn with --seed) on which the "
