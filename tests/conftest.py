@@ -17,6 +17,10 @@ ROOT = Path(__file__).resolve().parents[1]
 WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # "gw0", "gw1", ...; None outside xdist
 if WORKER:
     os.environ["OMP_NUM_THREADS"] = "1"
+    # The few tests that compute on two threads share the cores with the other worker: OpenMP threads that spin
+    # while they wait for a descheduled partner take the cores from it (a training run beside another job fell
+    # from 1.7 to 0.25 steps/s); waiting passively they sleep.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 # A private DDS domain for this test run, on this machine only, inherited by every process the tests start: one per
 # worker, so that two workers' nodes never hear each other's topics.
 if WORKER:

@@ -261,7 +261,7 @@ def test_a_run_writes_what_it_read_and_skips_the_parked_robot(fleet, tmp_path):
 
 def test_resume_with_data_loader_workers_trains_the_frames_of_an_uninterrupted_run(fleet, tmp_path):
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)  # deterministic kernels (loop.deterministic_algorithms): thread order does not matter
+    torch.set_num_threads(1)  # the threads' order is test_train's two-thread test's: these sweeps are too small
     try:
         sources = [fleet / "robot_0"]  # 12 + 10 frames, 14 after de-duplication
         pretrain(preset("realtime"), _opts(sources, tmp_path / "straight", workers=2))

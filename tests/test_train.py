@@ -146,7 +146,9 @@ def test_resume_continues_exactly(small_bag, tmp_path):
                                max_steps=steps, progress=False, resume=resume, device="cpu")
     cfg = preset("realtime")
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)  # deterministic kernels (loop.deterministic_algorithms): thread order does not matter
+    # one thread: a VLP-16's sweeps are too small for torch to split a sum over threads, so a second one would
+    # only compete with the other test worker (the threads' order: test_two_runs_of_one_seed_on_two_threads...)
+    torch.set_num_threads(1)
     pretrain(cfg, opts(tmp_path / "straight", 5))
     pretrain(cfg, opts(tmp_path / "split", 2))
     first = load_checkpoint(tmp_path / "split" / "last.pth")
@@ -211,11 +213,11 @@ def test_checkpoints_written_before_the_shortcut_load_as_they_were_built(tmp_pat
 
 def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_uninterrupted_run(small_bag, tmp_path):
     out = tmp_path / "run"
-    # two threads: the run's deterministic kernels make the resumed run comparable whatever the threads' order
+    # one thread, as the suite's workers (the threads' order is test_two_runs_of_one_seed_on_two_threads...'s)
     proc = subprocess.Popen(OCCMAE + ["pretrain", str(small_bag), "--preset", "realtime", "--epochs", "50",
                                       "--batch-size", "1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "OMP_NUM_THREADS": "2"})
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
     wait_for_steps(out, 2)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
@@ -230,7 +232,7 @@ def test_sigterm_saves_a_checkpoint_exits_as_interrupted_and_resume_matches_an_u
         return PretrainOptions(sources=[str(small_bag)], out_dir=folder, epochs=50, batch_size=1, resume=resume,
                                max_steps=stopped + 2, progress=False, device="cpu")
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     try:
         pretrain(preset("realtime"), opts(out, True))
         pretrain(preset("realtime"), opts(tmp_path / "straight", False))
