@@ -120,6 +120,12 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
                 last["map_grid_known"] = int(np.count_nonzero(np.asarray(msg.data) >= 0))
         node.create_subscription(PointCloud2, "/local_map_node/local_map", on_map, latched, raw=True)
         node.create_subscription(OccupancyGrid, "/local_map_node/local_map_grid", on_map_grid, latched)
+    def map_caught_up() -> bool:
+        """Every answer the node published is fused or dropped for want of a pose, by the map's diagnostics."""
+        with lock:
+            m = last.get("map", {})
+            return int(m.get("fused", 0)) + int(m.get("dropped_without_pose", 0)) >= len(answers)
+
     ex = SingleThreadedExecutor()
     ex.add_node(node)
     spin = threading.Thread(target=ex.spin, daemon=True)
@@ -142,6 +148,10 @@ def run(bag: str, checkpoint: str | None = None, rate: float = 1.0, png: str | N
         if player.returncode != 0:
             raise RuntimeError(f"bag_player failed:\n{player.stderr[-3000:]}")
         time.sleep(2.0)  # let the last frame through (and the map node's diagnostics of it)
+        # the map's thread runs below the model's priority: on busy cores it fuses the last answers later
+        deadline = time.time() + 30.0
+        while local_map and not map_caught_up() and time.time() < deadline and map_proc.poll() is None:
+            time.sleep(0.2)
         node.destroy_publisher(warm)
     finally:
         ex.shutdown()
