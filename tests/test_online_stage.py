@@ -113,6 +113,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return torch.load(path, map_location="cpu", weights_only=True)["model"]
 
 
+@pytest.mark.long
 def test_a_stopped_online_stage_resumes_to_the_weights_of_an_unbroken_run_on_two_threads(stop_bag, drive_bag,
                                                                                           tmp_path):
     args = [bundled(), str(stop_bag), str(drive_bag), "--epochs", "3", "--window", "2", "--seed", "4",
@@ -160,6 +161,7 @@ def test_resume_with_other_arguments_or_nothing_to_resume_names_what_differs(dri
                      carve_beyond=np.inf, resume=True, progress=False)
 
 
+@pytest.mark.long
 def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_trains_the_weights_of_an_unbroken_run(tmp_path):
     """scripts/train_default_checkpoint.sh itself on a tiny fleet (2 drives of 8 sweeps, motorway and urban): SIGINT to its process
     group during the masked stage, then the same command again, against one run never stopped."""

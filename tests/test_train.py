@@ -659,6 +659,7 @@ def test_a_nan_loss_stops_naming_the_step_and_frame_or_is_skipped(tmp_path):
     assert "000002.bin[2]: 1 points with a non-finite intensity dropped" in res.stderr
 
 
+@pytest.mark.long
 def test_two_runs_of_one_seed_on_two_threads_train_the_same_weights(tmp_path):
     """The backward of indexing sums in thread order on the CPU unless the run's kernels are deterministic; it
     shows on full 64-beam sweeps (a VLP-16's are too small for torch to split the sum over threads)."""
