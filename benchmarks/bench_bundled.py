@@ -1,7 +1,7 @@
 """Candidates for the bundled checkpoint on held-out real drives, on both judges, beside the input.
 
     python benchmarks/bench_bundled.py --checkpoint LABEL=PATH [--checkpoint LABEL=PATH ...]
-        [--drives 02 04] [--json FILE] [--png FILE]
+        [--drives 02 04] [--json FILE] [--png FILE] [--previous FILE]
 
 For every checkpoint and every drive (KITTI odometry 02 and 04 by default: no training or choice saw them):
 
@@ -58,10 +58,13 @@ def main() -> None:
     ap.add_argument("--drives", nargs="+", default=["02", "04"], help="KITTI odometry drives (held out)")
     ap.add_argument("--json", help="write every figure to this JSON file")
     ap.add_argument("--png", help="write held-out IoU against sweeps trained to this PNG")
+    ap.add_argument("--previous", help="a --json file of an earlier run of this script (the same judging code): its "
+                    "checkpoints join the table, the spreads and the picture without being judged again, and its "
+                    "OctoMap figures are reused")
     args = ap.parse_args()
     seqs = odometry_sequences()
-    runs = {}
-    octomap: dict[str, float] = {}
+    runs = json.loads(Path(args.previous).read_text()) if args.previous else {}
+    octomap: dict[str, float] = {d: r["next5"]["octomap"] for run in runs.values() for d, r in run["drives"].items()}
     for spec in args.checkpoint:
         label, _, path = spec.partition("=")
         if not path or not Path(path).is_file():
