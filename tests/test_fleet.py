@@ -325,7 +325,7 @@ def _two_nodes(sources: list[Path], out: Path, *extra: str, stop_node: int | Non
 @pytest.mark.long
 def test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resume_matches(fleet, tmp_path):
     sources = [fleet / "robot_1"]  # 12 frames: 6 steps an epoch on 2 ranks
-    args = ("--epochs", "3", "--no-augment")
+    args = ("--epochs", "2", "--no-augment")
     for stop_node in (1, 0):
         out = tmp_path / f"stop{stop_node}"
         node0, node1 = _two_nodes(sources, out, *args, stop_node=stop_node)
@@ -338,7 +338,7 @@ def test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resum
         unsignalled = logs[1 - stop_node]
         assert "exitcode  : 75" in unsignalled or "exitcode: 75" in unsignalled, unsignalled[-3000:]
         ckpt = torch.load(out / "last.pth", weights_only=True)
-        assert 3 <= ckpt["global_step"] < 18 and ckpt["world_size"] == 2 and not (out / "final.pth").exists()
+        assert 3 <= ckpt["global_step"] < 12 and ckpt["world_size"] == 2 and not (out / "final.pth").exists()
         resumed = _two_nodes(sources, out, *args, "--resume")
         assert [r.returncode for r in resumed] == [0, 0], resumed[0].stdout[-3000:]
         assert sum("checkpoint: " in r.stdout for r in resumed) == 1  # only rank 0 prints it
