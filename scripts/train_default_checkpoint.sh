@@ -3,9 +3,9 @@
 # (licence-clean), at a fleet's scale: 320 simulated drives of 40 sweeps (12,800 sweeps; the four sensors in turn,
 # a new street each, parked to motorway, 30 % of the moving ones stopping once), near-duplicates skipped (about
 # 8,769 sweeps kept), realtime preset; masked pretraining (1 epoch at batch 2), then the online stage on the same
-# drives (1 epoch, ground truth from +-5 sweeps). About 2.5 hours on 2 cores (AMD EPYC Zen 2; rates of the
-# 32-drive run and of the full run's first steps): simulation 20 min, pretraining 43 min, ground truth 50 min,
-# online stage 35 min.
+# drives (1 epoch, ground truth from +-5 sweeps). About 2 h 50 min on 2 cores (AMD EPYC Zen 2, measured on the
+# full run): simulation 20 min, pretraining 54 min (4,385 steps), ground truth 57 min, online stage 40 min
+# (8,769 steps).
 #
 #   scripts/train_default_checkpoint.sh [OUT]   (default OUT: occmae_ros/checkpoints/realtime_sim.pth)
 #
