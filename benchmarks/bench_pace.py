@@ -407,7 +407,7 @@ def main() -> None:
         params = ", ".join(args.node_param) or "its defaults"
         print(f"10 Hz, real 64-beam clouds ({runs[0]['cloud_bytes'] / 1e6:.1f} MB, Ouster layout), driver RELIABLE "
               f"depth 10 in its own process on Fast DDS's defaults or occmae's profile; occupancy_node on {params} "
-              f"(its transport: occmae's profile; threads: num_threads 2, compute_nice 10 unless set above); "
+              f"(its transport: occmae's profile; threads: num_threads 2, compute_policy idle unless set above); "
               f"local_map_node on its defaults (one thread, nice 19); times in ms")
         print(table(["driver", "setup", "answered / sent", "dropped / lost / rejected", "accounting", "e2e p50",
                      "e2e p90", "e2e p99", "node processing p50", "input age p50 / p99", "wait p50 / p99",

@@ -17,10 +17,10 @@ Outputs, at ``publish_rate`` Hz, RELIABLE and TRANSIENT_LOCAL (a planner or RViz
 ``~/local_map_grid`` (nav_msgs/OccupancyGrid of the height band: 100 occupied, 0 free, -1 unknown, nav2's trinary
 costmap values); ``/diagnostics`` once a second.
 
-It is a node of its own, in its own process, one thread and a lower priority (``nice``, 19: below the occupancy
-node's model threads at 10), so that fusing (about 15 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3)
-gives way to the occupancy node when the cores are busy; its middleware threads keep their priority, so the
-driver's clouds are still taken as they come. It fuses the newest cloud and skips the ones it had no time for.
+It is a node of its own, in its own process, one thread and a lower priority (``nice``, 19), so that fusing (about
+15 ms per 64-beam cloud on one thread of a 2-core AMD Zen 3) gives way to every thread of normal priority when the
+cores are busy (the occupancy node's model, under SCHED_IDLE by default, is the one it does not yield to); its
+middleware threads keep their priority, so the driver's clouds are still taken as they come. It fuses the newest cloud and skips the ones it had no time for.
 """
 from __future__ import annotations
 
@@ -110,8 +110,9 @@ class LocalMapNode(Node):
                                                  "in the odometry's child frame, when they differ (m, rad)"))
         p("num_threads", 1, _describe("torch CPU threads", 1, 256, integer=True))
         p("nice", 19, _describe("added to the niceness of the node's thread at start (the middleware's threads, "
-                                "started before, keep theirs): the occupancy node's model, at its compute_nice "
-                                "of 10, comes first when the cores are busy", 0, 19, integer=True))
+                                "started before, keep theirs): the map yields to every thread of normal priority "
+                                "but the occupancy node's model, which runs under SCHED_IDLE by default",
+                                0, 19, integer=True))
         g = lambda n: self.get_parameter(n).value
         torch.set_num_threads(int(g("num_threads")))
         if int(g("nice")):

@@ -7,8 +7,8 @@ dropped. (rclpy's own deserialization of a 5.8 MB cloud copies its data into a P
 thread, competing with the model for the two cores: measured in ``benchmarks/bench_pipeline.py``.) The worker runs on the main thread and
 the executor on a second one: spconv and torch run this model about 1.8 times slower from a secondary Python
 thread on these CPUs (130 ms against 250 ms per 64-beam scan, measured), and the executor only waits. The model's
-threads (the main thread and torch's workers) run at a lower priority (``compute_nice``) than the executor and the
-middleware's receive threads, which then put a fragmented cloud together as it arrives. A cloud that cannot be decoded is
+threads (the main thread and torch's workers) run under Linux's SCHED_IDLE (``compute_policy``), below the executor
+and the middleware's receive threads, which then take a core the moment a fragment of a cloud arrives. A cloud that cannot be decoded is
 rejected with one warning that names the problem; the node goes on with the next one.
 """
 from __future__ import annotations
@@ -60,7 +60,7 @@ OUTPUT_QOS = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=2, reliability
 PARAMETER_NAMES = ("checkpoint", "device", "intensity_field", "intensity_scale", "min_range", "max_range", "model_range",
                    "keep_pace", "bev_z_min", "bev_z_max", "keep_input", "publish_occupancy", "publish_grid",
                    "publish_features", "publish_bev_features", "publish_markers", "max_markers", "input_qos",
-                   "num_threads", "compute_nice", "encoder", "threshold", "carve_beyond")
+                   "num_threads", "compute_policy", "compute_nice", "encoder", "threshold", "carve_beyond")
 
 
 def default_checkpoint() -> str:
@@ -104,9 +104,12 @@ class OccupancyNode(Node):
         p("max_markers", 20000, _describe("voxels in ~/occupancy_markers at most", 1, 1_000_000, integer=True))
         p("input_qos", "best_available", _describe("best_available, sensor_data, reliable or system_default"))
         p("num_threads", 2, _describe("torch CPU threads", 1, 256, integer=True))
-        p("compute_nice", 10, _describe("added to the niceness of the model's threads (not the middleware's): "
-                                        "the receive threads take a core as soon as a cloud's fragments arrive; "
-                                        "0: off", 0, 19, integer=True))
+        p("compute_policy", "idle", _describe("how the model's threads (not the middleware's) yield the cores: "
+                                              "idle (Linux SCHED_IDLE: any other thread that wakes preempts "
+                                              "them at once), nice (add compute_nice to their niceness) or "
+                                              "normal"))
+        p("compute_nice", 10, _describe("with compute_policy nice: added to the niceness of the model's threads",
+                                        0, 19, integer=True))
         p("encoder", "auto", _describe("encoder implementation: auto, spconv, float32 or bfloat16 (auto: the "
                                        "fast CPU path, native kernels where they build, bfloat16 where the CPU "
                                        "has it; spconv on CUDA)"))
@@ -192,7 +195,7 @@ class OccupancyNode(Node):
         self.max_markers = int(get("max_markers"))
 
     def _on_params(self, params) -> SetParametersResult:
-        fixed = {"checkpoint", "device", "input_qos", "num_threads", "compute_nice", "encoder"}
+        fixed = {"checkpoint", "device", "input_qos", "num_threads", "compute_policy", "compute_nice", "encoder"}
         changed = {q.name: q.value for q in params}
         if fixed & set(changed):
             return SetParametersResult(successful=False,
@@ -424,15 +427,25 @@ def name_this_thread(name: str) -> None:
         pass
 
 
-def lower_compute_threads(nice: int, keep: set[int]) -> list[int]:
-    """Add ``nice`` to the niceness of this process's compute threads (the main thread, which runs the model, and
-    torch's OpenMP workers: the threads that carry the process's own name), not to the middleware's threads (Fast
-    DDS names its own ``dds.*``) nor to the threads in ``keep`` (native ids); returns the thread ids changed.
+#: the values of the compute_policy parameter
+COMPUTE_POLICIES = ("idle", "nice", "normal")
 
-    Linux's niceness is per thread. The middleware's receive threads then take a core as soon as a fragment of
-    a cloud arrives, instead of waiting for the model's threads to yield it: a driver on Fast DDS's defaults
-    sends a 6 MB cloud as about 100 fragments of 64 KB through a 512 KB shared-memory segment, so it can send
-    the next ones only as the node's receive thread takes them."""
+
+def lower_compute_threads(policy: str, nice: int, keep: set[int]) -> list[int]:
+    """Lower this process's compute threads (the main thread, which runs the model, and torch's OpenMP workers:
+    the threads that carry the process's own name), not the middleware's threads (Fast DDS names its own
+    ``dds.*``) nor the threads in ``keep`` (native ids); returns the thread ids changed.
+
+    ``policy`` ``idle``: Linux's SCHED_IDLE, under which any other thread of normal policy that wakes takes the
+    core at once; ``nice``: ``nice`` added to their niceness (a woken thread may wait up to a time slice for a
+    thread of higher niceness); ``normal``: nothing. Both are per thread on Linux. A driver on Fast DDS's
+    defaults sends a 6 MB cloud as about 100 fragments of 64 KB through its 512 KB shared-memory segment and
+    overwrites the oldest when the node's receive thread is late to take them; each one lost is repaired by the
+    reliable protocol later, and the clouds behind it wait. Raises ValueError naming an unknown ``policy``."""
+    if policy not in COMPUTE_POLICIES:
+        raise ValueError(f"compute_policy {policy!r}: expected one of {', '.join(COMPUTE_POLICIES)}")
+    if policy == "normal":
+        return []
     main = os.getpid()
     names = thread_names(main)
     own = names.get(main, "")
@@ -441,9 +454,12 @@ def lower_compute_threads(nice: int, keep: set[int]) -> list[int]:
         if tid in keep or (tid != main and name != own):
             continue
         try:
-            os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
+            if policy == "idle":
+                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            else:
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
             changed.append(tid)
-        except OSError:  # the thread ended meanwhile
+        except ProcessLookupError:  # the thread ended meanwhile
             pass
     return changed
 
@@ -470,11 +486,20 @@ def main(args=None) -> None:
         executor.add_node(node)
         spinner = threading.Thread(target=_spin, args=(executor,), name="occmae-executor", daemon=True)
         spinner.start()
+        policy = str(node.get_parameter("compute_policy").value)
+        if policy not in COMPUTE_POLICIES:
+            node.get_logger().warning(f"compute_policy {policy!r} is not one of {list(COMPUTE_POLICIES)}; using idle")
+            policy = "idle"
         nice = int(node.get_parameter("compute_nice").value)
-        if nice:
-            changed = lower_compute_threads(nice, keep={spinner.native_id})
-            node.get_logger().info(f"compute threads at niceness +{nice} ({len(changed)} threads; the executor "
-                                   "and the middleware's stay as they were)")
+        try:
+            changed = lower_compute_threads(policy, nice, keep={spinner.native_id})
+        except PermissionError as exc:  # a sandbox that forbids it: the node still runs, at normal priority
+            node.get_logger().warning(f"compute_policy {policy}: the model's threads stay as they were ({exc})")
+            changed = []
+        if changed:
+            how = "under SCHED_IDLE" if policy == "idle" else f"at niceness +{nice}"
+            node.get_logger().info(f"compute threads {how} ({len(changed)} threads; the executor and the "
+                                   "middleware's stay as they were)")
         node.run_worker()
     except BaseException as exc:
         if not _shut_down_by_signal(exc):

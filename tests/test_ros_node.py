@@ -103,9 +103,9 @@ def start_node(*params: str) -> subprocess.Popen:
 
 @pytest.fixture(scope="module")
 def node(ros):
-    # compute_nice 0: the keep_pace test times the node, and at its default niceness (+10) the model yields to
-    # whatever else the machine runs at normal priority (the other test worker)
-    proc = start_node("threshold:=0.3", "compute_nice:=0")
+    # compute_policy normal: the keep_pace test times the node, and under its default SCHED_IDLE the model yields
+    # to whatever else the machine runs at normal priority (the other test worker)
+    proc = start_node("threshold:=0.3", "compute_policy:=normal")
     listener = Listener()
     ok = listener.wait(lambda: listener.count("diag") > 0, timeout=90)
     if not ok:

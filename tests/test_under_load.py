@@ -31,10 +31,11 @@ REALDATA = Path(os.environ.get("OCCMAE_REALDATA", str(ROOT.parent / "shared" / "
 RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
 
 
-def test_only_the_compute_threads_are_lowered():
-    """The main thread and torch's OpenMP workers gain the niceness; a middleware thread (named dds.*) and the
-    executor's thread keep theirs."""
-    script = textwrap.dedent("""
+@pytest.mark.parametrize("policy", ["idle", "nice"])
+def test_only_the_compute_threads_are_lowered(policy):
+    """The main thread and torch's OpenMP workers go under SCHED_IDLE (or gain the niceness); a middleware thread
+    (named dds.*) and the executor's thread keep their policy and niceness."""
+    script = textwrap.dedent(f"""
         import json, os, threading, torch
         from occmae_ros.occupancy_node import lower_compute_threads, name_this_thread
         torch.set_num_threads(2)
@@ -46,23 +47,39 @@ def test_only_the_compute_threads_are_lowered():
         dds = threading.Thread(target=named, args=("dds.rcv.7400",)); dds.start()
         exe = threading.Thread(target=named, args=("python",)); exe.start()
         import time; time.sleep(0.2)
-        changed = lower_compute_threads(7, keep={exe.native_id})
-        nice = {int(t): os.getpriority(os.PRIO_PROCESS, int(t)) for t in os.listdir("/proc/self/task")}
-        print(json.dumps({"main": os.getpid(), "dds": dds.native_id, "exe": exe.native_id, "changed": changed,
-                          "nice": nice, "before": os.getpriority(os.PRIO_PROCESS, exe.native_id)}))
+        changed = lower_compute_threads({policy!r}, 7, keep={{exe.native_id}})
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+        nice = {{t: os.getpriority(os.PRIO_PROCESS, t) for t in tids}}
+        sched = {{t: os.sched_getscheduler(t) for t in tids}}
+        print(json.dumps({{"main": os.getpid(), "dds": dds.native_id, "exe": exe.native_id, "changed": changed,
+                          "nice": nice, "sched": sched, "before": os.getpriority(os.PRIO_PROCESS, exe.native_id),
+                          "idle": os.SCHED_IDLE, "other": os.SCHED_OTHER}}))
         go.set()
     """)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout.strip().splitlines()[-1])
     nice = {int(k): v for k, v in r["nice"].items()}
+    sched = {int(k): v for k, v in r["sched"].items()}
     base = r["before"]  # the executor's, untouched: what every thread started with
-    assert nice[r["main"]] == base + 7
-    assert nice[r["dds"]] == base and nice[r["exe"]] == base
     omp = [t for t in nice if t not in (r["main"], r["dds"], r["exe"])]
     assert omp, "torch started no worker thread"
-    assert all(nice[t] == base + 7 for t in omp), nice
-    assert sorted(r["changed"]) == sorted([r["main"], *omp])
+    lowered = [r["main"], *omp]
+    for t in (r["dds"], r["exe"]):
+        assert nice[t] == base and sched[t] == r["other"], (t, nice, sched)
+    if policy == "idle":
+        assert all(sched[t] == r["idle"] and nice[t] == base for t in lowered), (nice, sched)
+    else:
+        assert all(sched[t] == r["other"] and nice[t] == base + 7 for t in lowered), (nice, sched)
+    assert sorted(r["changed"]) == sorted(lowered)
+
+
+def test_an_unknown_compute_policy_is_named():
+    from occmae_ros.occupancy_node import lower_compute_threads
+
+    with pytest.raises(ValueError, match="compute_policy 'fifo'.*idle, nice, normal"):
+        lower_compute_threads("fifo", 10, keep=set())
+    assert lower_compute_threads("normal", 10, keep=set()) == []
 
 
 @pytest.fixture(scope="module")
