@@ -225,7 +225,7 @@ def test_focal_loss_at_gamma_zero_is_weighted_bce_and_stable():
 @pytest.mark.long
 def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
     """The paper's encoder-decoder on its own (no shortcut, every voxel supervised, random last layer): 100 CPU
-    steps on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans far above
+    steps of one scan on 10 real scans raise masked-voxel recall at precision 0.2, and AP, on two held-out scans far above
     the same model untrained (both with BatchNorm statistics re-estimated the same way)."""
     import copy
 
@@ -242,7 +242,7 @@ def test_pretraining_on_real_scans_learns_to_complete_masked_voxels(realdata):
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     g = torch.Generator().manual_seed(1)
     for _ in range(100):
-        idx = torch.randint(len(train), (2,), generator=g)
+        idx = torch.randint(len(train), (1,), generator=g)
         out = model([train[i] for i in idx], g)
         opt.zero_grad()
         out.loss.backward()

@@ -162,16 +162,15 @@ def test_resume_with_other_arguments_or_nothing_to_resume_names_what_differs(dri
 
 
 @pytest.mark.long
-def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_trains_the_weights_of_an_unbroken_run(tmp_path):
-    """scripts/train_default_checkpoint.sh itself on a tiny fleet (2 drives of 8 sweeps, motorway and urban): SIGINT to its process
-    group during the masked stage, then the same command again, against one run never stopped."""
+def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_continues_from_its_checkpoint(tmp_path):
+    """scripts/train_default_checkpoint.sh itself on a tiny fleet (2 drives of 8 sweeps, motorway and urban): SIGINT
+    to its process group during the masked stage, then the same command again. What this adds to the stages' own
+    resume tests (test_train, test_online_stage: the same weights as an unbroken run) is the script's control
+    flow: it passes --resume to the stage that stopped, keeps the simulated fleet, and ends with the checkpoint."""
     from tests.conftest import ROOT
 
     script = str(ROOT / "scripts" / "train_default_checkpoint.sh")
     env = {**os.environ, "DRIVES": "2", "FRAMES": "8", "SEED": "4"}  # one thread: the other test worker is timed
-    straight = subprocess.run([script, str(tmp_path / "straight.pth")], env={**env, "OCCMAE_WORK": str(tmp_path / "a")},
-                              capture_output=True, text=True, timeout=600)
-    assert straight.returncode == 0, straight.stderr[-3000:]
     work = tmp_path / "b"
     cmd = [script, str(tmp_path / "split.pth")]
     proc = subprocess.Popen(cmd, env={**env, "OCCMAE_WORK": str(work)}, start_new_session=True, text=True,
@@ -188,11 +187,19 @@ def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_trains_the_weig
     assert proc.returncode == 75, (proc.returncode, stdout[-2000:], stderr[-3000:])
     assert (run / "last.pth").exists() and not (run / "final.pth").exists()
     stopped = torch.load(run / "last.pth", weights_only=True)["global_step"]
+    fleet = run.parent / "fleet"
+    bags = {p: p.stat().st_mtime_ns for p in fleet.rglob("*") if p.is_file()}
     again = subprocess.run(cmd, env={**env, "OCCMAE_WORK": str(work)}, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
-    # it went on from the step it stopped at (a fresh start would train the same weights too: deterministic)
+    # it went on from the step it stopped at, in the same run folder, with the same simulated drives
     assert 0 < stopped < 8 and f" {stopped}/8 [" in again.stderr and " 0/8 [" not in again.stderr
-    a, b = _weights(tmp_path / "straight.pth"), _weights(tmp_path / "split.pth")
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    fleet = json.loads((run.parent / "fleet" / "fleet.json").read_text())["drives"]
-    assert [d["sensor"] for d in fleet] == ["hdl32", "hdl64"] and len({d["seed"] for d in fleet}) == 2
+    assert {p: p.stat().st_mtime_ns for p in fleet.rglob("*") if p.is_file()} == bags
+    pretrained = torch.load(run / "final.pth", weights_only=True)
+    assert pretrained["global_step"] == 8
+    # the online stage started from the finished pretraining and the script copied its result
+    online = work / "drives_2_seed_4_frames_8" / "online" / "online.pth"
+    a, b = _weights(online), _weights(tmp_path / "split.pth")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert not torch.equal(a["shortcut.weight"], pretrained["model"]["shortcut.weight"])
+    fleet_json = json.loads((fleet / "fleet.json").read_text())["drives"]
+    assert [d["sensor"] for d in fleet_json] == ["hdl32", "hdl64"] and len({d["seed"] for d in fleet_json}) == 2

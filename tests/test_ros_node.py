@@ -566,6 +566,27 @@ def test_incompatible_qos_is_logged_with_the_fix(ros):
     assert "incompatible QoS" in out and "RELIABILITY" in out and "input_qos" in out, out[-2000:]
 
 
+def _process_in_group(pgid: int, comm: str) -> int:
+    """The pid of the process named ``comm`` in process group ``pgid`` (``ros2 run`` starts the node as a child)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            text = stat.read_text()
+        except OSError:
+            continue
+        name, rest = text[text.index("(") + 1:text.rindex(")")], text[text.rindex(")") + 2:].split()
+        if name == comm and int(rest[2]) == pgid:
+            return int(stat.parent.name)
+    raise AssertionError(f"no process {comm!r} in group {pgid}")
+
+
+def _thread_policies(pid: int) -> dict[str, set[int]]:
+    """Scheduling policies of ``pid``'s threads, by thread name."""
+    out: dict[str, set[int]] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out.setdefault((task / "comm").read_text().strip(), set()).add(os.sched_getscheduler(int(task.name)))
+    return out
+
+
 @pytest.mark.long
 def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2cli):
     """What a user types: ``ros2 run occmae_ros occupancy_node``; then ``ros2 param describe`` shows every
@@ -625,6 +646,10 @@ def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2
         assert set(outputs) == set(topics), sorted(set(topics) - set(outputs))
         for t, (_, _, marker) in topics.items():
             assert marker in outputs[t], (t, outputs[t][-500:])
+        # on its defaults the model's threads run under SCHED_IDLE, the middleware's at normal policy
+        policies = _thread_policies(_process_in_group(proc.pid, "occupancy_node"))
+        assert policies["occupancy_node"] == {os.SCHED_IDLE}, policies
+        assert {p for name, ps in policies.items() if name.startswith("dds.") for p in ps} == {os.SCHED_OTHER}
     finally:
         pub_node.destroy_node()
         out = stop_process(proc, group=True)

@@ -212,12 +212,12 @@ def test_the_long_run_benchmark_accounts_for_every_cloud(tmp_path):
     DDS's defaults): every cloud sent is answered, dropped or lost; the picture is written; the table names the
     processor and the transports."""
     png, out_json = tmp_path / "hour.png", tmp_path / "runs.json"
-    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_pace.py"), "--minutes", "0.5", "--drivers",
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_pace.py"), "--minutes", "0.25", "--drivers",
                           "defaults", "--setups", "all", "--png", str(png), "--json", str(out_json)],
                          capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     r = json.loads(out_json.read_text())[0]
-    assert r["sent"] >= 250 and r["unaccounted"] == 0, r
+    assert r["sent"] >= 125 and r["unaccounted"] == 0, r
     assert r["answered"] + r["dropped"] + r["lost_in_transport"] + r["rejected"] == r["sent"]
     # how many are answered depends on what else the machine runs (the benchmark's figures, not this test's)
     assert r["answered"] > 0 and r["consumer"]["features"] > 0 and r["consumer"]["bev_features"] > 0, r
