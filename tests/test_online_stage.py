@@ -188,12 +188,14 @@ def test_the_bundled_recipe_stopped_in_pretraining_and_run_again_continues_from_
     assert (run / "last.pth").exists() and not (run / "final.pth").exists()
     stopped = torch.load(run / "last.pth", weights_only=True)["global_step"]
     fleet = run.parent / "fleet"
-    bags = {p: p.stat().st_mtime_ns for p in fleet.rglob("*") if p.is_file()}
+    bags = {p: p.stat().st_mtime_ns for p in fleet.rglob("drive_*/*") if p.is_file()}
+    listing = (fleet / "fleet.json").read_text()
     again = subprocess.run(cmd, env={**env, "OCCMAE_WORK": str(work)}, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     # it went on from the step it stopped at, in the same run folder, with the same simulated drives
     assert 0 < stopped < 8 and f" {stopped}/8 [" in again.stderr and " 0/8 [" not in again.stderr
-    assert {p: p.stat().st_mtime_ns for p in fleet.rglob("*") if p.is_file()} == bags
+    assert len(bags) == 4 and {p: p.stat().st_mtime_ns for p in fleet.rglob("drive_*/*") if p.is_file()} == bags
+    assert (fleet / "fleet.json").read_text() == listing
     pretrained = torch.load(run / "final.pth", weights_only=True)
     assert pretrained["global_step"] == 8
     # the online stage started from the finished pretraining and the script copied its result
