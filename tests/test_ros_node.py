@@ -581,9 +581,11 @@ def _process_in_group(pgid: int, comm: str) -> int:
 
 def _thread_policies(pid: int) -> dict[str, set[int]]:
     """Scheduling policies of ``pid``'s threads, by thread name."""
+    from occmae_core.proc_stats import thread_names
+
     out: dict[str, set[int]] = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        out.setdefault((task / "comm").read_text().strip(), set()).add(os.sched_getscheduler(int(task.name)))
+    for tid, name in thread_names(pid).items():
+        out.setdefault(name, set()).add(os.sched_getscheduler(tid))
     return out
 
 
