@@ -38,7 +38,7 @@ from occmae_core.checkpoint import load_model
 from occmae_core.online import OnlinePredictor
 from occmae_core.pace import PaceKeeper
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
-from occmae_core.proc_stats import thread_names
+from occmae_core.compute_threads import COMPUTE_POLICIES, lower_compute_threads, restore_calling_thread
 from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
@@ -427,43 +427,6 @@ def name_this_thread(name: str) -> None:
         pass
 
 
-#: the values of the compute_policy parameter
-COMPUTE_POLICIES = ("idle", "nice", "normal")
-
-
-def lower_compute_threads(policy: str, nice: int, keep: set[int]) -> list[int]:
-    """Lower this process's compute threads (the main thread, which runs the model, and torch's OpenMP workers:
-    the threads that carry the process's own name), not the middleware's threads (Fast DDS names its own
-    ``dds.*``) nor the threads in ``keep`` (native ids); returns the thread ids changed.
-
-    ``policy`` ``idle``: Linux's SCHED_IDLE, under which any other thread of normal policy that wakes takes the
-    core at once; ``nice``: ``nice`` added to their niceness (a woken thread may wait up to a time slice for a
-    thread of higher niceness); ``normal``: nothing. Both are per thread on Linux. A driver on Fast DDS's
-    defaults sends a 6 MB cloud as about 100 fragments of 64 KB through its 512 KB shared-memory segment and
-    overwrites the oldest when the node's receive thread is late to take them; each one lost is repaired by the
-    reliable protocol later, and the clouds behind it wait. Raises ValueError naming an unknown ``policy``."""
-    if policy not in COMPUTE_POLICIES:
-        raise ValueError(f"compute_policy {policy!r}: expected one of {', '.join(COMPUTE_POLICIES)}")
-    if policy == "normal":
-        return []
-    main = os.getpid()
-    names = thread_names(main)
-    own = names.get(main, "")
-    changed = []
-    for tid, name in names.items():
-        if tid in keep or (tid != main and name != own):
-            continue
-        try:
-            if policy == "idle":
-                os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
-            else:
-                os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + nice))
-            changed.append(tid)
-        except ProcessLookupError:  # the thread ended meanwhile
-            pass
-    return changed
-
-
 def _spin(executor) -> None:
     """The executor's loop; a shutdown by signal ends it quietly, whatever callback it was running."""
     name_this_thread("occmae-exec")
@@ -479,6 +442,7 @@ def main(args=None) -> None:
     rclpy.init(args=args, signal_handler_options=rclpy.signals.SignalHandlerOptions.ALL)
     node = None
     spinner = None
+    changed: list[int] = []
     executor = rclpy.executors.SingleThreadedExecutor()
     try:
         node = OccupancyNode()
@@ -491,20 +455,29 @@ def main(args=None) -> None:
             node.get_logger().warning(f"compute_policy {policy!r} is not one of {list(COMPUTE_POLICIES)}; using idle")
             policy = "idle"
         nice = int(node.get_parameter("compute_nice").value)
+        niceness = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         try:
-            changed = lower_compute_threads(policy, nice, keep={spinner.native_id})
+            changed = lower_compute_threads(policy, nice, torch.get_num_threads())
         except PermissionError as exc:  # a sandbox that forbids it: the node still runs, at normal priority
             node.get_logger().warning(f"compute_policy {policy}: the model's threads stay as they were ({exc})")
             changed = []
         if changed:
             how = "under SCHED_IDLE" if policy == "idle" else f"at niceness +{nice}"
-            node.get_logger().info(f"compute threads {how} ({len(changed)} threads; the executor and the "
-                                   "middleware's stay as they were)")
+            node.get_logger().info(f"compute threads {how} (the main thread and its {len(changed) - 1} OpenMP "
+                                   "workers; rclpy's, the executor's and the middleware's stay as they were)")
         node.run_worker()
     except BaseException as exc:
         if not _shut_down_by_signal(exc):
             raise
+        if isinstance(exc, KeyboardInterrupt):
+            # SIGINT: rclpy's signal thread shuts the context down while this thread gets KeyboardInterrupt;
+            # the node is destroyed after that shutdown, not during it
+            end = time.monotonic() + 2.0
+            while rclpy.ok() and time.monotonic() < end:
+                time.sleep(0.01)
     finally:
+        if changed:
+            restore_calling_thread(niceness)  # where allowed: the shutdown need not wait for an idle core
         # the executor thread must have left spin() before the node is destroyed under it (else a segfault)
         if node is not None:
             node.stop_worker()

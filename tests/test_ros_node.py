@@ -579,14 +579,11 @@ def _process_in_group(pgid: int, comm: str) -> int:
     raise AssertionError(f"no process {comm!r} in group {pgid}")
 
 
-def _thread_policies(pid: int) -> dict[str, set[int]]:
-    """Scheduling policies of ``pid``'s threads, by thread name."""
+def _thread_policies(pid: int) -> dict[int, tuple[str, int]]:
+    """{thread id: (its name, its scheduling policy)} of ``pid``'s threads."""
     from occmae_core.proc_stats import thread_names
 
-    out: dict[str, set[int]] = {}
-    for tid, name in thread_names(pid).items():
-        out.setdefault(name, set()).add(os.sched_getscheduler(tid))
-    return out
+    return {tid: (name, os.sched_getscheduler(tid)) for tid, name in thread_names(pid).items()}
 
 
 @pytest.mark.long
@@ -648,10 +645,17 @@ def test_the_literal_ros2_run_command_and_real_clients(ros, colcon_install, ros2
         assert set(outputs) == set(topics), sorted(set(topics) - set(outputs))
         for t, (_, _, marker) in topics.items():
             assert marker in outputs[t], (t, outputs[t][-500:])
-        # on its defaults the model's threads run under SCHED_IDLE, the middleware's at normal policy
-        policies = _thread_policies(_process_in_group(proc.pid, "occupancy_node"))
-        assert policies["occupancy_node"] == {os.SCHED_IDLE}, policies
-        assert {p for name, ps in policies.items() if name.startswith("dds.") for p in ps} == {os.SCHED_OTHER}
+        # on its defaults the model's threads run under SCHED_IDLE (num_threads 2: the main thread, one OpenMP
+        # worker of torch's libgomp, one of spconv's), every other thread at normal policy: the middleware's, the
+        # executor's and rclpy's own, which carry the process's name as the workers do
+        pid = _process_in_group(proc.pid, "occupancy_node")
+        policies = _thread_policies(pid)
+        idle = {tid for tid, (_, p) in policies.items() if p == os.SCHED_IDLE}
+        assert pid in idle and 2 <= len(idle) <= 3, policies
+        assert {policies[t][0] for t in idle} == {"occupancy_node"}, policies
+        others = {t: policies[t] for t in set(policies) - idle}
+        assert {p for _, p in others.values()} == {os.SCHED_OTHER}, policies
+        assert {"occmae-exec", "occupancy_node"} <= {n for n, _ in others.values()}, policies  # rclpy's threads
     finally:
         pub_node.destroy_node()
         out = stop_process(proc, group=True)

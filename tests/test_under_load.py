@@ -33,26 +33,34 @@ RELIABLE = QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE)
 
 @pytest.mark.parametrize("policy", ["idle", "nice"])
 def test_only_the_compute_threads_are_lowered(policy):
-    """The main thread and torch's OpenMP workers go under SCHED_IDLE (or gain the niceness); a middleware thread
-    (named dds.*) and the executor's thread keep their policy and niceness."""
+    """The main thread and torch's OpenMP workers go under SCHED_IDLE (or gain the niceness); every other thread
+    keeps its policy and niceness: one named like the middleware's (dds.*), one of the process's own name (as
+    rclpy's signal thread is: a name cannot tell it from an OpenMP worker) and the one torch starts at import."""
     script = textwrap.dedent(f"""
         import json, os, threading, torch
-        from occmae_ros.occupancy_node import lower_compute_threads, name_this_thread
+        from occmae_core.compute_threads import lower_compute_threads
+        from occmae_ros.occupancy_node import name_this_thread
         torch.set_num_threads(2)
+        tasks = lambda: {{int(t) for t in os.listdir("/proc/self/task")}}
+        before = tasks()
         torch.ones(512, 512) @ torch.ones(512, 512)  # starts the OpenMP workers
+        omp = sorted(tasks() - before)
         go = threading.Event()
         def named(name):
             name_this_thread(name)
             go.wait()
         dds = threading.Thread(target=named, args=("dds.rcv.7400",)); dds.start()
-        exe = threading.Thread(target=named, args=("python",)); exe.start()
+        same = threading.Thread(target=go.wait); same.start()
         import time; time.sleep(0.2)
-        changed = lower_compute_threads({policy!r}, 7, keep={{exe.native_id}})
+        existing = sorted(tasks())
+        changed = lower_compute_threads({policy!r}, 7, 2)
         tids = [int(t) for t in os.listdir("/proc/self/task")]
+        names = {{t: open(f"/proc/self/task/{{t}}/comm").read().strip() for t in tids}}
         nice = {{t: os.getpriority(os.PRIO_PROCESS, t) for t in tids}}
         sched = {{t: os.sched_getscheduler(t) for t in tids}}
-        print(json.dumps({{"main": os.getpid(), "dds": dds.native_id, "exe": exe.native_id, "changed": changed,
-                          "nice": nice, "sched": sched, "before": os.getpriority(os.PRIO_PROCESS, exe.native_id),
+        print(json.dumps({{"main": os.getpid(), "omp": omp, "dds": dds.native_id, "same": same.native_id,
+                          "changed": changed, "existing": existing, "names": names, "nice": nice, "sched": sched,
+                          "before": os.getpriority(os.PRIO_PROCESS, same.native_id),
                           "idle": os.SCHED_IDLE, "other": os.SCHED_OTHER}}))
         go.set()
     """)
@@ -61,25 +69,56 @@ def test_only_the_compute_threads_are_lowered(policy):
     r = json.loads(out.stdout.strip().splitlines()[-1])
     nice = {int(k): v for k, v in r["nice"].items()}
     sched = {int(k): v for k, v in r["sched"].items()}
-    base = r["before"]  # the executor's, untouched: what every thread started with
-    omp = [t for t in nice if t not in (r["main"], r["dds"], r["exe"])]
-    assert omp, "torch started no worker thread"
-    lowered = [r["main"], *omp]
-    for t in (r["dds"], r["exe"]):
+    names = {int(k): v for k, v in r["names"].items()}
+    base = r["before"]  # an untouched thread's: what every thread started with
+    assert len(r["omp"]) == 1, "torch on 2 threads started no OpenMP worker, or more than one"
+    lowered = r["changed"]
+    assert lowered[:2] == [r["main"], *r["omp"]], r  # the caller first, then torch's worker
+    # spconv's copy of libgomp starts its own worker for the caller, lowered from its start
+    assert not set(lowered[2:]) & set(r["existing"]), r
+    others = [t for t in nice if t not in lowered]
+    assert r["dds"] in others and r["same"] in others and len(others) >= 3  # torch's own thread besides
+    assert names[r["same"]] == names[r["main"]]
+    for t in others:
         assert nice[t] == base and sched[t] == r["other"], (t, nice, sched)
     if policy == "idle":
         assert all(sched[t] == r["idle"] and nice[t] == base for t in lowered), (nice, sched)
     else:
         assert all(sched[t] == r["other"] and nice[t] == base + 7 for t in lowered), (nice, sched)
-    assert sorted(r["changed"]) == sorted(lowered)
 
 
 def test_an_unknown_compute_policy_is_named():
-    from occmae_ros.occupancy_node import lower_compute_threads
+    from occmae_core.compute_threads import lower_compute_threads
 
     with pytest.raises(ValueError, match="compute_policy 'fifo'.*idle, nice, normal"):
-        lower_compute_threads("fifo", 10, keep=set())
-    assert lower_compute_threads("normal", 10, keep=set()) == []
+        lower_compute_threads("fifo", 10, 2)
+    assert lower_compute_threads("normal", 10, 2) == []
+
+
+def test_the_openmp_team_is_the_one_torch_runs_on():
+    """The team :func:`openmp_team` reports is where torch's own parallel work runs: the worker's CPU time grows
+    by a multiplication on 2 threads, not by one on 1 thread."""
+    script = textwrap.dedent("""
+        import json, os, torch
+        from occmae_core.compute_threads import openmp_team
+        torch.set_num_threads(2)
+        team = openmp_team(2)
+        tick = os.sysconf("SC_CLK_TCK")
+        cpu = lambda t: sum(int(v) for v in open(f"/proc/self/task/{t}/stat").read().rsplit(")", 1)[1].split()[11:13]) / tick
+        a = torch.rand(1500, 1500)
+        def spent(threads):
+            torch.set_num_threads(threads)
+            t0 = cpu(team[1])
+            for _ in range(15):
+                a @ a
+            return cpu(team[1]) - t0
+        print(json.dumps({"team": team, "main": os.getpid(), "one": spent(1), "two": spent(2)}))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout.strip().splitlines()[-1])
+    assert r["team"][0] == r["main"] and len(r["team"]) == 2, r
+    assert r["one"] < 0.05 and r["two"] > 0.2, r
 
 
 @pytest.fixture(scope="module")
