@@ -14,8 +14,9 @@ profile. This process takes ``~/occupancy`` serialized (its stamp only) and the 
 
 Per run: clouds sent, answered, the node's counters (dropped newest-first, lost in transport, rejected) and
 whether they account for every cloud sent; end-to-end latency (stamp to ``~/occupancy`` here) p50 / p90 / p99;
-the node's processing time; CPU seconds per thread of the node (its main thread runs the model, the OpenMP
-workers share the process's name, ``dds.*`` are Fast DDS's) and of the driver; the node's resident memory.
+the node's processing time; CPU seconds per thread of the node (its main thread runs the model; its OpenMP
+workers share the process's name with rclpy's threads, which sleep; ``dds.*`` are Fast DDS's) and of the driver;
+the node's resident memory.
 Goal: at least 95 % answered, p50 <= 100 ms, p99 <= 150 ms. ``--minutes`` runs the first driver and setup that
 long and reports each minute (RSS, p50, p99; the picture in ``--png``), the growth of RSS after the first 5
 minutes (goal <= 5 %), the last 10 minutes' p99 against the first 10 (goal within 10 %; a third of the run each
@@ -294,7 +295,7 @@ def repeated_lines(log: Path) -> list[tuple[str, int, int]]:
 def thread_summary(threads: dict[str, dict[str, float]], seconds: float) -> str:
     """Cores each process used (CPU seconds / ``seconds``) and its three busiest thread names, Fast DDS's
     ``dds.*`` threads summed, e.g. ``node 1.45 (main 0.70, occupancy_node 0.69, occmae-exec 0.04, dds 0.02)``:
-    ``main`` runs the model, the threads with the process's name are torch's OpenMP workers."""
+    ``main`` runs the model; the threads with the process's name are its OpenMP workers and rclpy's (asleep)."""
     parts = []
     for role in ("node", "driver", "map", "consumer"):
         t = threads.get(role)

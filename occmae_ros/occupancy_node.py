@@ -7,7 +7,7 @@ dropped. (rclpy's own deserialization of a 5.8 MB cloud copies its data into a P
 thread, competing with the model for the two cores: measured in ``benchmarks/bench_pipeline.py``.) The worker runs on the main thread and
 the executor on a second one: spconv and torch run this model about 1.8 times slower from a secondary Python
 thread on these CPUs (130 ms against 250 ms per 64-beam scan, measured), and the executor only waits. The model's
-threads (the main thread and torch's workers) run under Linux's SCHED_IDLE (``compute_policy``), below the executor
+threads (the main thread and its OpenMP workers) run under Linux's SCHED_IDLE (``compute_policy``), below the executor
 and the middleware's receive threads, which then take a core the moment a fragment of a cloud arrives. A cloud that cannot be decoded is
 rejected with one warning that names the problem; the node goes on with the next one.
 """
