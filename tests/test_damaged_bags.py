@@ -280,12 +280,13 @@ def test_runs_stop_before_any_work_on_damage_and_skip_bad_uses_what_is_readable(
     empty.write_bytes(b"")
     sources = [str(drive["folder"]), str(cut), str(empty)]
     out = tmp_path / "run"
-    res = _occmae("pretrain", *sources, "--out", str(out), "--epochs", "1", "--batch-size", "4")
+    res = _occmae("pretrain", *sources, "--out", str(out), "--epochs", "1", "--batch-size", "4", "--preset", "realtime")
     assert res.returncode == 2
     assert str(cut) in res.stderr and str(empty) in res.stderr and "--skip-bad" in res.stderr
     assert f"{readable} {TOPIC} messages are readable" in res.stderr
     assert not out.exists()  # nothing was trained or written
-    res = _occmae("pretrain", *sources, "--out", str(out), "--epochs", "1", "--batch-size", "4", "--skip-bad")
+    res = _occmae("pretrain", *sources, "--out", str(out), "--epochs", "1", "--batch-size", "4", "--preset", "realtime",
+                  "--skip-bad")
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"{empty}: empty file (0 bytes)" in res.stdout and "skipped: nothing readable" in res.stdout
     assert f"using its {readable} readable frames" in res.stdout

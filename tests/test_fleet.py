@@ -324,11 +324,15 @@ def _two_nodes(sources: list[Path], out: Path, *extra: str, stop_node: int | Non
 
 @pytest.mark.long
 def test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resume_matches(fleet, tmp_path):
-    sources = [fleet / "robot_1"]  # 12 frames: 6 steps an epoch on 2 ranks
-    args = ("--epochs", "2", "--no-augment")
-    for stop_node in (1, 0):
-        out = tmp_path / f"stop{stop_node}"
-        node0, node1 = _two_nodes(sources, out, *args, stop_node=stop_node)
+    """One run stopped twice: SIGINT to node 1, resume; SIGINT to node 0 in the resumed run, resume again; its
+    final weights equal an unbroken run's."""
+    sources = [fleet / "robot_1"]  # 12 frames: 6 steps an epoch on 2 ranks, 18 in all
+    args = ("--epochs", "3", "--no-augment")
+    out = tmp_path / "split"
+    stopped = [0]
+    for stop_node, rows in ((1, 3), (0, 9)):
+        node0, node1 = _two_nodes(sources, out, *args, *(["--resume"] if stopped[-1] else []), stop_node=stop_node,
+                                  after_rows=rows)
         logs = {0: node0.stdout, 1: node1.stdout}
         # rank 0 alone saved and says so; rank 1 says it stopped and that rank 0 wrote the checkpoint
         assert "interrupted by SIGINT" in logs[0] and "checkpoint saved to" in logs[0], logs[0][-3000:]
@@ -338,16 +342,17 @@ def test_sigint_to_either_node_of_a_two_node_run_leaves_one_checkpoint_and_resum
         unsignalled = logs[1 - stop_node]
         assert "exitcode  : 75" in unsignalled or "exitcode: 75" in unsignalled, unsignalled[-3000:]
         ckpt = torch.load(out / "last.pth", weights_only=True)
-        assert 3 <= ckpt["global_step"] < 12 and ckpt["world_size"] == 2 and not (out / "final.pth").exists()
-        resumed = _two_nodes(sources, out, *args, "--resume")
-        assert [r.returncode for r in resumed] == [0, 0], resumed[0].stdout[-3000:]
-        assert sum("checkpoint: " in r.stdout for r in resumed) == 1  # only rank 0 prints it
+        assert stopped[-1] < ckpt["global_step"] < 18 and ckpt["world_size"] == 2, (stopped, ckpt["global_step"])
+        assert not (out / "final.pth").exists()
+        stopped.append(ckpt["global_step"])
+    assert stopped[1] >= 3 and stopped[2] >= 9, stopped
+    resumed = _two_nodes(sources, out, *args, "--resume")
+    assert [r.returncode for r in resumed] == [0, 0], resumed[0].stdout[-3000:]
+    assert sum("checkpoint: " in r.stdout for r in resumed) == 1  # only rank 0 prints it
     straight = _two_nodes(sources, tmp_path / "straight", *args)
     assert [r.returncode for r in straight] == [0, 0]
-    a = _weights(tmp_path / "straight" / "final.pth")
-    for stop_node in (1, 0):
-        b = _weights(tmp_path / f"stop{stop_node}" / "final.pth")
-        assert all(torch.equal(a[k], b[k]) for k in a)
+    a, b = _weights(tmp_path / "straight" / "final.pth"), _weights(out / "final.pth")
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_occmae_info_prints_totals_without_importing_torch(fleet):

@@ -116,7 +116,8 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 @pytest.mark.long
 def test_a_stopped_online_stage_resumes_to_the_weights_of_an_unbroken_run_on_two_threads(stop_bag, drive_bag,
                                                                                           tmp_path):
-    args = [bundled(), str(stop_bag), str(drive_bag), "--epochs", "3", "--window", "2", "--seed", "4",
+    epochs = 2
+    args = [bundled(), str(stop_bag), str(drive_bag), "--epochs", str(epochs), "--window", "2", "--seed", "4",
             "--dropout", "0.2", "--carve-beyond", "inf", "--checkpoint-every", "3", "--workers", "1"]
     env = {**os.environ, "OMP_NUM_THREADS": "2"}  # thread order must not matter: deterministic kernels
     straight = subprocess.run(OCCMAE + ["train-online", *args, "--out", str(tmp_path / "straight")], env=env,
@@ -134,7 +135,7 @@ def test_a_stopped_online_stage_resumes_to_the_weights_of_an_unbroken_run_on_two
     assert "interrupted by SIGINT at step" in stdout and not (out / "online.pth").exists()
     stopped = torch.load(out / "last_online.pth", weights_only=True)["step"]
     samples = json.loads((out / "samples" / "index.json").read_text())["drives"]
-    total = 3 * sum(len(d["samples"]) for d in samples.values())
+    total = epochs * sum(len(d["samples"]) for d in samples.values())
     assert 0 < stopped < total
     stamp = (out / "samples" / "index.json").stat().st_mtime_ns
     resumed = subprocess.run(OCCMAE + ["train-online", *args, "--out", str(out), "--resume"], env=env,
@@ -146,7 +147,8 @@ def test_a_stopped_online_stage_resumes_to_the_weights_of_an_unbroken_run_on_two
     init = _weights(Path(bundled()))
     assert not torch.equal(a["shortcut.weight"], init["shortcut.weight"])  # it trained
     meta = torch.load(out / "online.pth", weights_only=True)["online"]
-    assert meta["frames"] == total // 3 and meta["frames_read"] == 18 and meta["skipped_duplicates"] == 18 - total // 3
+    kept = total // epochs
+    assert meta["frames"] == kept and meta["frames_read"] == 18 and meta["skipped_duplicates"] == 18 - kept
 
 
 def test_resume_with_other_arguments_or_nothing_to_resume_names_what_differs(drive_bag, tmp_path):

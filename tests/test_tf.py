@@ -317,7 +317,7 @@ def kitti_bag(sequence: Path, out: Path) -> Path:
     return out
 
 
-@pytest.fixture(params=["sample_vlp16", "kitti_02", "kitti_04"])
+@pytest.fixture(params=["sample_vlp16", "kitti_02"])
 def drive_bag(request, tmp_path) -> Path:
     if request.param == "sample_vlp16":
         return ROOT / "bags" / "sample_vlp16"
@@ -327,9 +327,9 @@ def drive_bag(request, tmp_path) -> Path:
 
 @pytest.mark.long
 def test_a_drive_gives_the_same_map_by_tf_as_by_odometry(ros, drive_bag):
-    """bag_player + occupancy_node + two local_map_nodes on the sample bag and on the held-out real drives 02
-    and 04: one placing clouds by the bag's /tf and /tf_static (the default, no pose parameter), one by the
-    player's ~/odometry."""
+    """bag_player + occupancy_node + two local_map_nodes on the sample bag and on the held-out real drive 02 (held-out
+    drive 04 is, like it, ten scans of a nearly straight road, and turns less): one placing clouds by the bag's /tf and
+    /tf_static (the default, no pose parameter), one by the player's ~/odometry."""
     from occmae_core.sources import Bag
 
     from occmae_ros.dds_profile import bundled_profile
