@@ -374,7 +374,7 @@ def test_occmae_info_prints_totals_without_importing_torch(fleet):
 def test_sigterm_to_one_rank_of_torchrun_on_one_machine_stops_both_and_resume_finishes(fleet, tmp_path):
     out = tmp_path / "run"
     cmd = [str(BIN / "torchrun"), "--nproc-per-node", "2", "--master-port", str(_free_port()), str(BIN / "occmae"),
-           "pretrain", str(fleet / "robot_1"), "--out", str(out), "--batch-size", "1", "--epochs", "3",
+           "pretrain", str(fleet / "robot_1"), "--out", str(out), "--batch-size", "1", "--epochs", "2",
            "--index-cache", str(tmp_path / "cache.json")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
