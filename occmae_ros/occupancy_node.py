@@ -35,10 +35,10 @@ from std_msgs.msg import Float32, Float32MultiArray
 from visualization_msgs.msg import MarkerArray
 
 from occmae_core.checkpoint import load_model
+from occmae_core.compute_threads import COMPUTE_POLICIES, lower_compute_threads, restore_calling_thread
 from occmae_core.online import OnlinePredictor
 from occmae_core.pace import PaceKeeper
 from occmae_core.pointcloud2 import PointCloudLayoutError, decode, structured_view
-from occmae_core.compute_threads import COMPUTE_POLICIES, lower_compute_threads, restore_calling_thread
 from occmae_core.sources import scale_intensity
 from occmae_core.sources.wire import SerializedCloud, WireFormatError, parse_cdr_pointcloud2
 from occmae_ros import messages
