@@ -19,7 +19,7 @@ workers share the process's name with rclpy's threads, which sleep; ``dds.*`` ar
 the node's resident memory.
 Goal: at least 95 % answered, p50 <= 100 ms, p99 <= 150 ms. ``--minutes`` runs the first driver and setup that
 long and reports each minute (RSS, p50, p99; the picture in ``--png``), the growth of RSS after the first 5
-minutes (goal <= 5 %), the last 10 minutes' p99 against the first 10 (goal within 10 %; a third of the run each
+minutes (median of the next 5 against the last 5; goal <= 5 %), the last 10 minutes' p99 against the first 10 (goal within 10 %; a third of the run each
 when shorter), and the node's log lines that repeat.
 """
 from __future__ import annotations
@@ -308,19 +308,39 @@ def thread_summary(threads: dict[str, dict[str, float]], seconds: float) -> str:
     return "; ".join(parts)
 
 
+def rss_growth(rss: np.ndarray, column: int = 1) -> dict[str, float]:
+    """Growth of resident memory after the first 5 minutes (a quarter of the run when shorter), from the samples
+    ``rss`` [n, 3] (seconds, node MiB, map MiB): the median of the 5 minutes after that start against the median of
+    the last 5 minutes (a quarter each when shorter), in %, with the range and the least-squares trend (MiB an
+    hour) of every sample after the start. Medians of windows, not two samples: the node's RSS swings by tens of
+    MiB between 5 s samples as the allocator takes and returns a cloud's buffers."""
+    t, m = rss[:, 0], rss[:, column]
+    start = min(300.0, t[-1] / 4)
+    window = min(300.0, (t[-1] - start) / 4)
+    after = t >= start
+    first = float(np.median(m[after & (t < start + window)]))
+    last = float(np.median(m[t >= t[-1] - window]))
+    trend = float(np.polyfit(t[after] / 3600, m[after], 1)[0]) if after.sum() > 1 else float("nan")
+    return {"start_s": start, "window_s": window, "first": first, "last": last,
+            "growth": (last - first) / first * 100, "low": float(m[after].min()), "high": float(m[after].max()),
+            "trend_mib_per_h": trend}
+
+
 def hour_report(r: dict, png: str | None) -> list[str]:
     """The long run's figures (and its picture): RSS growth after 5 minutes, p99 first against last window."""
     rss = np.array(r["rss"])
-    after5 = rss[rss[:, 0] >= min(300.0, rss[-1, 0] / 4)]
-    growth = (after5[-1, 1] - after5[0, 1]) / after5[0, 1] * 100
+    g = rss_growth(rss)
+    growth = g["growth"]
     minutes = r["seconds"] / 60
     window = min(10.0, minutes / 3) * 60
     t, lat = (np.array(a) for a in r["latency_by_time"])
     first, last = np.percentile(lat[t < window], 99), np.percentile(lat[t >= t.max() - window], 99)
     drift = (last - first) / first * 100
     lines = [f"long run: {minutes:.0f} min, driver on {r['driver']}, setup {r['setup']}",
-             f"  node RSS after the first {after5[0, 0] / 60:.1f} min: {after5[0, 1]:.0f} -> {after5[-1, 1]:.0f} MiB "
-             f"({growth:+.1f} %; goal <= 5 %: {'met' if growth <= 5 else 'NOT met'})",
+             f"  node RSS after the first {g['start_s'] / 60:.1f} min, median of the next {g['window_s'] / 60:.1f} min "
+             f"against the last {g['window_s'] / 60:.1f}: {g['first']:.0f} -> {g['last']:.0f} MiB ({growth:+.1f} %; goal "
+             f"<= 5 %: {'met' if growth <= 5 else 'NOT met'}); every sample {g['low']:.0f}-{g['high']:.0f} MiB, trend "
+             f"{g['trend_mib_per_h']:+.0f} MiB an hour",
              f"  e2e p99 of the first {window / 60:.1f} min {first:.0f} ms, of the last {last:.0f} ms ({drift:+.1f} %; "
              f"goal within 10 %: {'met' if abs(drift) <= 10 else 'NOT met'})",
              f"  accounted: sent {r['sent']} = answered {r['answered']} + dropped {r['dropped']} + lost in transport "
@@ -329,8 +349,9 @@ def hour_report(r: dict, png: str | None) -> list[str]:
              f"{r['repeated_log_lines'] or 'none'}; more than once in a second: "
              f"{[x for x in r['repeated_log_lines'] if x[2] > 1] or 'none'}"]
     if "fused" in r and r["fused"] is not None:
-        map_rss = rss[:, 2][rss[:, 0] >= after5[0, 0]]
-        lines.append(f"  local_map_node: fused {r['fused']}, RSS {map_rss[0]:.0f} -> {map_rss[-1]:.0f} MiB")
+        m = rss_growth(rss, column=2)
+        lines.append(f"  local_map_node: fused {r['fused']}, RSS (the same medians) {m['first']:.0f} -> {m['last']:.0f} MiB "
+                     f"({m['growth']:+.1f} %)")
     if png:
         import matplotlib
 
