@@ -312,8 +312,8 @@ def rss_growth(rss: np.ndarray, column: int = 1) -> dict[str, float]:
     """Growth of resident memory after the first 5 minutes (a quarter of the run when shorter), from the samples
     ``rss`` [n, 3] (seconds, node MiB, map MiB): the median of the 5 minutes after that start against the median of
     the last 5 minutes (a quarter each when shorter), in %, with the range and the least-squares trend (MiB an
-    hour) of every sample after the start. Medians of windows, not two samples: the node's RSS swings by tens of
-    MiB between 5 s samples as the allocator takes and returns a cloud's buffers."""
+    hour) of every sample after the start. Medians of windows, not two samples: the node's RSS swings up and down by
+    tens of MiB between 5 s samples all through a run."""
     t, m = rss[:, 0], rss[:, column]
     start = min(300.0, t[-1] / 4)
     window = min(300.0, (t[-1] - start) / 4)

@@ -264,3 +264,27 @@ def test_the_long_run_benchmark_accounts_for_every_cloud(tmp_path):
     assert np.isfinite(r["input_age_p50"]) and r["input_age_p50"] < r["p50"]  # part of the end-to-end time
     assert png.stat().st_size > 10_000
     assert "processor:" in run.stdout and "Fast DDS's defaults" in run.stdout and "accounted: sent" in run.stdout
+
+
+def test_rss_growth_reads_a_trend_not_the_swing_between_two_samples():
+    """The long run's memory figure: a series that swings by 60 MiB between 5 s samples without a trend reads near
+    0 % (its last sample happens to sit 14 % above its first after 5 minutes); a slow leak of 30 MiB an hour reads
+    as growth and as a trend of +30 MiB an hour."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_pace import rss_growth
+
+    t = np.arange(0, 3605, 5.0)
+    swing = 420 + 30 * np.where(np.arange(len(t)) % 3 == 1, -1.0, 1.0)  # 390 or 450 MiB
+    swing[t == 300] = 395.0
+    series = np.stack([t, swing, np.full_like(t, 400.0)], 1)
+    assert series[-1, 1] / series[t == 300, 1][0] - 1 > 0.1  # two samples would read +14 %
+    flat = rss_growth(series)
+    assert abs(flat["growth"]) < 1 and abs(flat["trend_mib_per_h"]) < 5 and (flat["low"], flat["high"]) == (390, 450)
+    assert flat["start_s"] == 300 and flat["window_s"] == 300
+    leak = series.copy()
+    leak[:, 1] = 420 + 30 * t / 3600
+    g = rss_growth(leak)
+    assert 5 < g["growth"] < 7 and g["trend_mib_per_h"] == pytest.approx(30, abs=0.5)
+    assert rss_growth(leak, column=2)["growth"] == 0  # the map's column
+    short = rss_growth(series[t <= 120])  # a 2-minute run: a quarter of it as the start and as each window
+    assert short["start_s"] == 30 and short["window_s"] == pytest.approx(22.5)
