@@ -19,8 +19,8 @@ workers share the process's name with rclpy's threads, which sleep; ``dds.*`` ar
 the node's resident memory.
 Goal: at least 95 % answered, p50 <= 100 ms, p99 <= 150 ms. ``--minutes`` runs the first driver and setup that
 long and reports each minute (RSS, p50, p99; the picture in ``--png``), the growth of RSS after the first 5
-minutes (median of the next 5 against the last 5; goal <= 5 %), the last 10 minutes' p99 against the first 10 (goal within 10 %; a third of the run each
-when shorter), and the node's log lines that repeat.
+minutes (median of the next 5 against the last 5; goal <= 5 %), the last 10 minutes' p99 against the first 10
+(goal within 10 %; a third of the run each when shorter), and the node's log lines that repeat.
 """
 from __future__ import annotations
 
@@ -338,9 +338,9 @@ def hour_report(r: dict, png: str | None) -> list[str]:
     drift = (last - first) / first * 100
     lines = [f"long run: {minutes:.0f} min, driver on {r['driver']}, setup {r['setup']}",
              f"  node RSS after the first {g['start_s'] / 60:.1f} min, median of the next {g['window_s'] / 60:.1f} min "
-             f"against the last {g['window_s'] / 60:.1f}: {g['first']:.0f} -> {g['last']:.0f} MiB ({growth:+.1f} %; goal "
-             f"<= 5 %: {'met' if growth <= 5 else 'NOT met'}); every sample {g['low']:.0f}-{g['high']:.0f} MiB, trend "
-             f"{g['trend_mib_per_h']:+.0f} MiB an hour",
+             f"against the last {g['window_s'] / 60:.1f}: {g['first']:.0f} -> {g['last']:.0f} MiB ({growth:+.1f} %; "
+             f"goal <= 5 %: {'met' if growth <= 5 else 'NOT met'}); every sample {g['low']:.0f}-{g['high']:.0f} MiB, "
+             f"trend {g['trend_mib_per_h']:+.0f} MiB an hour",
              f"  e2e p99 of the first {window / 60:.1f} min {first:.0f} ms, of the last {last:.0f} ms ({drift:+.1f} %; "
              f"goal within 10 %: {'met' if abs(drift) <= 10 else 'NOT met'})",
              f"  accounted: sent {r['sent']} = answered {r['answered']} + dropped {r['dropped']} + lost in transport "
@@ -350,8 +350,8 @@ def hour_report(r: dict, png: str | None) -> list[str]:
              f"{[x for x in r['repeated_log_lines'] if x[2] > 1] or 'none'}"]
     if "fused" in r and r["fused"] is not None:
         m = rss_growth(rss, column=2)
-        lines.append(f"  local_map_node: fused {r['fused']}, RSS (the same medians) {m['first']:.0f} -> {m['last']:.0f} MiB "
-                     f"({m['growth']:+.1f} %)")
+        lines.append(f"  local_map_node: fused {r['fused']}, RSS (the same medians) {m['first']:.0f} -> "
+                     f"{m['last']:.0f} MiB ({m['growth']:+.1f} %)")
     if png:
         import matplotlib
 

@@ -2,9 +2,10 @@
 
 A model step on the CPU runs on the thread that calls it and on the OpenMP workers of that thread's team: torch's
 operations and the native kernels (built against torch's own libgomp) reuse the same workers for every parallel
-region; spconv's operations, the workers of the libgomp it bundles. Those threads, and only those, are the process's compute threads. Every other thread a ROS process has
-carries the process's name too (rclpy's signal thread, the middleware's graph listener, a thread of torch's own),
-so a thread's name cannot tell them apart; the team is asked instead (:func:`openmp_team`).
+region; spconv's operations, the workers of the libgomp it bundles. Those threads, and only those, are the
+process's compute threads. Every other thread a ROS process has carries the process's name too (rclpy's signal
+thread, the middleware's graph listener, a thread of torch's own), so a thread's name cannot tell them apart;
+the team is asked instead (:func:`openmp_team`).
 
 Linux, per thread: SCHED_IDLE (``idle``) lets any thread of normal policy that wakes take the core at once;
 niceness (``nice``) lets it wait up to a time slice. Leaving SCHED_IDLE, or taking niceness back, needs

@@ -104,7 +104,9 @@ def test_the_openmp_team_is_the_one_torch_runs_on():
         torch.set_num_threads(2)
         team = openmp_team(2)
         tick = os.sysconf("SC_CLK_TCK")
-        cpu = lambda t: sum(int(v) for v in open(f"/proc/self/task/{t}/stat").read().rsplit(")", 1)[1].split()[11:13]) / tick
+        def cpu(t):  # utime + stime of thread t, seconds
+            fields = open(f"/proc/self/task/{t}/stat").read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / tick
         a = torch.rand(1500, 1500)
         def spent(threads):
             torch.set_num_threads(threads)
