@@ -1,7 +1,8 @@
 """The node at 10 Hz whatever the driver's transport: beside the local map, beside a downstream consumer, for long.
 
     python benchmarks/bench_pace.py [--seconds 30] [--drivers defaults profile] [--setups alone map consumer all]
-        [--repeat 1] [--node-param NAME:=VALUE ...] [--minutes M --png out/pace_hour.png] [--json OUT]
+        [--repeat 1] [--node-param NAME:=VALUE ...] [--versus NAME:=VALUE[,NAME:=VALUE] ...]
+        [--minutes M --png out/pace_hour.png] [--json OUT]
 
 Every setup runs in fresh processes, as a user runs them: ``occupancy_node`` with its defaults (the bundled
 checkpoint; it applies occmae's Fast DDS profile to itself), ``local_map_node`` beside it for ``map`` and ``all``
@@ -10,7 +11,9 @@ checkpoint; it applies occmae's Fast DDS profile to itself), ``local_map_node`` 
 is its own process: an rclpy publisher, RELIABLE, depth 10, of real 64-beam KITTI scans as 5.8 MB Ouster-layout
 clouds (48-byte points, 10 % NaN rows) at 10 Hz, each stamped when published, and the sensor's pose on /tf
 (driving a 100 m circle at 5 m/s). ``--drivers``: the driver on Fast DDS's defaults (a stock driver) or on occmae's
-profile. This process takes ``~/occupancy`` serialized (its stamp only) and the node's diagnostics.
+profile. This process takes ``~/occupancy`` serialized (its stamp only) and the node's diagnostics. ``--versus``:
+each row runs again right after with these parameters added to the node's (one per ``--versus``), so that a change
+is judged against the node's own parameters in the same hour of the machine.
 
 Per run: clouds sent, answered, the node's counters (dropped newest-first, lost in transport, rejected) and
 whether they account for every cloud sent; end-to-end latency (stamp to ``~/occupancy`` here) p50 / p90 / p99;
@@ -169,8 +172,9 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
     env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     params = [*node_params] + (["publish_bev_features:=true"] if with_consumer else [])
-    log = open(log_dir / f"node_{driver}_{setup}.log", "w")
-    map_log = open(log_dir / f"map_{driver}_{setup}.log", "w") if with_map else None
+    name = "_".join([driver, setup, *(re.sub(r"\W+", "", p) for p in node_params)])
+    log = open(log_dir / f"node_{name}.log", "w")
+    map_log = open(log_dir / f"map_{name}.log", "w") if with_map else None
     node_proc = subprocess.Popen([str(bindir / "occupancy_node"), "--ros-args", "-r", f"points:={TOPIC}",
                                   *sum((["-p", p] for p in params), [])], env=env, stdout=log, stderr=subprocess.STDOUT)
     procs = [node_proc]
@@ -275,7 +279,7 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
                               "p99": pct(lat[minute == m], 99)} for m in np.unique(minute)]
         out["latency_by_time"] = [((stamps - stamps.min()) / 1e9).tolist(), lat.tolist()]
     out["repeated_log_lines"] = repeated_lines(Path(log.name)) + (
-        repeated_lines(log_dir / f"map_{driver}_{setup}.log") if with_map else [])
+        repeated_lines(log_dir / f"map_{name}.log") if with_map else [])
     return out
 
 
@@ -389,6 +393,8 @@ def main() -> None:
     ap.add_argument("--setups", nargs="+", choices=tuple(SETUPS), default=list(SETUPS))
     ap.add_argument("--repeat", type=int, default=1, help="run every row this many times, taking turns")
     ap.add_argument("--node-param", action="append", default=[], metavar="NAME:=VALUE")
+    ap.add_argument("--versus", action="append", default=[], metavar="NAME:=VALUE[,NAME:=VALUE]",
+                    help="also run every row with these node parameters added, straight after the row itself")
     ap.add_argument("--minutes", type=float, help="one long run of the first driver and setup, reported per minute")
     ap.add_argument("--png", help="with --minutes: the picture of RSS and latency per minute")
     ap.add_argument("--json", help="write every run's figures here")
@@ -401,15 +407,18 @@ def main() -> None:
     if not (REALDATA / "kitti_sequence").exists():
         sys.exit(f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
     rows, runs = [], []
-    plan = [(args.drivers[0], args.setups[0])] if args.minutes else \
-        [(d, s) for _ in range(args.repeat) for d in args.drivers for s in args.setups]
+    variants = [[]] + [[p for p in v.split(",") if p] for v in args.versus]
+    plan = [(args.drivers[0], args.setups[0], [])] if args.minutes else \
+        [(d, s, v) for _ in range(args.repeat) for d in args.drivers for s in args.setups for v in variants]
     seconds = args.minutes * 60 if args.minutes else args.seconds
     with tempfile.TemporaryDirectory() as tmp:
         if args.logs:
             Path(args.logs).mkdir(parents=True, exist_ok=True)
-        for k, (driver, setup) in enumerate(plan):
-            print(f"[{k + 1}/{len(plan)}] driver on {driver}, {setup}, {seconds:.0f} s", file=sys.stderr, flush=True)
-            r = one_run(seconds, driver, setup, args.node_param, Path(args.logs or tmp))
+        for k, (driver, setup, extra_params) in enumerate(plan):
+            print(f"[{k + 1}/{len(plan)}] driver on {driver}, {setup}{''.join(' ' + p for p in extra_params)}, "
+                  f"{seconds:.0f} s", file=sys.stderr, flush=True)
+            r = one_run(seconds, driver, setup, args.node_param + extra_params, Path(args.logs or tmp))
+            r["versus"] = extra_params
             runs.append(r)
             met = r["answered"] >= 0.95 * r["sent"] and r["p50"] <= 100 and r["p99"] <= 150
             extra = []
@@ -418,6 +427,7 @@ def main() -> None:
             if r["consumer"]:
                 extra.append(f"consumer got {r['consumer']['features']} features, {r['consumer']['bev_features']} BEV")
             rows.append([f"driver {driver}", setup + (f" ({', '.join(extra)})" if extra else ""),
+                         ", ".join(extra_params) or "-",
                          f"{r['answered']} / {r['sent']}", f"{r['dropped']} / {r['lost_in_transport']} / {r['rejected']}",
                          "exact" if r["unaccounted"] == 0 else f"off by {r['unaccounted']}",
                          f"{r['p50']:.0f}", f"{r['p90']:.0f}", f"{r['p99']:.0f}", f"{r['processing_p50']:.0f}",
@@ -431,13 +441,14 @@ def main() -> None:
               f"depth 10 in its own process on Fast DDS's defaults or occmae's profile; occupancy_node on {params} "
               f"(its transport: occmae's profile; threads: num_threads 2, compute_policy idle unless set above); "
               f"local_map_node on its defaults (one thread, nice 19); times in ms")
-        print(table(["driver", "setup", "answered / sent", "dropped / lost / rejected", "accounting", "e2e p50",
+        print(table(["driver", "setup", "node parameters added", "answered / sent", "dropped / lost / rejected", "accounting", "e2e p50",
                      "e2e p90", "e2e p99", "node processing p50", "input age p50 / p99", "wait p50 / p99",
                      "driver publish p50 / p99", "goal met"], rows))
         print("input age: stamp to the node's callback; wait: for the worker; both over the node's last 100 clouds")
         print("CPU per run, in cores (CPU seconds / wall seconds):")
         for r in runs:
-            print(f"  driver {r['driver']}, {r['setup']}: {thread_summary(r['threads'], seconds)}")
+            added = "".join(f", {p}" for p in r["versus"])
+            print(f"  driver {r['driver']}, {r['setup']}{added}: {thread_summary(r['threads'], seconds)}")
         if args.minutes:
             print("\n".join(hour_report(runs[0], args.png)))
     if args.json:

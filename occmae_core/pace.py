@@ -22,7 +22,9 @@ class PaceKeeper:
     It starts at the nearest range and widens one step per ``window`` clouds while the second slowest of them
     fits the budget (``share`` of the input period); two clouds over the budget step it back at once, so a range
     that does not fit costs two late clouds, not a window of them. A range that did not fit is tried again after
-    ``retry`` clouds (a machine's speed drifts), and at once if the budget grows.
+    ``retry`` clouds (a machine's speed drifts), and at once if the budget grows by more than ``regrow`` (the
+    sensor slowed down). The measured input period jitters by a few tenths of a millisecond from cloud to cloud;
+    were any growth enough, a range that does not fit would be retried every window, at two late clouds each time.
 
     Args:
         farthest: the widest range allowed (m; the node's ``model_range``); the steps are the ``RANGES`` nearer
@@ -30,11 +32,13 @@ class PaceKeeper:
         share: the share of the input period a cloud may take (the rest is the driver's, the transport's).
         window: clouds per widening decision.
         retry: clouds after which a range that did not fit is tried again.
+        regrow: the budget's growth (a fraction of the budget the range missed) that tries it again at once.
     """
 
-    def __init__(self, farthest: float = math.inf, share: float = 0.8, window: int = 10, retry: int = 600):
+    def __init__(self, farthest: float = math.inf, share: float = 0.8, window: int = 10, retry: int = 600,
+                 regrow: float = 0.05):
         self.ranges = [farthest] + [r for r in RANGES if r < farthest]
-        self.share, self.window, self.retry = share, window, retry
+        self.share, self.window, self.retry, self.regrow = share, window, retry, regrow
         self.level = len(self.ranges) - 1
         self._times: deque[float] = deque(maxlen=window)
         self._too_slow: dict[int, tuple[float, int]] = {}  # level -> (budget it missed, ms; cloud count then)
@@ -61,7 +65,7 @@ class PaceKeeper:
                 self._step(+1, slow, budget)
         elif len(self._times) == self.window and self.level > 0:
             missed = self._too_slow.get(self.level - 1)
-            if missed is None or budget > missed[0] or self._clouds - missed[1] >= self.retry:
+            if missed is None or budget > missed[0] * (1 + self.regrow) or self._clouds - missed[1] >= self.retry:
                 self._step(-1, slow, budget)
         return self.model_range
 

@@ -44,6 +44,17 @@ def test_a_range_that_missed_is_tried_again_after_the_retry_or_when_the_budget_g
     assert keeper.model_range == 40.0
 
 
+def test_a_period_that_jitters_does_not_count_as_a_grown_budget():
+    keeper = PaceKeeper(window=10, retry=600)
+    seen = []
+    for k in range(400):  # a sensor near 10 Hz as the node measures it: 100.6-101.4 ms
+        seen.append(keeper.model_range)
+        keeper.update(ms_at(keeper.model_range), 101.0 + 0.4 * math.sin(k))
+    assert seen.count(40.0) == 2 and set(seen[60:]) == {30.0}  # 40 m is given up once and not retried
+    # the sensor at 9 Hz: a budget 10 % larger (89 ms) tries 40 m again at once (100 ms: given up again)
+    assert run(keeper, 4, period_ms=111.0) == [30.0, 40.0, 40.0, 30.0]
+
+
 def test_it_widens_to_full_range_when_the_machine_gets_faster():
     keeper = PaceKeeper(window=10, retry=50)
     run(keeper, 60, slowdown=1.0)
