@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import signal
@@ -195,6 +196,7 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
     me = rclpy.create_node(f"bench_pace_{os.getpid()}")
     answers: list[tuple[int, float]] = []  # (stamp ns, latency ms)
     diag: dict[str, dict[str, str]] = {}
+    ranges: list[tuple[float, str]] = []  # (wall clock s, the node's model_range_m)
     rss: list[tuple[float, float, float]] = []  # (s since start, node MiB, map MiB)
     lock = threading.Lock()
 
@@ -208,6 +210,8 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
         for st in msg.status:
             with lock:
                 diag[st.name] = {kv.key: kv.value for kv in st.values}
+                if st.name == "occmae: occupancy_node" and "model_range_m" in diag[st.name]:
+                    ranges.append((time.time(), diag[st.name]["model_range_m"]))
 
     me.create_subscription(PointCloud2, "/occupancy_node/occupancy", on_occupancy,
                            QoSProfile(depth=10, reliability=QoSReliabilityPolicy.RELIABLE), raw=True)
@@ -278,9 +282,33 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
         out["per_minute"] = [{"minute": int(m), "answered": int((minute == m).sum()), "p50": pct(lat[minute == m], 50),
                               "p99": pct(lat[minute == m], 99)} for m in np.unique(minute)]
         out["latency_by_time"] = [((stamps - stamps.min()) / 1e9).tolist(), lat.tolist()]
+        out["model_ranges"] = model_ranges(ranges, stamps.min() / 1e9, stamps.max() / 1e9)
     out["repeated_log_lines"] = repeated_lines(Path(log.name)) + (
         repeated_lines(log_dir / f"map_{name}.log") if with_map else [])
     return out
+
+
+def model_ranges(samples: list[tuple[float, str]], start: float, end: float) -> dict:
+    """The node's model range over the run, from its diagnostics' ``model_range_m`` (one sample a second:
+    (wall clock s, range)) between ``start`` and ``end`` (s): the steps (seconds after ``start``, range in m;
+    ``inf``: every voxel), how often it changed and the share of the samples at each range."""
+    kept = [(t - start, float(r)) for t, r in samples if start <= t <= end]
+    if not kept:
+        return {}
+    steps = [kept[0]] + [b for a, b in zip(kept, kept[1:]) if b[1] != a[1]]
+    share = Counter(r for _, r in kept)
+    return {"steps": steps, "changes": len(steps) - 1,
+            "share": {str(r): n / len(kept) for r, n in sorted(share.items(), key=lambda kv: -kv[0])}}
+
+
+def range_summary(ranges: dict) -> str:
+    """``model_ranges`` in words: "30 m 62 %, 25 m 38 % (4 changes)", or "-" at one range all run (the full
+    one without keep_pace)."""
+    if not ranges or (ranges["changes"] == 0 and ranges["share"].get("inf")):
+        return "-"
+    parts = [f"{'full' if r == 'inf' else r.removesuffix('.0') + ' m'} {v * 100:.0f} %"
+             for r, v in ranges["share"].items() if v >= 0.005]
+    return f"{', '.join(parts)} ({ranges['changes']} changes)"
 
 
 def repeated_lines(log: Path) -> list[tuple[str, int, int]]:
@@ -352,6 +380,9 @@ def hour_report(r: dict, png: str | None) -> list[str]:
              f"  log lines repeated more than 3 times (line, times, most in one second): "
              f"{r['repeated_log_lines'] or 'none'}; more than once in a second: "
              f"{[x for x in r['repeated_log_lines'] if x[2] > 1] or 'none'}"]
+    ranges = r.get("model_ranges", {})
+    if ranges:
+        lines.append(f"  model range (keep_pace), share of the run: {range_summary(ranges)}")
     if "fused" in r and r["fused"] is not None:
         m = rss_growth(rss, column=2)
         lines.append(f"  local_map_node: fused {r['fused']}, RSS (the same medians) {m['first']:.0f} -> "
@@ -363,7 +394,8 @@ def hour_report(r: dict, png: str | None) -> list[str]:
         import matplotlib.pyplot as plt
 
         pm = r["per_minute"]
-        fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+        fig, axes = plt.subplots(3 if ranges else 2, 1, figsize=(9, 8 if ranges else 6), sharex=True)
+        a1, a2 = axes[:2]
         a1.plot(rss[:, 0] / 60, rss[:, 1], label="occupancy_node")
         if not np.isnan(rss[:, 2]).all():
             a1.plot(rss[:, 0] / 60, rss[:, 2], label="local_map_node")
@@ -374,9 +406,14 @@ def hour_report(r: dict, png: str | None) -> list[str]:
         a2.plot([m["minute"] + 0.5 for m in pm], [m["p50"] for m in pm], label="e2e p50")
         a2.plot([m["minute"] + 0.5 for m in pm], [m["p99"] for m in pm], label="e2e p99")
         a2.axhline(150, color="grey", ls=":", label="p99 goal")
-        a2.set_xlabel("minute")
         a2.set_ylabel("latency (ms)")
         a2.legend()
+        if ranges:
+            t_r = [t / 60 for t, _ in ranges["steps"]] + [minutes]
+            r_m = [min(x, 80.0) for _, x in ranges["steps"]]
+            axes[2].step(t_r, r_m + r_m[-1:], where="post")
+            axes[2].set_ylabel("model range (m; 80: full)")
+        axes[-1].set_xlabel("minute")
         fig.tight_layout()
         Path(png).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(png, dpi=100)
@@ -433,7 +470,8 @@ def main() -> None:
                          f"{r['p50']:.0f}", f"{r['p90']:.0f}", f"{r['p99']:.0f}", f"{r['processing_p50']:.0f}",
                          f"{r['input_age_p50']:.0f} / {r['input_age_p99']:.0f}",
                          f"{r['wait_p50']:.0f} / {r['wait_p99']:.0f}",
-                         f"{r['publish_ms_p50']:.0f} / {r['publish_ms_p99']:.0f}", "yes" if met else "NO"])
+                         f"{r['publish_ms_p50']:.0f} / {r['publish_ms_p99']:.0f}",
+                         range_summary(r.get("model_ranges", {})), "yes" if met else "NO"])
             print(f"    CPU (cores): {thread_summary(r['threads'], seconds)}", file=sys.stderr)
         print(processor())
         params = ", ".join(args.node_param) or "its defaults"
@@ -443,7 +481,7 @@ def main() -> None:
               f"local_map_node on its defaults (one thread, nice 19); times in ms")
         print(table(["driver", "setup", "node parameters added", "answered / sent", "dropped / lost / rejected", "accounting", "e2e p50",
                      "e2e p90", "e2e p99", "node processing p50", "input age p50 / p99", "wait p50 / p99",
-                     "driver publish p50 / p99", "goal met"], rows))
+                     "driver publish p50 / p99", "model range (keep_pace)", "goal met"], rows))
         print("input age: stamp to the node's callback; wait: for the worker; both over the node's last 100 clouds")
         print("CPU per run, in cores (CPU seconds / wall seconds):")
         for r in runs:

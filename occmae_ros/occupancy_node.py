@@ -357,10 +357,10 @@ class OccupancyNode(Node):
             pace, rate = self.pace, self._rate(self._in_stamps)
             if pace is None or self.predictor is not predictor:  # off, or the parameters changed meanwhile
                 return
-            before = predictor.model_range
             predictor.model_range = pace.update(ms, 1e3 / rate if rate > 0 else 0.0)
-        if predictor.model_range != before:
-            self.get_logger().info(f"keeping pace with the {rate:.1f} Hz input: {pace.describe(before)}")
+            news = pace.news()
+        if news:
+            self.get_logger().info(f"keeping pace with the {rate:.1f} Hz input: {news}")
 
     def _subscribed(self, output: str) -> bool:
         pub = {"occupancy": self.pub_occupancy, "grid": self.pub_grid, "features": self.pub_features,

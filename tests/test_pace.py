@@ -85,3 +85,21 @@ def test_one_late_cloud_does_not_step_it_back_two_do():
     keeper.update(ms_at(30.0), 100.0)
     keeper.update(300.0, 100.0)  # a second late cloud within the window
     assert keeper.model_range == 25.0
+
+
+def test_its_news_tells_where_it_settles_not_the_probes_it_gives_up():
+    keeper = PaceKeeper(window=10, retry=100)
+    news = []
+    for _ in range(200):  # climbs to 30 m, gives 40 m up at cloud 42 and again at 142
+        keeper.update(ms_at(keeper.model_range), 100.0)
+        news.append(keeper.news())
+    told = [(k, n) for k, n in enumerate(news) if n]
+    assert [k for k, _ in told] == [51]  # once: 30 m held ten clouds after 40 m was given up
+    assert told[0][1] == ("model range 30 m for 10 clouds; the last step: model range 40 -> 30 m: the second "
+                          "slowest of the last clouds took 100 ms at 40 m, budget 80 ms")
+    for _ in range(40):  # a slower sensor: 40 m fits its 104 ms budget, 50 m (120 ms) is tried and given up
+        keeper.update(ms_at(keeper.model_range), 130.0)
+        news.append(keeper.news())
+    assert [n for n in news[200:] if n] == [
+        "model range 40 m for 10 clouds (told before: 30 m); the last step: model range 50 -> 40 m: the second "
+        "slowest of the last clouds took 120 ms at 50 m, budget 104 ms"]

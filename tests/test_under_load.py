@@ -5,6 +5,7 @@ measures it accounts for every cloud (real rclpy processes, real KITTI scans).""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -290,3 +291,20 @@ def test_rss_growth_reads_a_trend_not_the_swing_between_two_samples():
     assert rss_growth(leak, column=2)["growth"] == 0  # the map's column
     short = rss_growth(series[t <= 120])  # a 2-minute run: a quarter of it as the start and as each window
     assert short["start_s"] == 30 and short["window_s"] == pytest.approx(22.5)
+
+
+def test_model_ranges_reads_the_share_of_the_run_at_each_range_from_the_diagnostics():
+    """keep_pace's figure: one diagnostics sample a second; only the samples within the run count, and every
+    change of range is a step (seconds after the start)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_pace import model_ranges, range_summary
+
+    start = 1_000.0
+    samples = [(start - 2 + k, r) for k, r in enumerate(["15", "15"] + ["15"] * 3 + ["30"] * 6 + ["25"] + ["inf"] * 2)]
+    samples.append((start + 20, "40"))  # after the run's end
+    got = model_ranges(samples, start, start + 12)
+    assert got["steps"] == [(0.0, 15.0), (3.0, 30.0), (9.0, 25.0), (10.0, math.inf)]
+    assert got["changes"] == 3 and list(got["share"]) == ["inf", "30.0", "25.0", "15.0"]
+    assert got["share"]["30.0"] == pytest.approx(6 / 12) and got["share"]["15.0"] == pytest.approx(3 / 12)
+    assert range_summary(got) == "full 17 %, 30 m 50 %, 25 m 8 %, 15 m 25 % (3 changes)"
+    assert range_summary(model_ranges([(start, "inf")], start, start + 1)) == "-"  # keep_pace off
