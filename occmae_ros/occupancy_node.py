@@ -152,7 +152,8 @@ class OccupancyNode(Node):
         self._pending: SerializedCloud | None = None
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self.received = self.processed = self.dropped = self.rejected = self.lost_in_transport = 0
+        self.received = self.processed = self.dropped = self.rejected = 0
+        self._lost_reported = self._lost_in_gaps = 0  # the middleware's message_lost events; sequence gaps
         self._last_sequence: int | None = None
         self._times: deque[float] = deque(maxlen=100)
         self._ages: deque[float] = deque(maxlen=100)  # ms from a cloud's stamp to its callback here
@@ -212,10 +213,17 @@ class OccupancyNode(Node):
             "publishers such as Livox, sensor_data for BEST_EFFORT), or keep best_available")
 
     def _on_message_lost(self, event) -> None:
-        # clouds the middleware reports lost in transport, counted beside the queue overflows found from sequence
-        # numbers and the node's own newest-first drops, so that every cloud sent is accounted for
         with self._lock:
-            self.lost_in_transport += int(event.total_count_change)
+            self._lost_reported += int(event.total_count_change)
+
+    @property
+    def lost_in_transport(self) -> int:
+        """Clouds lost before this node's callback, so that received + lost accounts for every cloud sent. Two
+        sources see them: the middleware's message_lost events (clouds lost on the wire, a BEST_EFFORT reader's
+        cloud with a lost fragment) and the gaps in the publisher's sequence numbers (those and the clouds the
+        subscription's history overwrote). A cloud lost on the wire shows in both, so the larger count is taken,
+        not the sum (which counted such a cloud twice); the gaps miss the clouds lost after the last one received."""
+        return max(self._lost_reported, self._lost_in_gaps)
 
     # ------------------------------------------------------------------ input
     def _subscribe(self) -> None:
@@ -242,7 +250,7 @@ class OccupancyNode(Node):
         last, self._last_sequence = self._last_sequence, seq
         if last is not None and seq > last + 1:
             with self._lock:
-                self.lost_in_transport += seq - last - 1
+                self._lost_in_gaps += seq - last - 1
 
     def _on_cloud(self, raw: bytes, info: dict) -> None:
         self._count_transport_losses(info)

@@ -269,6 +269,24 @@ def test_the_long_run_benchmark_accounts_for_every_cloud(tmp_path):
     assert "processor:" in run.stdout and "Fast DDS's defaults" in run.stdout and "accounted: sent" in run.stdout
 
 
+@pytest.mark.skipif(not (REALDATA / "kitti_sequence").is_dir(),
+                    reason=f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
+def test_a_best_effort_reader_counts_each_cloud_lost_on_the_wire_once(tmp_path):
+    """The node BEST_EFFORT (input_qos sensor_data) behind a driver on Fast DDS's defaults, whose 512 KB segment
+    loses a fragment of most 6.6 MB clouds: such a cloud is lost, and where a later one arrives both the
+    middleware's event and the gap in the sequence numbers see it. No cloud is counted twice (answered + dropped +
+    lost + rejected <= sent); only the clouds lost after the last one that arrived go unseen, which no reader can
+    see (nothing comes after them to show the gap). Counting both sources summed read 5,409 lost of 3,001 sent."""
+    out_json = tmp_path / "runs.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_pace.py"), "--seconds", "8", "--drivers",
+                          "defaults", "--setups", "alone", "--node-param", "input_qos:=sensor_data",
+                          "--json", str(out_json)], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    r = json.loads(out_json.read_text())[0]
+    assert r["lost_in_transport"] > 0, f"no cloud lost on the wire, so nothing was tested: {r}"
+    assert 0 <= r["unaccounted"] <= 3, r
+
+
 def test_rss_growth_reads_a_trend_not_the_swing_between_two_samples():
     """The long run's memory figure: a series that swings by 60 MiB between 5 s samples without a trend reads near
     0 % (its last sample happens to sit 14 % above its first after 5 minutes); a slow leak of 30 MiB an hour reads
