@@ -479,9 +479,9 @@ def main() -> None:
               f"depth 10 in its own process on Fast DDS's defaults or occmae's profile; occupancy_node on {params} "
               f"(its transport: occmae's profile; threads: num_threads 2, compute_policy idle unless set above); "
               f"local_map_node on its defaults (one thread, nice 19); times in ms")
-        print(table(["driver", "setup", "node parameters added", "answered / sent", "dropped / lost / rejected", "accounting", "e2e p50",
-                     "e2e p90", "e2e p99", "node processing p50", "input age p50 / p99", "wait p50 / p99",
-                     "driver publish p50 / p99", "model range (keep_pace)", "goal met"], rows))
+        print(table(["driver", "setup", "node parameters added", "answered / sent", "dropped / lost / rejected",
+                     "accounting", "e2e p50", "e2e p90", "e2e p99", "node processing p50", "input age p50 / p99",
+                     "wait p50 / p99", "driver publish p50 / p99", "model range (keep_pace)", "goal met"], rows))
         print("input age: stamp to the node's callback; wait: for the worker; both over the node's last 100 clouds")
         print("CPU per run, in cores (CPU seconds / wall seconds):")
         for r in runs:
