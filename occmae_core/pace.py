@@ -43,10 +43,9 @@ class PaceKeeper:
         self._times: deque[float] = deque(maxlen=window)
         self._too_slow: dict[int, tuple[float, int]] = {}  # level -> (budget it missed, ms; cloud count then)
         self._clouds = 0
-        self._held = 0  # clouds since the last step
         self._told: float | None = None  # the range ``news`` told last, m
-        self.last: tuple[float, float] | None = None  # the last step's second slowest cloud and budget, ms
-        self._from = self.model_range  # the range before the last step, m
+        #: the last step: the range before it (m), its second slowest cloud and the budget (ms)
+        self.last: tuple[float, float, float] | None = None
 
     @property
     def model_range(self) -> float:
@@ -57,7 +56,6 @@ class PaceKeeper:
         """Record one cloud's processing time at the current range and the input period (both ms); returns the
         range for the next cloud."""
         self._clouds += 1
-        self._held += 1
         self._times.append(processing_ms)
         if not period_ms > 0:
             return self.model_range
@@ -74,25 +72,23 @@ class PaceKeeper:
         return self.model_range
 
     def _step(self, direction: int, slow: float, budget: float) -> None:
-        self._from = self.model_range
+        self.last = (self.model_range, slow, budget)
         self.level += direction
-        self._times.clear()
-        self._held = 0
-        self.last = (slow, budget)
+        self._times.clear()  # so it holds the clouds since this step, up to a window
 
     def news(self) -> str | None:
         """The range in words once it has held a window of clouds and differs from the range told before, else
         None. A log of these shows where the keeper settles, not its probes: a range tried again and given up
         within its window comes back to the range told, and tells nothing."""
-        if self._held < self.window or self.model_range == self._told:
+        if len(self._times) < self.window or self.model_range == self._told:
             return None
         told, self._told = self._told, self.model_range
         was = "" if told is None else f" (told before: {told:g} m)"
-        last = self.describe(self._from)
-        return f"model range {self.model_range:g} m for {self._held} clouds{was}; the last step: {last}"
+        last = self.describe(self.last[0] if self.last else self.model_range)
+        return f"model range {self.model_range:g} m for {self.window} clouds{was}; the last step: {last}"
 
     def describe(self, before: float) -> str:
         """The last step in words, from the range ``before`` it (m)."""
-        slow, budget = self.last or (math.nan, math.nan)
+        _, slow, budget = self.last or (math.nan, math.nan, math.nan)
         return (f"model range {before:g} -> {self.model_range:g} m: the second slowest of the last clouds took "
                 f"{slow:.0f} ms at {before:g} m, budget {budget:.0f} ms")
