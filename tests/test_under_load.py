@@ -326,3 +326,42 @@ def test_model_ranges_reads_the_share_of_the_run_at_each_range_from_the_diagnost
     assert got["share"]["30.0"] == pytest.approx(6 / 12) and got["share"]["15.0"] == pytest.approx(3 / 12)
     assert range_summary(got) == "full 17 %, 30 m 50 %, 25 m 8 %, 15 m 25 % (3 changes)"
     assert range_summary(model_ranges([(start, "inf")], start, start + 1)) == "-"  # keep_pace off
+
+
+def test_the_input_floor_reads_each_window_of_ten_seconds_by_the_clouds_stamps():
+    """bench_input_floor.py's figures: a cloud stamped at 10.0 s that arrived 600 ms late belongs to the second
+    window, not the first; a window is within the goal when its p99 is; the clouds later than 150 ms are
+    counted."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from bench_input_floor import summary, windows
+
+    start = 1_700_000_000_000_000_000
+    stamps = start + np.arange(250) * 100_000_000  # 25 s at 10 Hz
+    ages_ms = np.full(250, 30.0)
+    ages_ms[100] = 600.0  # stamped at 10.0 s
+    ages_ms[101] = 200.0
+    received = [(int(s), int(s + a * 1e6)) for s, a in zip(stamps, ages_ms)]
+    w = windows((stamps - start) / 1e9, ages_ms)
+    assert [(t, n) for t, n, _ in w] == [(0.0, 100), (10.0, 100), (20.0, 50)]
+    assert w[0][2] == pytest.approx(30.0) and w[1][2] > 150 and w[2][2] == pytest.approx(30.0)
+    s = summary(received, sent=260)
+    assert (s["sent"], s["received"], s["windows"], s["windows_within_goal"], s["late"]) == (260, 250, 3, 2, 2)
+    assert s["age_max"] == pytest.approx(600.0, abs=1e-3) and s["age_p50"] == pytest.approx(30.0, abs=1e-3)
+    assert windows(np.array([0.0, 21.0]), np.array([10.0, 10.0]))[1][2] == math.inf  # nothing came in 10-20 s
+
+
+@pytest.mark.skipif(not (REALDATA / "kitti_sequence").is_dir(),
+                    reason=f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
+def test_the_input_floor_reader_takes_the_drivers_reliability(tmp_path):
+    """bench_input_floor.py, the driver on Fast DDS's defaults (most 6.6 MB clouds lose a fragment in its 512 KB
+    segment): the reader on the node's default input_qos takes the driver's RELIABLE, so every cloud sent arrives,
+    repaired; the table names the processor."""
+    out_json = tmp_path / "floor.json"
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_input_floor.py"), "--seconds", "3",
+                          "--drivers", "defaults", "--readers", "best_available", "--json", str(out_json)],
+                         capture_output=True, text=True, timeout=200, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    r = json.loads(out_json.read_text())[0]
+    assert r["sent"] >= 25 and r["received"] == r["sent"], r
+    assert 0 < r["age_p50"] <= r["age_p99"] <= r["age_max"]
+    assert "processor:" in run.stdout and "received whole / sent" in run.stdout
