@@ -25,6 +25,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -53,8 +54,8 @@ def read(qos_name: str, out: str) -> None:
     from occmae_ros.qos import when_published
 
     apply_large_data_profile()
-    stop = []
-    signal.signal(signal.SIGINT, lambda *_: stop.append(1))
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
     rclpy.init(signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     node = rclpy.create_node(f"bench_input_floor_reader_{os.getpid()}")
     got: list[tuple[int, int]] = []
@@ -62,7 +63,7 @@ def read(qos_name: str, out: str) -> None:
     when_published(node, "/points", lambda: node.create_subscription(
         PointCloud2, "/points", lambda raw: got.append((parse_cdr_pointcloud2(raw).header.stamp, time.time_ns())),
         qos, raw=True))
-    while not stop:
+    while not stop.is_set():
         rclpy.spin_once(node, timeout_sec=0.1)
     Path(out).write_text(json.dumps(got))
     node.destroy_node()
