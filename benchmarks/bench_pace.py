@@ -440,6 +440,9 @@ def main() -> None:
         return drive(args.seconds, args.min_subscribers)
     if args.role == "consumer":
         return consume()
+    if args.minutes and args.versus:
+        ap.error("--versus reruns the rows; the long run (--minutes) is one run: give its parameters with "
+                 "--node-param")
     if not (REALDATA / "kitti_sequence").exists():
         sys.exit(f"real KITTI scans not found under {REALDATA} (set OCCMAE_REALDATA)")
     rows, runs = [], []

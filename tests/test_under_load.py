@@ -365,3 +365,10 @@ def test_the_input_floor_reader_takes_the_drivers_reliability(tmp_path):
     assert r["sent"] >= 25 and r["received"] == r["sent"], r
     assert 0 < r["age_p50"] <= r["age_p99"] <= r["age_max"]
     assert "processor:" in run.stdout and "received whole / sent" in run.stdout
+
+
+def test_the_long_run_refuses_versus_instead_of_ignoring_it():
+    """--minutes runs one run, so a --versus beside it would go unmeasured: the benchmark says so and exits 2."""
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_pace.py"), "--minutes", "1", "--versus",
+                          "keep_pace:=true"], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert run.returncode == 2 and "--versus" in run.stderr and "--node-param" in run.stderr, run.stderr
