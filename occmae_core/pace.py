@@ -84,11 +84,11 @@ class PaceKeeper:
             return None
         told, self._told = self._told, self.model_range
         was = "" if told is None else f" (told before: {told:g} m)"
-        last = self.describe(self.last[0] if self.last else self.model_range)
+        last = self.describe()
         return f"model range {self.model_range:g} m for {self.window} clouds{was}; the last step: {last}"
 
-    def describe(self, before: float) -> str:
-        """The last step in words, from the range ``before`` it (m)."""
-        _, slow, budget = self.last or (math.nan, math.nan, math.nan)
+    def describe(self) -> str:
+        """The last step in words: the range before it, the one after, and the cloud that decided it."""
+        before, slow, budget = self.last or (self.model_range, math.nan, math.nan)
         return (f"model range {before:g} -> {self.model_range:g} m: the second slowest of the last clouds took "
                 f"{slow:.0f} ms at {before:g} m, budget {budget:.0f} ms")

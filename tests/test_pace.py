@@ -31,7 +31,7 @@ def test_it_widens_one_range_per_window_and_steps_back_after_two_clouds_over_the
         told.update(ms_at(told.model_range), 100.0)
     while told.model_range == 40.0:
         told.update(ms_at(40.0), 100.0)
-    assert told.describe(40.0) == ("model range 40 -> 30 m: the second slowest of the last clouds took 100 ms at "
+    assert told.describe() == ("model range 40 -> 30 m: the second slowest of the last clouds took 100 ms at "
                                    "40 m, budget 80 ms")
 
 
