@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REALDATA, processor, table  # noqa: E402
+from bench_pace import environments  # noqa: E402
 
 from occmae_ros.live_run import stop_process  # noqa: E402
 
@@ -99,17 +99,10 @@ def summary(received: list[tuple[int, int]], sent: int) -> dict:
 
 def one_run(seconds: float, driver: str, reader: str, tmp: Path) -> dict:
     """A fresh reader and a fresh driver for ``seconds``."""
-    from occmae_ros.dds_profile import bundled_profile
-
-    env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    env, driver_env = environments(driver)
     out = tmp / f"{driver}_{reader}.json"
     reader_proc = subprocess.Popen([sys.executable, __file__, "--role", "reader", "--reader-qos", reader,
                                     "--out", str(out)], env=env)
-    driver_env = dict(env)
-    if driver == "profile":
-        driver_env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(bundled_profile())
     try:
         driver_proc = subprocess.run([sys.executable, str(Path(__file__).parent / "bench_pace.py"), "--role", "driver",
                                       "--seconds", str(seconds), "--min-subscribers", "1"], env=driver_env,

@@ -145,12 +145,19 @@ def consume() -> None:
 
 
 # ----------------------------------------------------------------------------------------------- the measurer
-def _env(transport: str) -> dict[str, str]:
-    """This environment with ``transport`` for an occmae process (``default``: Fast DDS's own) or the driver."""
-    env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    if transport == "default":
-        env["OCCMAE_DDS_PROFILE"] = "default"
-    return env
+def environments(driver: str) -> tuple[dict[str, str], dict[str, str]]:
+    """The environments of occmae's processes and of the driver (on Fast DDS's ``defaults`` or occmae's
+    ``profile``): this one, with the project importable, on one domain that stays on this machine (the caller's
+    domain when it has one: a test worker's private one, where another worker's nodes must not answer)."""
+    from occmae_ros.dds_profile import bundled_profile
+
+    env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
+               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    driver_env = dict(env)
+    if driver == "profile":
+        driver_env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(bundled_profile())
+    return env, driver_env
 
 
 def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log_dir: Path) -> dict:
@@ -162,14 +169,10 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
 
     from occmae_core.proc_stats import ThreadCPU, rss_mib
     from occmae_core.sources.wire import parse_cdr_pointcloud2
-    from occmae_ros.dds_profile import bundled_profile
 
     with_map, with_consumer = SETUPS[setup]
     bindir = Path(sys.executable).parent
-    env = _env("")
-    # the caller's domain when it has one (a test worker's private one: another worker's nodes must not answer)
-    env.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env, driver_env = environments(driver)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
     params = [*node_params] + (["publish_bev_features:=true"] if with_consumer else [])
     name = "_".join([driver, setup, *(re.sub(r"\W+", "", p) for p in node_params)])
@@ -227,10 +230,6 @@ def one_run(seconds: float, driver: str, setup: str, node_params: list[str], log
         if consumer is not None:
             if consumer.stdout.readline().strip() != "ready":
                 raise RuntimeError("the consumer did not start")
-        driver_env = _env("")
-        driver_env.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
-        if driver == "profile":
-            driver_env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(bundled_profile())
         driver_proc = subprocess.Popen([sys.executable, __file__, "--role", "driver", "--seconds", str(seconds),
                                         "--min-subscribers", str(2 if with_map else 1)], env=driver_env,
                                        stdout=subprocess.PIPE, text=True)
